@@ -1,0 +1,356 @@
+"""Explicit-duration HSMM message passing: forward filter, forward-backward and Viterbi.
+
+Generative semantics (every function here follows them exactly):
+
+* ``z_0 ~ init``; a segment of state ``k`` lasts ``d ∈ {1..Dmax}`` steps with probability
+  ``exp(log_dur[k, d-1])``; the next segment's state ``j ≠ k`` is drawn from ``trans[k, j]``
+  (the diagonal is structurally ``-inf``); every step ``t`` emits ``log_emit[t, z_t]``.
+* ``censored=True``: the last segment is cut by the end of the data and contributes
+  ``log Σ_{d ≥ ℓ} p_k(d)`` for its observed length ``ℓ``. ``censored=False``: it ends exactly at
+  the last step.
+
+The recursions run over a residual-time "shift register" ``(k, r)``: state ``k`` with ``r`` steps
+left including the current one (column ``r-1``). Per step this costs O(K·Dmax + K²) and is
+vectorised over durations; batches carry any leading dimensions.
+
+Numerics. The forward-backward pass works in *scaled probability space* (Rabiner's scaling):
+the filtered table is renormalised at every step and the log normalisers are summed, so nothing
+underflows over long sequences, structural zeros stay exact zeros (no ``log(p + eps)``), and the
+cost is that of products instead of ``logaddexp``. The emission at each step is shifted by
+``max_k [log_emit[t, k] + log p(z_t = k | y_<t)]`` (not by the bare emission maximum), so the
+normalised table never collapses to zero when the only reachable states emit badly. Hypotheses
+whose relative posterior weight drops below the floating-point range (≈ e⁻⁷⁰⁰ in float64) are
+dropped, as in any scaled forward pass. Viterbi works in log space.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "FilterResult",
+    "Posterior",
+    "ViterbiResult",
+    "filter_messages",
+    "forward_backward",
+    "viterbi",
+    "check_inputs",
+]
+
+
+class FilterResult(NamedTuple):
+    """Output of :func:`filter_messages`.
+
+    log_likelihood: (...,) ``log p(y_0..y_{L-1})``.
+    filtered: (..., T, K) ``p(z_t | y_0..y_t)``; zero at padded steps.
+    log_increments: (..., T) ``log p(y_t | y_<t)``; zero at padded steps.
+    """
+
+    log_likelihood: Tensor
+    filtered: Tensor
+    log_increments: Tensor
+
+
+class Posterior(NamedTuple):
+    """Output of :func:`forward_backward`.
+
+    log_likelihood: (...,) log p(y).
+    state_marginals: (..., T, K) ``p(z_t = k | y)``; zero at padded steps.
+    expected_transitions: (..., K, K) expected number of switches ``k → j`` (from, to).
+    expected_durations: (..., K, Dmax) expected number of segments of state ``k`` lasting ``d``
+        (column ``d-1``). With ``censored=True`` the last, cut segment of observed length ``ℓ``
+        counts once, spread over ``d ≥ ℓ`` by its posterior ``p(d | d ≥ ℓ, y)``: the E-step of EM
+        for right-censored durations.
+    """
+
+    log_likelihood: Tensor
+    state_marginals: Tensor
+    expected_transitions: Tensor
+    expected_durations: Tensor
+
+
+class ViterbiResult(NamedTuple):
+    """Output of :func:`viterbi`.
+
+    path: (..., T) int64 most probable state sequence; ``-1`` at padded steps.
+    log_prob: (...,) ``log p(path, y)`` (joint, not conditional).
+    """
+
+    path: Tensor
+    log_prob: Tensor
+
+
+def check_inputs(log_init, log_trans, log_dur, log_emit, lengths=None, validate=False):
+    """Validate message-passing inputs; returns ``(batch_shape, lengths or None)``.
+
+    Raises ``TypeError``/``ValueError`` naming the argument, the expectation and what came.
+    ``validate=True`` also checks that init, every transition row and every duration row
+    normalise (to 1e-6 in float64, 1e-4 otherwise).
+    """
+    named = {"log_init": (log_init, 1), "log_trans": (log_trans, 2), "log_dur": (log_dur, 2), "log_emit": (log_emit, 2)}
+    for name, (value, ndim) in named.items():
+        if not isinstance(value, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor; got {type(value).__name__}")
+        if not value.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor; got dtype {value.dtype}")
+        if value.ndim < ndim:
+            raise ValueError(f"{name} must have at least {ndim} dimensions; got shape {tuple(value.shape)}")
+        if torch.isnan(value).any() or (value == float("inf")).any():
+            raise ValueError(f"{name} contains NaN or +inf; log-probabilities must be finite or -inf")
+    K = log_init.shape[-1]
+    if log_trans.shape[-2:] != (K, K):
+        raise ValueError(f"log_trans has shape {tuple(log_trans.shape)}; expected (..., {K}, {K}) for K = {K} states")
+    if log_dur.shape[-2] != K or log_dur.shape[-1] < 1:
+        raise ValueError(f"log_dur has shape {tuple(log_dur.shape)}; expected (..., {K}, Dmax) with Dmax >= 1")
+    if log_emit.shape[-1] != K:
+        raise ValueError(f"log_emit has shape {tuple(log_emit.shape)}; expected (..., T, {K})")
+    if log_emit.shape[-2] < 1:
+        raise ValueError(f"log_emit has T = 0 time steps; expected T >= 1")
+    diag = torch.diagonal(log_trans, dim1=-2, dim2=-1)
+    if (diag != float("-inf")).any():
+        raise ValueError("log_trans must have a -inf diagonal (an HSMM has no self-transitions); "
+                         f"got diagonal values such as {diag[diag != float('-inf')].flatten()[:3].tolist()}")
+    try:
+        batch = torch.broadcast_shapes(log_init.shape[:-1], log_trans.shape[:-2], log_dur.shape[:-2], log_emit.shape[:-2])
+    except RuntimeError:
+        raise ValueError(
+            "batch dimensions do not broadcast: log_init (..., K) "
+            f"{tuple(log_init.shape)}, log_trans (..., K, K) {tuple(log_trans.shape)}, "
+            f"log_dur (..., K, D) {tuple(log_dur.shape)}, log_emit (..., T, K) {tuple(log_emit.shape)}"
+        ) from None
+    T = log_emit.shape[-2]
+    if lengths is not None:
+        if not isinstance(lengths, Tensor):
+            lengths = torch.as_tensor(lengths)
+        if lengths.is_floating_point() or lengths.is_complex() or lengths.dtype == torch.bool:
+            raise TypeError(f"lengths must be an integer tensor; got dtype {lengths.dtype}")
+        if lengths.shape != batch:
+            raise ValueError(f"lengths has shape {tuple(lengths.shape)}; expected the batch shape {tuple(batch)}")
+        if lengths.numel() and (lengths.min() < 1 or lengths.max() > T):
+            raise ValueError(f"lengths must lie in 1..T = {T}; got values from {int(lengths.min())} to {int(lengths.max())}")
+        lengths = lengths.to(device=log_emit.device, dtype=torch.long)
+    if validate:
+        tol = 1e-6 if log_emit.dtype == torch.float64 else 1e-4
+        rows = {
+            "log_init": torch.logsumexp(log_init, -1),
+            "log_dur": torch.logsumexp(log_dur, -1),
+        }
+        if K > 1:
+            rows["log_trans"] = torch.logsumexp(log_trans, -1)
+        for name, lse in rows.items():
+            bad = lse.abs() > tol
+            if bad.any():
+                raise ValueError(f"{name} rows must normalise (logsumexp 0); got logsumexp {lse[bad].flatten()[0].item():.3g}")
+    return batch, lengths
+
+
+def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
+    batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    T, K = log_emit.shape[-2:]
+    D = log_dur.shape[-1]
+    init = log_init.exp().expand(*batch, K)
+    trans = log_trans.exp().expand(*batch, K, K)
+    dur = log_dur.exp().expand(*batch, K, D)
+    log_emit = log_emit.expand(*batch, T, K)
+    return batch, lengths, init, trans, dur, log_emit
+
+
+def _forward(init, trans, dur, log_emit, lengths):
+    """Scaled forward pass over the (K, D) residual-time table.
+
+    Returns the normalised tables ``alpha (..., T, K, D)``, the entry mass ``entry (..., T, K)``
+    (probability of starting a new segment of each state at t, given y_<t; init at t = 0) and the
+    log normalisers ``log_c (..., T)`` with ``Σ_t log_c = log p(y)``.
+    """
+    T = log_emit.shape[-2]
+    batch = log_emit.shape[:-2]
+    alpha = log_emit.new_empty(*batch, T, *dur.shape[-2:])
+    entry = log_emit.new_empty(*batch, T, dur.shape[-2])
+    log_c = log_emit.new_empty(*batch, T)
+    entry[..., 0, :] = init
+    pred = init.unsqueeze(-1) * dur
+    prev = None
+    for t in range(T):
+        le = log_emit[..., t, :]
+        # shift by the best *reachable* emission so that the table cannot collapse to zero
+        shift = (le + pred.sum(-1).log()).amax(-1, keepdim=True)
+        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+        # clamp: an unreachable state (zero mass) may emit far above the shift; 0 * e^700 stays 0
+        a = pred * (le - shift).clamp(max=700.0).exp().unsqueeze(-1)
+        norm = a.sum((-2, -1))
+        a = a / torch.where(norm > 0, norm, torch.ones_like(norm))[..., None, None]
+        lc = shift.squeeze(-1) + norm.log()
+        if lengths is not None and prev is not None:
+            live = (t < lengths)
+            a = torch.where(live[..., None, None], a, prev)
+            lc = torch.where(live, lc, torch.zeros_like(lc))
+        alpha[..., t, :, :] = a
+        log_c[..., t] = lc
+        prev = a
+        if t + 1 < T:
+            s = (a[..., 0].unsqueeze(-2) @ trans).squeeze(-2)
+            entry[..., t + 1, :] = s
+            pred = torch.cat([a[..., 1:], torch.zeros_like(a[..., :1])], -1) + s.unsqueeze(-1) * dur
+    return alpha, entry, log_c
+
+
+def _end_weights(alpha_last, censored):
+    """End condition on the last live table: all residual times (censored) or r = 1 only."""
+    if censored:
+        return torch.ones_like(alpha_last)
+    end = torch.zeros_like(alpha_last)
+    end[..., 0] = 1.0
+    return end
+
+
+def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+    """HSMM forward messages: filtered state probabilities and the log-likelihood (paper eq. 10, 14).
+
+    Shapes:
+        log_init (..., K); log_trans (..., K, K) ordered (from, to) with a -inf diagonal;
+        log_dur (..., K, Dmax), column d-1 holding duration d; log_emit (..., T, K);
+        lengths (...,) int in 1..T or None. Batch dimensions broadcast.
+        Returns :class:`FilterResult` with filtered (..., T, K) and log_increments (..., T).
+
+    With ``censored=False`` the log-likelihood includes the requirement that the last segment ends
+    at the last step; the filtered probabilities (which only look at the past) do not depend on it.
+    """
+    batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    alpha, _, log_c = _forward(init, trans, dur, log_emit, lengths)
+    ll = log_c.sum(-1)
+    if not censored:
+        ll = ll + alpha[..., -1, :, 0].sum(-1).log()
+    filtered = alpha.sum(-1)
+    if lengths is not None:
+        live = torch.arange(log_emit.shape[-2], device=log_emit.device) < lengths.unsqueeze(-1)
+        filtered = filtered * live.unsqueeze(-1)
+    return FilterResult(ll, filtered, log_c)
+
+
+def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+    """Explicit-duration forward-backward: posteriors and expected sufficient statistics.
+
+    Implements the HSMM forward recursion (paper eq. 14) with the matching backward pass in
+    residual-time form; O(T·K·Dmax + T·K²), vectorised over durations.
+
+    Shapes:
+        log_init (..., K); log_trans (..., K, K) ordered (from, to) with a -inf diagonal;
+        log_dur (..., K, Dmax), column d-1 holding duration d; log_emit (..., T, K);
+        lengths (...,) int in 1..T or None (padded batches give the numbers of one call per
+        sequence). Returns :class:`Posterior`: log_likelihood (...,), state_marginals (..., T, K),
+        expected_transitions (..., K, K), expected_durations (..., K, Dmax).
+
+    A sequence whose likelihood is zero (log_likelihood = -inf) gets all-zero posteriors.
+    """
+    batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    T, K = log_emit.shape[-2:]
+    alpha, entry, log_c = _forward(init, trans, dur, log_emit, lengths)
+
+    # with lengths the tables are frozen after L-1, so index -1 holds each sequence's last table
+    end = _end_weights(alpha[..., -1, :, :], censored)
+    z_end = (alpha[..., -1, :, :] * end).sum((-2, -1))
+    ok = z_end > 0
+    beta_end = end / torch.where(ok, z_end, torch.ones_like(z_end))[..., None, None]
+    ll = log_c.sum(-1) + z_end.log()
+
+    gamma = log_emit.new_zeros(*batch, T, K)
+    exit_next = log_emit.new_zeros(*batch, T, K)  # u_t(j) = Σ_d p_j(d) w_t(j, d): value of entering j at t
+    dur_acc = torch.zeros_like(dur)
+    beta = torch.where(alpha[..., T - 1, :, :] > 0, beta_end, torch.zeros_like(beta_end))
+    gamma[..., T - 1, :] = (alpha[..., T - 1, :, :] * beta).sum(-1)
+    for t in range(T - 2, -1, -1):
+        # w(j, r): weight of being at (j, r) at t+1, including its emission and the scale
+        scale = (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
+        w = beta * scale.unsqueeze(-1)
+        if lengths is not None:
+            w = w * (t + 1 < lengths)[..., None, None]
+        u = (w * dur).sum(-1)
+        exit_next[..., t + 1, :] = u
+        dur_acc = dur_acc + entry[..., t + 1, :].unsqueeze(-1) * w
+        stay = (trans @ u.unsqueeze(-1)).squeeze(-1)
+        beta = torch.cat([stay.unsqueeze(-1), w[..., :-1]], -1)
+        if lengths is not None:
+            beta = torch.where((t >= lengths - 1)[..., None, None], beta_end, beta)
+        a_t = alpha[..., t, :, :]
+        # unreachable entries may carry huge backward weights; they must not meet a zero alpha
+        beta = torch.where(a_t > 0, beta, torch.zeros_like(beta))
+        gamma[..., t, :] = (a_t * beta).sum(-1)
+    scale0 = (log_emit[..., 0, :] - log_c[..., 0, None]).clamp(max=700.0).exp()
+    dur_acc = dur_acc + init.unsqueeze(-1) * beta * scale0.unsqueeze(-1)
+
+    expected_durations = dur_acc * dur
+    expected_transitions = trans * (alpha[..., :-1, :, 0].transpose(-1, -2) @ exit_next[..., 1:, :])
+    if lengths is not None:
+        live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)
+        gamma = gamma * live.unsqueeze(-1)
+    okf = ok.to(gamma.dtype)
+    return Posterior(
+        ll,
+        gamma * okf[..., None, None],
+        expected_transitions * okf[..., None, None],
+        expected_durations * okf[..., None, None],
+    )
+
+
+def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+    """Most probable state path of an explicit-duration HSMM (max-product in log space).
+
+    Runs over an *elapsed*-time table ``(k, e)`` with continuation ``S(e+1)/S(e)`` and exit hazard
+    ``p(e)/S(e)``, where ``S(e) = Σ_{d ≥ e} p(d)``: the factors telescope to ``p(d)`` for a finished
+    segment and to the survival ``S(ℓ)`` for a censored one, so both end conditions are exact.
+
+    Shapes:
+        as :func:`forward_backward`. Returns :class:`ViterbiResult` with path (..., T) int64
+        (``-1`` at padded steps) and log_prob (...,) = ``log p(path, y)``; with ``censored=True``
+        the last segment contributes its survival probability ``Σ_{d ≥ ℓ} p_k(d)``.
+    """
+    batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    T, K = log_emit.shape[-2:]
+    D = log_dur.shape[-1]
+    device = log_emit.device
+    log_trans = log_trans.expand(*batch, K, K)
+    log_emit = log_emit.expand(*batch, T, K)
+    log_surv = log_dur.flip(-1).logcumsumexp(-1).flip(-1).expand(*batch, K, D)  # log S(e), e = 1..D
+    log_dur = log_dur.expand(*batch, K, D)
+    neg_inf = torch.tensor(float("-inf"), dtype=log_emit.dtype, device=device)
+    finite_s = log_surv > float("-inf")
+    # exit hazard log p(e)/S(e) and continuation log S(e+1)/S(e); -inf once the support is exhausted
+    log_exit = torch.where(finite_s, log_dur - log_surv, neg_inf)
+    log_cont = torch.where(finite_s[..., 1:], log_surv[..., 1:] - log_surv[..., :-1], neg_inf)
+
+    delta = torch.full((*batch, K, D), float("-inf"), dtype=log_emit.dtype, device=device)
+    delta[..., 0] = log_init.expand(*batch, K) + log_surv[..., 0] + log_emit[..., 0, :]
+    prev_k = torch.zeros(*batch, T, K, dtype=torch.long, device=device)
+    prev_e = torch.zeros(*batch, T, K, dtype=torch.long, device=device)
+    for t in range(1, T):
+        exit_e_score, exit_e = (delta + log_exit).max(-1)  # best elapsed time to leave each state
+        enter, arg_k = (exit_e_score.unsqueeze(-1) + log_trans).max(-2)  # over "from"
+        new_delta = torch.cat([enter.unsqueeze(-1), delta[..., :-1] + log_cont], -1)
+        new_delta = new_delta + log_emit[..., t, :].unsqueeze(-1)
+        if lengths is not None:
+            new_delta = torch.where((t < lengths)[..., None, None], new_delta, delta)
+        delta = new_delta
+        prev_k[..., t, :] = arg_k
+        prev_e[..., t, :] = exit_e.gather(-1, arg_k)
+
+    final = delta if censored else delta + log_exit
+    log_prob, idx = final.flatten(-2).max(-1)
+    cur_k, cur_e = idx // D, idx % D  # e stored 0-based
+    last = (lengths - 1) if lengths is not None else torch.full(batch, T - 1, dtype=torch.long, device=device)
+    path = torch.full((*batch, T), -1, dtype=torch.long, device=device)
+    for t in range(T - 1, -1, -1):
+        active = t <= last
+        path[..., t] = torch.where(active, cur_k, path[..., t])
+        if t == 0:
+            break
+        entered = cur_e == 0
+        back_k = prev_k[..., t, :].gather(-1, cur_k.unsqueeze(-1)).squeeze(-1)
+        back_e = prev_e[..., t, :].gather(-1, cur_k.unsqueeze(-1)).squeeze(-1)
+        cur_k, cur_e = (
+            torch.where(active & entered, back_k, cur_k),
+            torch.where(active, torch.where(entered, back_e, cur_e - 1), cur_e),
+        )
+    return ViterbiResult(path, log_prob)
