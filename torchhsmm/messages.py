@@ -38,6 +38,11 @@ __all__ = [
     "forward_backward",
     "viterbi",
     "check_inputs",
+    "emit_step",
+    "propagate",
+    "HMMPosterior",
+    "hmm_forward_backward",
+    "hmm_viterbi",
 ]
 
 
@@ -158,42 +163,69 @@ def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
     return batch, lengths, init, trans, dur, log_emit
 
 
+def emit_step(pred, log_emit_t):
+    """Condition a predicted (K, D) table on one emission and renormalise (paper eq. 14).
+
+    Shift by the best *reachable* emission, ``max_k [log_emit_t(k) + log mass(k)]``, so that the
+    table cannot collapse to zero; clamp so that an unreachable state (zero mass) emitting far above
+    the shift stays an exact zero.
+
+    The per-state mass is summed from the table at every step: carried along instead, its
+    rounding error would grow geometrically under the renormalisation.
+
+    Shapes: pred (..., K, D); log_emit_t (..., K).
+    Returns the table (..., K, D), its per-state mass (..., K) and ``log p(y_t | y_<t)`` (...,).
+    """
+    mass = pred.sum(-1)
+    shift = (log_emit_t + mass.log()).amax(-1, keepdim=True)
+    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    factor = (log_emit_t - shift).clamp(max=700.0).exp()
+    amass = mass * factor
+    norm = amass.sum(-1, keepdim=True)
+    safe = torch.where(norm > 0, norm, torch.ones_like(norm))
+    table = pred * (factor / safe).unsqueeze(-1)
+    return table, amass / safe, (shift + norm.log()).squeeze(-1)
+
+
+def propagate(table, trans, dur):
+    """One step of the residual-time shift register: (k, r) → (k, r-1); (k, 1) → (j, d).
+
+    Shapes: table (..., K, D); trans (..., K, K) probabilities (from, to); dur (..., K, D)
+    probabilities. Returns the predicted table (..., K, D) and the entry mass (..., K).
+    """
+    ending = table[..., 0]
+    entry = (ending.unsqueeze(-2) @ trans).squeeze(-2)
+    pred = torch.cat([table[..., 1:], torch.zeros_like(table[..., :1])], -1).addcmul_(entry.unsqueeze(-1), dur)
+    return pred, entry
+
+
 def _forward(init, trans, dur, log_emit, lengths):
     """Scaled forward pass over the (K, D) residual-time table.
 
     Returns the normalised tables ``alpha (..., T, K, D)``, the entry mass ``entry (..., T, K)``
     (probability of starting a new segment of each state at t, given y_<t; init at t = 0) and the
     log normalisers ``log_c (..., T)`` with ``Σ_t log_c = log p(y)``.
+
+    Three passes over the (K, D) table per step (sum, scale, shift-and-add).
     """
     T = log_emit.shape[-2]
-    batch = log_emit.shape[:-2]
-    alpha = log_emit.new_empty(*batch, T, *dur.shape[-2:])
-    entry = log_emit.new_empty(*batch, T, dur.shape[-2])
-    log_c = log_emit.new_empty(*batch, T)
-    entry[..., 0, :] = init
+    tables, entries, log_c = [], [init], []
     pred = init.unsqueeze(-1) * dur
-    prev = None
     for t in range(T):
-        le = log_emit[..., t, :]
-        # shift by the best *reachable* emission so that the table cannot collapse to zero
-        shift = (le + pred.sum(-1).log()).amax(-1, keepdim=True)
-        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-        # clamp: an unreachable state (zero mass) may emit far above the shift; 0 * e^700 stays 0
-        a = pred * (le - shift).clamp(max=700.0).exp().unsqueeze(-1)
-        norm = a.sum((-2, -1))
-        a = a / torch.where(norm > 0, norm, torch.ones_like(norm))[..., None, None]
-        lc = shift.squeeze(-1) + norm.log()
-        if lengths is not None and prev is not None:
+        a, _, lc = emit_step(pred, log_emit[..., t, :])
+        if lengths is not None and t > 0:
             live = (t < lengths)
-            a = torch.where(live[..., None, None], a, prev)
+            a = torch.where(live[..., None, None], a, tables[-1])
             lc = torch.where(live, lc, torch.zeros_like(lc))
-        alpha[..., t, :, :] = a
-        log_c[..., t] = lc
-        prev = a
+        tables.append(a)
+        log_c.append(lc)
         if t + 1 < T:
-            s = (a[..., 0].unsqueeze(-2) @ trans).squeeze(-2)
-            entry[..., t + 1, :] = s
-            pred = torch.cat([a[..., 1:], torch.zeros_like(a[..., :1])], -1) + s.unsqueeze(-1) * dur
+            pred, s = propagate(a, trans, dur)
+            entries.append(s)
+    # stacked at the end (not written into a buffer) so that autograd can differentiate log p(y)
+    alpha = torch.stack(tables, -3)
+    entry = torch.stack(entries, -2)
+    log_c = torch.stack(log_c, -1)
     return alpha, entry, log_c
 
 
@@ -264,20 +296,21 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
     for t in range(T - 2, -1, -1):
         # w(j, r): weight of being at (j, r) at t+1, including its emission and the scale
         scale = (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
-        w = beta * scale.unsqueeze(-1)
         if lengths is not None:
-            w = w * (t + 1 < lengths)[..., None, None]
-        u = (w * dur).sum(-1)
+            scale = scale * (t + 1 < lengths).unsqueeze(-1)
+        w = beta * scale.unsqueeze(-1)
+        u = torch.linalg.vecdot(w, dur)
         exit_next[..., t + 1, :] = u
-        dur_acc = dur_acc + entry[..., t + 1, :].unsqueeze(-1) * w
-        stay = (trans @ u.unsqueeze(-1)).squeeze(-1)
-        beta = torch.cat([stay.unsqueeze(-1), w[..., :-1]], -1)
+        dur_acc.addcmul_(entry[..., t + 1, :].unsqueeze(-1), w)
+        beta = torch.empty_like(w)
+        beta[..., 0] = (trans @ u.unsqueeze(-1)).squeeze(-1)
+        beta[..., 1:] = w[..., :-1]
         if lengths is not None:
             beta = torch.where((t >= lengths - 1)[..., None, None], beta_end, beta)
         a_t = alpha[..., t, :, :]
         # unreachable entries may carry huge backward weights; they must not meet a zero alpha
-        beta = torch.where(a_t > 0, beta, torch.zeros_like(beta))
-        gamma[..., t, :] = (a_t * beta).sum(-1)
+        beta = torch.where(a_t > 0, beta, 0.0)
+        gamma[..., t, :] = torch.linalg.vecdot(a_t, beta)
     scale0 = (log_emit[..., 0, :] - log_c[..., 0, None]).clamp(max=700.0).exp()
     dur_acc = dur_acc + init.unsqueeze(-1) * beta * scale0.unsqueeze(-1)
 
@@ -353,4 +386,121 @@ def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True,
             torch.where(active & entered, back_k, cur_k),
             torch.where(active, torch.where(entered, back_e, cur_e - 1), cur_e),
         )
+    return ViterbiResult(path, log_prob)
+
+
+# ------------------------------------------------------------------ plain HMM (baseline procedure)
+
+
+class HMMPosterior(NamedTuple):
+    """Output of :func:`hmm_forward_backward`.
+
+    log_likelihood (...,); state_marginals (..., T, K); expected_transitions (..., K, K),
+    self-transitions included.
+    """
+
+    log_likelihood: Tensor
+    state_marginals: Tensor
+    expected_transitions: Tensor
+
+
+def _check_hmm(log_init, log_trans, log_emit, lengths):
+    for name, value, ndim in (("log_init", log_init, 1), ("log_trans", log_trans, 2), ("log_emit", log_emit, 2)):
+        if not isinstance(value, Tensor) or not value.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point torch.Tensor; got {type(value).__name__}")
+        if value.ndim < ndim:
+            raise ValueError(f"{name} must have at least {ndim} dimensions; got shape {tuple(value.shape)}")
+    K = log_init.shape[-1]
+    if log_trans.shape[-2:] != (K, K) or log_emit.shape[-1] != K:
+        raise ValueError(f"log_trans {tuple(log_trans.shape)} and log_emit {tuple(log_emit.shape)} "
+                         f"must end in ({K}, {K}) and ({K},) for K = {K}")
+    # the same batch/lengths checks as the HSMM, with a dummy duration table
+    dummy_trans = torch.full_like(log_trans, float("-inf"))
+    return check_inputs(log_init, dummy_trans, log_init.new_zeros(K, 1), log_emit, lengths)
+
+
+def hmm_forward_backward(log_init, log_trans, log_emit, lengths=None):
+    """Scaled forward-backward of a plain HMM with self-transitions (paper eq. 9-10).
+
+    Used by the ``hmm-then-count`` baseline procedure. Same numerics as :func:`forward_backward`.
+
+    Shapes:
+        log_init (..., K); log_trans (..., K, K) (from, to), diagonal allowed; log_emit (..., T, K);
+        lengths (...,) or None. Returns :class:`HMMPosterior`.
+    """
+    batch, lengths = _check_hmm(log_init, log_trans, log_emit, lengths)
+    T, K = log_emit.shape[-2:]
+    trans = log_trans.exp().expand(*batch, K, K)
+    log_emit = log_emit.expand(*batch, T, K)
+    pred = log_init.exp().expand(*batch, K)
+    tables, log_c = [], []
+    for t in range(T):
+        le = log_emit[..., t, :]
+        shift = (le + pred.log()).amax(-1, keepdim=True)
+        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+        a = pred * (le - shift).clamp(max=700.0).exp()
+        norm = a.sum(-1, keepdim=True)
+        a = a / torch.where(norm > 0, norm, torch.ones_like(norm))
+        lc = (shift + norm.log()).squeeze(-1)
+        if lengths is not None and t > 0:
+            live = t < lengths
+            a = torch.where(live.unsqueeze(-1), a, tables[-1])
+            lc = torch.where(live, lc, torch.zeros_like(lc))
+        tables.append(a)
+        log_c.append(lc)
+        pred = (a.unsqueeze(-2) @ trans).squeeze(-2)
+    alpha = torch.stack(tables, -2)
+    log_c = torch.stack(log_c, -1)
+    beta = torch.ones_like(alpha[..., 0, :])
+    betas = [beta]
+    weights = [None] * T
+    for t in range(T - 2, -1, -1):
+        w = beta * (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
+        if lengths is not None:
+            w = w * (t + 1 < lengths).unsqueeze(-1)
+        weights[t + 1] = w
+        beta = (trans @ w.unsqueeze(-1)).squeeze(-1)
+        if lengths is not None:
+            beta = torch.where((t >= lengths - 1).unsqueeze(-1), torch.ones_like(beta), beta)
+        beta = torch.where(alpha[..., t, :] > 0, beta, 0.0)
+        betas.append(beta)
+    beta = torch.stack(betas[::-1], -2)
+    gamma = alpha * beta
+    if T > 1:
+        W = torch.stack(weights[1:], -2)
+        xi = trans * (alpha[..., :-1, :].transpose(-1, -2) @ W)
+    else:
+        xi = torch.zeros_like(trans)
+    if lengths is not None:
+        gamma = gamma * (torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)).unsqueeze(-1)
+    return HMMPosterior(log_c.sum(-1), gamma, xi)
+
+
+def hmm_viterbi(log_init, log_trans, log_emit, lengths=None):
+    """Most probable state path of a plain HMM (self-transitions allowed), log space.
+
+    Shapes: as :func:`hmm_forward_backward`; returns :class:`ViterbiResult`.
+    """
+    batch, lengths = _check_hmm(log_init, log_trans, log_emit, lengths)
+    T, K = log_emit.shape[-2:]
+    log_trans = log_trans.expand(*batch, K, K)
+    log_emit = log_emit.expand(*batch, T, K)
+    delta = log_init.expand(*batch, K) + log_emit[..., 0, :]
+    back = torch.zeros(*batch, T, K, dtype=torch.long, device=log_emit.device)
+    for t in range(1, T):
+        score, arg = (delta.unsqueeze(-1) + log_trans).max(-2)
+        new = score + log_emit[..., t, :]
+        if lengths is not None:
+            new = torch.where((t < lengths).unsqueeze(-1), new, delta)
+        delta = new
+        back[..., t, :] = arg
+    log_prob, cur = delta.max(-1)
+    last = (lengths - 1) if lengths is not None else torch.full(batch, T - 1, dtype=torch.long, device=log_emit.device)
+    path = torch.full((*batch, T), -1, dtype=torch.long, device=log_emit.device)
+    for t in range(T - 1, -1, -1):
+        active = t <= last
+        path[..., t] = torch.where(active, cur, path[..., t])
+        if t > 0:
+            prev = back[..., t, :].gather(-1, cur.unsqueeze(-1)).squeeze(-1)
+            cur = torch.where(active, prev, cur)
     return ViterbiResult(path, log_prob)

@@ -1,0 +1,98 @@
+import pytest
+import torch
+
+from torchhsmm.hsmm import HSMM
+from torchhsmm.messages import filter_messages
+from torchhsmm.online import Filter
+
+F64 = torch.float64
+
+
+def random_model(K=4, n=3, D=12, seed=0, groups=None):
+    g = torch.Generator().manual_seed(seed)
+    m = HSMM(K, n, D, groups=groups)
+    m.log_init.copy_(torch.randn(K, generator=g, dtype=F64).log_softmax(-1))
+    logits = torch.randn(K, K, generator=g, dtype=F64).masked_fill(torch.eye(K, dtype=torch.bool), float("-inf"))
+    m.log_trans.copy_(logits.log_softmax(-1))
+    m.dur_mean.copy_(2 + 6 * torch.rand(K, generator=g, dtype=F64))
+    m.dur_std.copy_(0.5 + 2 * torch.rand(K, generator=g, dtype=F64))
+    m.means.copy_(torch.randn(K, n, generator=g, dtype=F64))
+    L = torch.randn(K, n, n, generator=g, dtype=F64).tril() * 0.3
+    L.diagonal(dim1=-2, dim2=-1).copy_(0.5 + torch.rand(K, n, generator=g, dtype=F64))
+    if groups:
+        mask = m.block_mask()
+        L = L * mask
+    m.scale_tril.copy_(L)
+    return m
+
+
+def test_step_equals_offline_forward_at_every_t():
+    m = random_model()
+    _, x = m.sample(40, generator=torch.Generator().manual_seed(1))
+    offline = filter_messages(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x))
+    f = Filter(m)
+    for t in range(40):
+        out = f.step(x[t])
+        torch.testing.assert_close(out.probs, offline.filtered[t], rtol=0, atol=1e-12)
+        torch.testing.assert_close(out.log_increment, offline.log_increments[t], rtol=0, atol=1e-10)
+    assert f.table.shape == (4, 12)
+
+
+@pytest.mark.parametrize("mode", ["transitions", "sensory-constant"])
+def test_predict_equals_forward_on_extended_sequence(mode):
+    groups = {"motor": [0, 1], "sensory": [2]}
+    m = random_model(groups=groups)
+    _, x = m.sample(15, generator=torch.Generator().manual_seed(2))
+    f = Filter(m)
+    for t in range(15):
+        f.step(x[t])
+    H = 30
+    table_before = f.table.clone()
+    pred = f.predict(H, mode=mode)
+    assert torch.equal(f.table, table_before)  # prediction leaves the table alone
+    if mode == "transitions":
+        future = torch.zeros(H, 4, dtype=F64)
+    else:
+        future = m.log_emissions(x[-1:, 2:], dims=[2]).expand(H, 4)
+    log_emit = torch.cat([m.log_emissions(x), future])
+    ref = filter_messages(m.log_init, m.log_trans, m.log_duration(), log_emit).filtered[15:]
+    torch.testing.assert_close(pred, ref, rtol=0, atol=1e-10)
+    torch.testing.assert_close(pred.sum(-1), torch.ones(H, dtype=F64))
+
+
+def test_predict_with_explicit_sensory_reading_and_stepwise_fallback():
+    m = random_model(groups={"motor": [0, 1], "sensory": [2]})
+    f = Filter(m)
+    _, x = m.sample(5, generator=torch.Generator().manual_seed(3))
+    for t in range(5):
+        f.step(x[t])
+    y_s = torch.tensor([0.7], dtype=F64)
+    factor = (f.log_emission(y_s, (2,)) - f.log_emission(y_s, (2,)).max()).exp()
+    torch.testing.assert_close(f.predict(20, y=y_s), f._predict_stepwise(factor, 20), rtol=0, atol=1e-10)
+
+
+def test_sensory_only_filter():
+    m = random_model(groups={"motor": [0, 1], "sensory": [2]})
+    _, x = m.sample(10, generator=torch.Generator().manual_seed(4))
+    f = Filter(m, dims=[2])
+    offline = filter_messages(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x[:, 2:], dims=[2]))
+    for t in range(10):
+        torch.testing.assert_close(f.step(x[t, 2:]).probs, offline.filtered[t], rtol=0, atol=1e-12)
+
+
+def test_bad_input():
+    m = random_model()
+    f = Filter(m)
+    with pytest.raises(ValueError, match=r"predict needs at least one observation"):
+        f.predict(5)
+    with pytest.raises(ValueError, match=r"y has shape \(2,\); expected \(3,\)"):
+        f.step(torch.zeros(2, dtype=F64))
+    with pytest.raises(ValueError, match=r"y contains NaN"):
+        f.step(torch.tensor([0.0, float("nan"), 0.0], dtype=F64))
+    f.step(torch.zeros(3, dtype=F64))
+    with pytest.raises(ValueError, match=r"horizon must be an int >= 1; got 0"):
+        f.predict(0)
+    with pytest.raises(ValueError, match=r"mode must be one of"):
+        f.predict(3, mode="psychic")
+    with pytest.raises(ValueError, match=r"dims must be distinct indices in 0..2; got \[5\]"):
+        Filter(m, dims=[5])

@@ -1,0 +1,309 @@
+"""The explicit-duration hidden semi-Markov model as an ``nn.Module`` (paper sec. 2.1-2.2).
+
+Parameters live in buffers, so ``.to()``, ``state_dict()`` and ``load_state_dict()`` work and
+round-trip exactly. Inference methods never write attributes; only :meth:`HSMM.fit` changes the
+model.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict, List, Mapping, Optional, Sequence, Union
+
+import torch
+from torch import Tensor, nn
+
+from . import messages
+from .duration import gaussian_log_durations, warn_if_outside_support
+from .em import FitResult, Params, emission_log_prob, pack_demos, params_from_labels, run_em
+from .init import INIT_METHODS, initial_labels
+
+__all__ = ["HSMM"]
+
+PROCEDURES = ("hsmm", "hmm-then-count")
+
+
+def _check_groups(groups, n_dims: int) -> Dict[str, List[int]]:
+    if groups is None:
+        return {}
+    if not isinstance(groups, Mapping):
+        raise TypeError(f"groups must be a dict name -> list of dimension indices; got {type(groups).__name__}")
+    seen: Dict[int, str] = {}
+    out = {}
+    for name, dims in groups.items():
+        dims = [int(d) for d in dims]
+        if not dims:
+            raise ValueError(f"groups[{name!r}] is empty; expected at least one dimension index")
+        for d in dims:
+            if not 0 <= d < n_dims:
+                raise ValueError(f"groups[{name!r}] contains dimension {d}; expected indices in 0..{n_dims - 1}")
+            if d in seen:
+                raise ValueError(f"groups[{name!r}] and groups[{seen[d]!r}] overlap in dimension {d}")
+            seen[d] = name
+        out[str(name)] = dims
+    missing = [d for d in range(n_dims) if d not in seen]
+    if missing:
+        raise ValueError(f"groups must cover every dimension 0..{n_dims - 1}; dimensions {missing} are in no group")
+    return out
+
+
+class HSMM(nn.Module):
+    """Hidden semi-Markov model with Gaussian durations and Gaussian emissions.
+
+    Args:
+        n_states: K, number of states (sensorimotor primitives).
+        n_dims: dimension of an observation.
+        max_duration: Dmax; durations live on 1..Dmax, fixed for the model's life so that online
+            and offline computations agree. Choose it ≥ the longest expected segment (μ + 4σ).
+        groups: optional dict name → dimension indices partitioning 0..n_dims-1 (e.g. one group
+            per frame and one for the sensory data, eq. 1). Used for block-diagonal covariances
+            and per-group regularisation.
+        covariance: "block" (one block per group, eq. 1; the default when groups are given) or
+            "full".
+        dtype: parameter dtype (float64 by default).
+
+    Buffers: log_init (K), log_trans (K, K) (from, to) with a -inf diagonal, dur_mean (K),
+    dur_std (K) in steps, means (K, n), scale_tril (K, n, n).
+    """
+
+    def __init__(self, n_states: int, n_dims: int, max_duration: int, groups=None, covariance: Optional[str] = None,
+                 dtype=torch.float64):
+        super().__init__()
+        for name, value in (("n_states", n_states), ("n_dims", n_dims), ("max_duration", max_duration)):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"{name} must be an int; got {type(value).__name__}")
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1; got {value}")
+        self.n_states = n_states
+        self.n_dims = n_dims
+        self.max_duration = max_duration
+        self.groups = _check_groups(groups, n_dims)
+        if covariance is None:
+            covariance = "block" if self.groups else "full"
+        if covariance not in ("block", "full"):
+            raise ValueError(f"covariance must be 'block' or 'full'; got {covariance!r}")
+        if covariance == "block" and not self.groups:
+            raise ValueError("covariance='block' needs groups (dimension blocks); got groups=None")
+        self.covariance = covariance
+        K, n = n_states, n_dims
+        eye = torch.eye(K, dtype=torch.bool)
+        log_trans = torch.full((K, K), -math.log(K - 1) if K > 1 else 0.0, dtype=dtype).masked_fill(eye, float("-inf"))
+        self.register_buffer("log_init", torch.full((K,), -math.log(K), dtype=dtype))
+        self.register_buffer("log_trans", log_trans)
+        self.register_buffer("dur_mean", torch.full((K,), max(1.0, max_duration / 4), dtype=dtype))
+        self.register_buffer("dur_std", torch.full((K,), max(1.0, max_duration / 8), dtype=dtype))
+        self.register_buffer("means", torch.zeros(K, n, dtype=dtype))
+        self.register_buffer("scale_tril", torch.eye(n, dtype=dtype).expand(K, n, n).clone())
+
+    # ------------------------------------------------------------------ parameters
+
+    def params(self) -> Params:
+        return Params(self.log_init, self.log_trans, self.dur_mean, self.dur_std, self.means, self.scale_tril)
+
+    def set_params(self, params: Params) -> None:
+        """Copy a (single-restart) :class:`Params` into the buffers."""
+        for name, value in zip(Params._fields, params):
+            buf = getattr(self, name)
+            if value.shape != buf.shape:
+                raise ValueError(f"params.{name} has shape {tuple(value.shape)}; expected {tuple(buf.shape)}")
+            buf.copy_(value)
+
+    def log_duration(self) -> Tensor:
+        """(K, Dmax) duration table log p(d), column d-1."""
+        return gaussian_log_durations(self.dur_mean, self.dur_std, self.max_duration)
+
+    @property
+    def covariances(self) -> Tensor:
+        """(K, n, n) emission covariances."""
+        return self.scale_tril @ self.scale_tril.transpose(-1, -2)
+
+    def block_mask(self) -> Optional[Tensor]:
+        if self.covariance == "full":
+            return None
+        mask = torch.zeros(self.n_dims, self.n_dims, dtype=torch.bool)
+        for dims in self.groups.values():
+            idx = torch.tensor(dims)
+            mask[idx[:, None], idx[None, :]] = True
+        return mask
+
+    def group_dims(self, name: str) -> List[int]:
+        if name not in self.groups:
+            raise ValueError(f"unknown group {name!r}; the model has groups {list(self.groups)}")
+        return self.groups[name]
+
+    def marginal(self, dims: Sequence[int]):
+        """Means (K, m) and Cholesky factors (K, m, m) of the emissions restricted to ``dims``."""
+        dims = self._check_dims(dims)
+        idx = torch.tensor(dims)
+        cov = self.covariances[:, idx[:, None], idx[None, :]]
+        return self.means[:, idx], torch.linalg.cholesky(cov)
+
+    def _check_dims(self, dims) -> List[int]:
+        dims = [int(d) for d in dims]
+        if not dims or any(not 0 <= d < self.n_dims for d in dims) or len(set(dims)) != len(dims):
+            raise ValueError(f"dims must be distinct indices in 0..{self.n_dims - 1}; got {dims}")
+        return dims
+
+    # ------------------------------------------------------------------ inference
+
+    def _check_x(self, x, name="x", width=None) -> Tensor:
+        width = self.n_dims if width is None else width
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor; got {type(x).__name__}")
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor; got dtype {x.dtype}")
+        if x.ndim < 2 or x.shape[-1] != width:
+            raise ValueError(f"{name} has shape {tuple(x.shape)}; expected (..., T, {width})")
+        if x.shape[-2] < 1:
+            raise ValueError(f"{name} has no time steps; expected T >= 1")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or inf")
+        return x.to(self.means.dtype)
+
+    def log_emissions(self, x: Tensor, dims: Optional[Sequence[int]] = None) -> Tensor:
+        """Emission log-densities (eq. 1), optionally of a subset of dimensions (eq. 13).
+
+        Shapes: x (..., T, n) or (..., T, len(dims)) → (..., T, K).
+        """
+        if dims is None:
+            x = self._check_x(x)
+            means, L = self.means, self.scale_tril
+        else:
+            dims = self._check_dims(dims)
+            x = self._check_x(x, width=len(dims))
+            means, L = self.marginal(dims)
+        flat = x.reshape(-1, x.shape[-1])
+        return emission_log_prob(flat, means, L).reshape(*x.shape[:-1], self.n_states)
+
+    def _message_args(self, x, lengths):
+        log_emit = self.log_emissions(x)
+        return self.log_init, self.log_trans, self.log_duration(), log_emit, lengths
+
+    def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> Tensor:
+        """log p(x) per sequence. Shapes: x (..., T, n), lengths (...,) → (...,)."""
+        return messages.filter_messages(*self._message_args(x, lengths), censored=censored).log_likelihood
+
+    def posterior(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> messages.Posterior:
+        """State marginals and expected statistics given x (see :func:`messages.forward_backward`)."""
+        return messages.forward_backward(*self._message_args(x, lengths), censored=censored)
+
+    def viterbi(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> messages.ViterbiResult:
+        """Most probable state path, (..., T) with -1 at padding."""
+        return messages.viterbi(*self._message_args(x, lengths), censored=censored)
+
+    @torch.no_grad()
+    def sample(self, T: int, generator: Optional[torch.Generator] = None, n: Optional[int] = None):
+        """Draw ``T`` steps from the generative process (states and observations).
+
+        Returns (states (T,), x (T, n)), or with ``n`` given a batch (n, T) and (n, T, n_dims).
+        """
+        if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+            raise ValueError(f"T must be a positive int; got {T!r}")
+        if n is None:
+            z, x = self.sample(T, generator, n=1)
+            return z[0], x[0]
+        dtype = self.means.dtype
+        dur_p = self.log_duration().exp()
+        trans_p = self.log_trans.exp()
+        states = torch.empty(n, T, dtype=torch.long)
+        for i in range(n):
+            t = 0
+            k = int(torch.multinomial(self.log_init.exp(), 1, generator=generator))
+            while t < T:
+                d = int(torch.multinomial(dur_p[k], 1, generator=generator)) + 1
+                states[i, t:t + d] = k
+                t += d
+                if self.n_states > 1:
+                    k = int(torch.multinomial(trans_p[k], 1, generator=generator))
+        noise = torch.randn(n, T, self.n_dims, generator=generator, dtype=dtype)
+        x = self.means[states] + (self.scale_tril[states] @ noise.unsqueeze(-1)).squeeze(-1)
+        return states, x
+
+    # ------------------------------------------------------------------ learning
+
+    def _reg_variance(self, reg) -> Tensor:
+        dtype = self.means.dtype
+        if isinstance(reg, Mapping):
+            var = torch.zeros(self.n_dims, dtype=dtype)
+            for name, sigma in reg.items():
+                dims = self.group_dims(name)
+                sigma = float(sigma)
+                if not sigma >= 0 or not math.isfinite(sigma):
+                    raise ValueError(f"reg[{name!r}] must be a finite standard deviation >= 0; got {sigma}")
+                var[dims] = sigma ** 2
+            return var
+        try:
+            sigma = float(reg)
+        except (TypeError, ValueError):
+            raise TypeError(f"reg must be a float or a dict group -> float; got {type(reg).__name__}") from None
+        if not sigma >= 0 or not math.isfinite(sigma):
+            raise ValueError(f"reg must be a finite standard deviation >= 0; got {sigma}")
+        return torch.full((self.n_dims,), sigma ** 2, dtype=dtype)
+
+    def _check_demos(self, demos) -> List[Tensor]:
+        if isinstance(demos, Tensor):
+            demos = list(demos) if demos.ndim == 3 else [demos]
+        if not isinstance(demos, (list, tuple)):
+            raise TypeError(f"demos must be a list of (T_n, {self.n_dims}) tensors; got {type(demos).__name__}")
+        if len(demos) == 0:
+            raise ValueError("demos is empty; expected at least one (T_n, n_dims) tensor")
+        out = []
+        for i, d in enumerate(demos):
+            if not isinstance(d, Tensor):
+                raise TypeError(f"demos[{i}] must be a torch.Tensor; got {type(d).__name__}")
+            if d.ndim != 2:
+                raise ValueError(f"demos[{i}] has shape {tuple(d.shape)}; expected (T_n, {self.n_dims})")
+            if d.shape[1] != self.n_dims:
+                raise ValueError(f"demos[{i}] has {d.shape[1]} columns; the model was built for {self.n_dims}")
+            if d.shape[0] == 0:
+                raise ValueError(f"demos[{i}] is empty (0 time steps)")
+            if not torch.isfinite(d).all():
+                raise ValueError(f"demos[{i}] contains NaN or inf")
+            out.append(d.to(self.means.dtype))
+        return out
+
+    def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping] = 1e-3,
+            max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
+            procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
+            verbose: bool = True) -> FitResult:
+        """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
+
+        Args:
+            demos: list of (T_n, n_dims) tensors (ragged; padded internally, never concatenated
+                for message passing).
+            n_restarts: initialisations run together as one batch.
+            init: "kmeans", "bins" (left-to-right, equal time bins) or "random".
+            reg: σ of the Tikhonov term Σ += σ² I (eq. 19), a standard deviation in data units:
+                one float for every dimension or a dict group → σ.
+            max_iter, tol: EM stops when the mean log-likelihood per point changes by at most
+                ``tol`` relative.
+            procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
+            min_duration_std: floor of the duration standard deviation, in steps.
+            censored: the last segment of each demo is right-censored (cut by the recording).
+            verbose: progress bar over EM iterations.
+
+        Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the best.
+        """
+        demos = self._check_demos(demos)
+        for name, value in (("n_restarts", n_restarts), ("max_iter", max_iter)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1; got {value!r}")
+        if init not in INIT_METHODS:
+            raise ValueError(f"init must be one of {INIT_METHODS}; got {init!r}")
+        if procedure not in PROCEDURES:
+            raise ValueError(f"procedure must be one of {PROCEDURES}; got {procedure!r}")
+        if not (isinstance(tol, (int, float)) and tol > 0):
+            raise ValueError(f"tol must be a positive float; got {tol!r}")
+        reg_var = self._reg_variance(reg)
+        if generator is None:
+            generator = torch.Generator().manual_seed(0)
+        packed = pack_demos(demos)
+        if packed.X.shape[0] < self.n_states:
+            raise ValueError(f"demos hold {packed.X.shape[0]} points in all; need at least n_states = {self.n_states}")
+        labels = initial_labels(init, packed.X, packed.lengths.tolist(), self.n_states, n_restarts, generator)
+        start = params_from_labels(packed, labels, self.n_states, reg_var, self.block_mask(), min_duration_std)
+        result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
+                        procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose)
+        self.set_params(result.params.index(result.best))
+        warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration)
+        return result
