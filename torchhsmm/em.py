@@ -236,13 +236,15 @@ def _flat_weights(packed: PackedDemos, gamma: Tensor) -> Tensor:
     return gamma[:, packed.valid].transpose(-1, -2)
 
 
-def _reseed_collapsed(X, means, cov, Nk, threshold, generator, global_cov):
+def _reseed_collapsed(X, means, cov, Nk, threshold, generator, global_cov, restarts):
+    """Move states whose total weight fell below ``threshold`` to random data points, with a warning."""
     collapsed = Nk < threshold
     if not collapsed.any():
         return means, cov, collapsed
     idx = collapsed.nonzero().tolist()
-    warnings.warn(f"{len(idx)} state(s) lost their weight (restart, state) {idx[:5]}; re-seeded at random data points",
-                  RuntimeWarning, stacklevel=4)
+    named = [(int(restarts[r]), k) for r, k in idx]
+    warnings.warn(f"{len(idx)} state(s) lost their weight, as (restart, state): {named[:5]}; "
+                  "re-seeded at random data points", RuntimeWarning, stacklevel=4)
     picks = torch.randint(X.shape[0], (len(idx),), generator=generator)
     means = means.clone()
     cov = cov.clone()
@@ -326,13 +328,13 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Tens
         sel = keep.nonzero().flatten()
         gamma = post.state_marginals[sel]
         w = _flat_weights(packed, gamma)
+        rows = active[sel]
         means_new, cov, Nk = gaussian_m_step(X, w, reg_var, block_mask)
-        means_new, cov, collapsed = _reseed_collapsed(X, means_new, cov, Nk, collapse_threshold, generator, g_cov)
+        means_new, cov, _ = _reseed_collapsed(X, means_new, cov, Nk, collapse_threshold, generator, g_cov, rows)
         L_new = _cholesky(cov, "M-step")
         init_counts = gamma[:, :, 0, :].sum(1)
         log_init_new = (init_counts / init_counts.sum(-1, keepdim=True)).log()
         trans_counts = post.expected_transitions[sel].sum(1)
-        rows = active[sel]
         if hmm:
             log_A_new = _row_log_normalise(trans_counts, state[1][rows])
             for p, v in zip(state, (log_init_new, log_A_new, means_new, L_new)):

@@ -196,6 +196,8 @@ class HSMM(nn.Module):
         """Draw ``T`` steps from the generative process (states and observations).
 
         Returns (states (T,), x (T, n)), or with ``n`` given a batch (n, T) and (n, T, n_dims).
+        A state whose transition row is all zero (the last state of a left-to-right model) keeps
+        the process until T.
         """
         if isinstance(T, bool) or not isinstance(T, int) or T < 1:
             raise ValueError(f"T must be a positive int; got {T!r}")
@@ -211,9 +213,11 @@ class HSMM(nn.Module):
             k = int(torch.multinomial(self.log_init.exp(), 1, generator=generator))
             while t < T:
                 d = int(torch.multinomial(dur_p[k], 1, generator=generator)) + 1
+                if trans_p[k].sum() == 0:
+                    d = T - t  # a state without outgoing transitions (end of a left-to-right model) absorbs
                 states[i, t:t + d] = k
                 t += d
-                if self.n_states > 1:
+                if t < T:
                     k = int(torch.multinomial(trans_p[k], 1, generator=generator))
         noise = torch.randn(n, T, self.n_dims, generator=generator, dtype=dtype)
         x = self.means[states] + (self.scale_tril[states] @ noise.unsqueeze(-1)).squeeze(-1)

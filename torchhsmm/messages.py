@@ -163,7 +163,7 @@ def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
     return batch, lengths, init, trans, dur, log_emit
 
 
-def emit_step(pred, log_emit_t):
+def emit_step(pred, log_emit_t, out=None):
     """Condition a predicted (K, D) table on one emission and renormalise (paper eq. 14).
 
     Shift by the best *reachable* emission, ``max_k [log_emit_t(k) + log mass(k)]``, so that the
@@ -173,7 +173,7 @@ def emit_step(pred, log_emit_t):
     The per-state mass is summed from the table at every step: carried along instead, its
     rounding error would grow geometrically under the renormalisation.
 
-    Shapes: pred (..., K, D); log_emit_t (..., K).
+    Shapes: pred (..., K, D); log_emit_t (..., K); out: optional (..., K, D) buffer for the table.
     Returns the table (..., K, D), its per-state mass (..., K) and ``log p(y_t | y_<t)`` (...,).
     """
     mass = pred.sum(-1)
@@ -183,7 +183,10 @@ def emit_step(pred, log_emit_t):
     amass = mass * factor
     norm = amass.sum(-1, keepdim=True)
     safe = torch.where(norm > 0, norm, torch.ones_like(norm))
-    table = pred * (factor / safe).unsqueeze(-1)
+    if out is None:
+        table = pred * (factor / safe).unsqueeze(-1)
+    else:
+        table = torch.mul(pred, (factor / safe).unsqueeze(-1), out=out)
     return table, amass / safe, (shift + norm.log()).squeeze(-1)
 
 
@@ -203,30 +206,46 @@ def _forward(init, trans, dur, log_emit, lengths):
     """Scaled forward pass over the (K, D) residual-time table.
 
     Returns the normalised tables ``alpha (..., T, K, D)``, the entry mass ``entry (..., T, K)``
-    (probability of starting a new segment of each state at t, given y_<t; init at t = 0) and the
-    log normalisers ``log_c (..., T)`` with ``Σ_t log_c = log p(y)``.
+    (probability of starting a new segment of each state at t, given y_<t; init at t = 0), the
+    log normalisers ``log_c (..., T)`` with ``Σ_t log_c = log p(y)`` (zero at padding) and each
+    sequence's last live table ``(..., K, D)``. Tables at padded steps are not meaningful.
 
-    Three passes over the (K, D) table per step (sum, scale, shift-and-add).
+    Three passes over the (K, D) table per step (sum, scale, shift-and-add). Without autograd the
+    tables are written straight into one buffer; with it they are stacked at the end.
     """
     T = log_emit.shape[-2]
-    tables, entries, log_c = [], [init], []
+    batch = log_emit.shape[:-2]
+    K, D = dur.shape[-2:]
+    grad = torch.is_grad_enabled() and any(x.requires_grad for x in (init, trans, dur, log_emit))
+    if grad:
+        tables, entries, log_cs = [], [init], []
+    else:
+        alpha = log_emit.new_empty(*batch, T, K, D)
+        entry = log_emit.new_empty(*batch, T, K)
+        log_c = log_emit.new_empty(*batch, T)
+        entry[..., 0, :] = init
     pred = init.unsqueeze(-1) * dur
     for t in range(T):
-        a, _, lc = emit_step(pred, log_emit[..., t, :])
-        if lengths is not None and t > 0:
-            live = (t < lengths)
-            a = torch.where(live[..., None, None], a, tables[-1])
-            lc = torch.where(live, lc, torch.zeros_like(lc))
-        tables.append(a)
-        log_c.append(lc)
+        a, _, lc = emit_step(pred, log_emit[..., t, :], out=None if grad else alpha[..., t, :, :])
+        if grad:
+            tables.append(a)
+            log_cs.append(lc)
+        else:
+            log_c[..., t] = lc
         if t + 1 < T:
             pred, s = propagate(a, trans, dur)
-            entries.append(s)
-    # stacked at the end (not written into a buffer) so that autograd can differentiate log p(y)
-    alpha = torch.stack(tables, -3)
-    entry = torch.stack(entries, -2)
-    log_c = torch.stack(log_c, -1)
-    return alpha, entry, log_c
+            if grad:
+                entries.append(s)
+            else:
+                entry[..., t + 1, :] = s
+    if grad:
+        alpha, entry, log_c = torch.stack(tables, -3), torch.stack(entries, -2), torch.stack(log_cs, -1)
+    if lengths is None:
+        return alpha, entry, log_c, alpha[..., -1, :, :]
+    live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)
+    log_c = torch.where(live, log_c, torch.zeros_like(log_c))
+    idx = (lengths - 1)[..., None, None, None].expand(*batch, 1, K, D)
+    return alpha, entry, log_c, alpha.gather(-3, idx).squeeze(-3)
 
 
 def _end_weights(alpha_last, censored):
@@ -251,10 +270,10 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     at the last step; the filtered probabilities (which only look at the past) do not depend on it.
     """
     batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
-    alpha, _, log_c = _forward(init, trans, dur, log_emit, lengths)
+    alpha, _, log_c, last = _forward(init, trans, dur, log_emit, lengths)
     ll = log_c.sum(-1)
     if not censored:
-        ll = ll + alpha[..., -1, :, 0].sum(-1).log()
+        ll = ll + last[..., 0].sum(-1).log()
     filtered = alpha.sum(-1)
     if lengths is not None:
         live = torch.arange(log_emit.shape[-2], device=log_emit.device) < lengths.unsqueeze(-1)
@@ -279,11 +298,10 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
     """
     batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
     T, K = log_emit.shape[-2:]
-    alpha, entry, log_c = _forward(init, trans, dur, log_emit, lengths)
+    alpha, entry, log_c, last = _forward(init, trans, dur, log_emit, lengths)
 
-    # with lengths the tables are frozen after L-1, so index -1 holds each sequence's last table
-    end = _end_weights(alpha[..., -1, :, :], censored)
-    z_end = (alpha[..., -1, :, :] * end).sum((-2, -1))
+    end = _end_weights(last, censored)
+    z_end = (last * end).sum((-2, -1))
     ok = z_end > 0
     beta_end = end / torch.where(ok, z_end, torch.ones_like(z_end))[..., None, None]
     ll = log_c.sum(-1) + z_end.log()
@@ -293,6 +311,7 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
     dur_acc = torch.zeros_like(dur)
     beta = torch.where(alpha[..., T - 1, :, :] > 0, beta_end, torch.zeros_like(beta_end))
     gamma[..., T - 1, :] = (alpha[..., T - 1, :, :] * beta).sum(-1)
+    first_end = int(lengths.min()) - 1 if lengths is not None else T - 1
     for t in range(T - 2, -1, -1):
         # w(j, r): weight of being at (j, r) at t+1, including its emission and the scale
         scale = (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
@@ -305,7 +324,7 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
         beta = torch.empty_like(w)
         beta[..., 0] = (trans @ u.unsqueeze(-1)).squeeze(-1)
         beta[..., 1:] = w[..., :-1]
-        if lengths is not None:
+        if t >= first_end:  # some sequence ends at or before t: it restarts from its end condition
             beta = torch.where((t >= lengths - 1)[..., None, None], beta_end, beta)
         a_t = alpha[..., t, :, :]
         # unreachable entries may carry huge backward weights; they must not meet a zero alpha
