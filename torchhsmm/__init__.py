@@ -1,3 +1,8 @@
 """torchhsmm: sensorimotor hidden semi-Markov models for adaptive assistance (Pignat & Calinon 2017)."""
 
 __version__ = "0.1.0"
+
+from .hsmm import HSMM  # noqa: E402
+from .online import Filter  # noqa: E402
+
+__all__ = ["HSMM", "Filter", "__version__"]

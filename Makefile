@@ -1,0 +1,29 @@
+# Two entry points (see README): `make run` and `make test`. Both create ./.venv on first use
+# and reuse it afterwards; the stamp file is refreshed when pyproject.toml changes.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: run test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	# torch is pinned to the CPU wheel first, so that no other requirement pulls a CUDA build
+	$(PY) -m pip install --quiet "torch==2.13.0"
+	$(PY) -m pip install --quiet -e ".[robots,bayes,test]"
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(PY) -m experiments.hsmm_recovery
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) benchmarks/em.py
+	$(PY) benchmarks/policy.py
+	$(PY) benchmarks/robot.py
+
+clean:
+	rm -rf $(VENV) results benchmarks/results

@@ -1,0 +1,48 @@
+"""Shared plumbing of the experiment scripts: arguments, output folder, provenance, tables."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import torchhsmm
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def parser(description: str, name: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--out", type=Path, default=Path("results") / name, help=f"output folder (default results/{name})")
+    p.add_argument("--quick", action="store_true", help="small settings for a smoke run")
+    return p
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance() -> dict:
+    return {"torchhsmm_version": torchhsmm.__version__, "git_commit": git_commit()}
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_outputs(out: Path, metrics: dict, table: str, title: str) -> None:
+    """metrics.json and results.md in ``out`` (created)."""
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {**metrics, **provenance()}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "results.md").write_text(f"# {title}\n\n{table}\n\n_torchhsmm {metrics['torchhsmm_version']}, "
+                                    f"commit {metrics['git_commit']}_\n")
