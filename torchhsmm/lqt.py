@@ -29,13 +29,15 @@ drops part of the feedforward term and is no longer the optimum of eq. 15.
 Solver. A backward Riccati recursion on the homogeneous state ``z = [x; 1]`` (the affine tracking
 term lives in the last row/column of the value matrix), run in Cholesky form on the stacked
 Hessian of ``[u_t; z_t]``: the value matrix ``S`` (positive semi-definite, singular for
-position-only weights) is carried as the factor of ``S + λ I`` (λ > 0 on the scale of the
-remaining weights, subtracted exactly in the next step), so each step is one matmul, one rank
-update and one Cholesky. To cut the number of sequential small operations (their dispatch
-cost dominates at n = 6), steps are grouped in blocks of ``block_size``: a coarse recursion over
-lifted k-step blocks gives the value matrices at block boundaries, then all blocks run their k
-steps at once, batched. ``block_size=1`` is the plain one-step recursion. :func:`lqt_batch` (lifted
-least squares) is the oracle in the tests.
+position-only weights) is carried as the Cholesky factor of ``S + λI`` (λ = eps^¼ times the largest
+weight; the shift is added to one step's Hessian and removed from the next, exactly), so each step
+is one matmul, one rank update and one Cholesky, and the gains come out of the factors
+(``K̃ = L_uu⁻ᵀ L_zuᵀ``) in one batched triangular solve. Because the dispatch cost of small
+operations dominates at n = 6, steps are grouped in blocks of ``block_size`` (default ≈ 0.6 √T): a
+coarse recursion over lifted k-step blocks gives the value matrices at block boundaries, then all
+blocks run their k steps at once, batched. ``block_size=1`` is the plain one-step recursion; all
+block sizes give the same gains up to rounding. :func:`lqt_batch` (lifted least squares) is the
+oracle in the tests.
 """
 
 from __future__ import annotations
@@ -71,14 +73,23 @@ class LinearSystem(NamedTuple):
 class LQTGains(NamedTuple):
     """Time-varying affine feedback ``u_t = −K_t x_t + k_t`` for t = 0 … T-1.
 
-    K (..., T, m, n); k (..., T, m); K_P = K[..., :n//2] and K_V = K[..., n//2:] are the
-    position (stiffness) and velocity (damping) gains of eq. 16 for a state [pos; vel].
+    K (..., T, m, n); k (..., T, m). The properties K_P = K[..., :n/2] and K_V = K[..., n/2:] are
+    the position (stiffness) and velocity (damping) gains of eq. 16 for a state [pos; vel]
+    (n even; for odd n, K_P is K and K_V is empty).
     """
 
     K: torch.Tensor
     k: torch.Tensor
-    K_P: torch.Tensor
-    K_V: torch.Tensor
+
+    @property
+    def K_P(self) -> torch.Tensor:
+        n = self.K.shape[-1]
+        return self.K[..., : n // 2] if n % 2 == 0 else self.K
+
+    @property
+    def K_V(self) -> torch.Tensor:
+        n = self.K.shape[-1]
+        return self.K[..., n // 2 :] if n % 2 == 0 else self.K[..., n:]
 
 
 class LQTSolution(NamedTuple):
@@ -117,13 +128,13 @@ def double_integrator(
 # ----------------------------------------------------------------------------------------- checks
 
 
-def _check_tensor(value, name: str, dtype: torch.dtype | None = None) -> None:
+def _check_tensor(value, name: str, dtype: torch.dtype | None = None, like: str = "A") -> None:
     if not isinstance(value, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor; got {type(value).__name__}")
     if not value.is_floating_point():
         raise TypeError(f"{name} must have a floating dtype; got {value.dtype}")
     if dtype is not None and value.dtype != dtype:
-        raise TypeError(f"{name} has dtype {value.dtype}; expected {dtype} like A")
+        raise TypeError(f"{name} has dtype {value.dtype}; expected {dtype} like {like}")
     if not bool(torch.isfinite(value).all()):
         raise ValueError(f"{name} contains NaN or inf")
 
@@ -168,7 +179,9 @@ def _tracking_weights(
             raise ValueError(f"targets has shape {tuple(targets.shape)}: horizon T = 0; expected T ≥ 1")
         position_only = n % 2 == 0 and Q.dim() >= 3 and Q.shape[-2:] == (n // 2, n // 2)
         if Q.dim() < 3 or (Q.shape[-2:] != (n, n) and not position_only):
-            expected = f"(..., T, {n}, {n})" + (f" or a position precision (..., T, {n // 2}, {n // 2})" if n % 2 == 0 else "")
+            expected = f"(..., T, {n}, {n})"
+            if n % 2 == 0:
+                expected += f" or a position precision (..., T, {n // 2}, {n // 2})"
             raise ValueError(f"Q has shape {tuple(Q.shape)}; expected {expected}")
         if Q.shape[-3] != targets.shape[-2]:
             raise ValueError(
@@ -215,15 +228,13 @@ class _Blocks(NamedTuple):
 
     k: int
     Ft: torch.Tensor  # (N, n1): Fᵀ, F = [B̃ Ã] maps [u; z] to the next z
-    FtF: torch.Tensor  # (N, N)
     step_R: torch.Tensor  # (N, N): blkdiag(R, 0)
-    step_J: torch.Tensor  # (N, N): blkdiag(0, I)
+    step_shift: torch.Tensor  # (N, N): blkdiag(0, I) − FᵀF (λ enters and leaves every step)
+    eye: torch.Tensor  # (n1, n1)
     phi: torch.Tensor  # (k, n1, Nb): z_{t0+j} = φ_j [u_{t0} … u_{t0+k-1}; z_{t0}], j < k
-    phi_t: torch.Tensor  # (k, Nb, n1)
     end_t: torch.Tensor  # (Nb, n1): φ_kᵀ
-    end_gram: torch.Tensor  # (Nb, Nb): φ_kᵀ φ_k
     block_R: torch.Tensor  # (Nb, Nb): blkdiag(I_k ⊗ R, 0)
-    block_J: torch.Tensor  # (Nb, Nb): blkdiag(0, I)
+    block_shift: torch.Tensor  # (Nb, Nb): blkdiag(0, I) − φ_kᵀ φ_k
 
 
 def _default_block_size(T: int) -> int:
@@ -247,7 +258,8 @@ class LQTSolver:
             n, m = _check_system(A, B)
         else:
             n, m = A.shape[0], B.shape[1]
-        if block_size is not None and (not isinstance(block_size, int) or isinstance(block_size, bool) or block_size < 1):
+        valid_block = isinstance(block_size, int) and not isinstance(block_size, bool) and block_size >= 1
+        if block_size is not None and not valid_block:
             raise ValueError(f"block_size is {block_size!r}; expected None or an int ≥ 1")
         self.A, self.B = A, B
         self.R = _control_weight(R, m, A, validate)
@@ -265,10 +277,9 @@ class LQTSolver:
     def _structure(self, k: int) -> _Blocks:
         if k in self._blocks:
             return self._blocks[k]
-        n, m, n1 = self.n, self.m, self.n + 1
+        m, n1 = self.m, self.n + 1
         A_h, B_h, R = self._A_h, self._B_h, self.R
         dtype, device = A_h.dtype, A_h.device
-        N, Nb = m + n1, k * m + n1
         F_ = torch.cat([B_h, A_h], 1)
         powers = [torch.eye(n1, dtype=dtype, device=device)]
         for _ in range(k):
@@ -280,28 +291,18 @@ class LQTSolver:
         i = torch.arange(k, device=device).unsqueeze(0)
         inputs = AB[torch.where(i < j, j - i, 0)]  # (k+1, k, n1, m)
         phi = torch.cat([inputs.permute(0, 2, 1, 3).reshape(k + 1, n1, k * m), powers], -1)
-        step_R = torch.zeros(N, N, dtype=dtype, device=device)
-        step_R[:m, :m] = R
-        step_J = torch.zeros(N, N, dtype=dtype, device=device)
-        step_J[m:, m:] = torch.eye(n1, dtype=dtype, device=device)
-        block_R = torch.zeros(Nb, Nb, dtype=dtype, device=device)
-        for step in range(k):
-            block_R[step * m : (step + 1) * m, step * m : (step + 1) * m] = R
-        block_J = torch.zeros(Nb, Nb, dtype=dtype, device=device)
-        block_J[k * m :, k * m :] = torch.eye(n1, dtype=dtype, device=device)
+        eye = torch.eye(n1, dtype=dtype, device=device)
         end = phi[k]
         blocks = _Blocks(
             k=k,
             Ft=F_.mT.contiguous(),
-            FtF=F_.mT @ F_,
-            step_R=step_R,
-            step_J=step_J,
+            step_R=F.pad(R, (0, n1, 0, n1)),
+            step_shift=F.pad(eye, (m, 0, m, 0)) - F_.mT @ F_,
+            eye=eye,
             phi=phi[:k].contiguous(),
-            phi_t=phi[:k].mT.contiguous(),
             end_t=end.mT.contiguous(),
-            end_gram=end.mT @ end,
-            block_R=block_R,
-            block_J=block_J,
+            block_R=F.pad(torch.kron(torch.eye(k, dtype=dtype, device=device), R), (0, n1, 0, n1)),
+            block_shift=F.pad(eye, (k * m, 0, k * m, 0)) - end.mT @ end,
         )
         self._blocks[k] = blocks
         return blocks
@@ -311,7 +312,7 @@ class LQTSolver:
 
         Shapes:
             targets: (..., T, n) or (..., T, n/2); Q: (..., T, n, n) or (..., T, n/2, n/2).
-            Returns LQTGains(K (..., T, m, n), k (..., T, m), K_P (..., T, m, n/2), K_V (..., T, m, n/2)).
+            Returns LQTGains(K (..., T, m, n), k (..., T, m)); its properties K_P, K_V are (..., T, m, n/2).
         """
         n, m = self.n, self.m
         targets, Q, batch = _tracking_weights(targets, Q, n, self.A.dtype, validate)
@@ -320,12 +321,10 @@ class LQTSolver:
         r = Q.shape[-1]
         gains = self._solve_flat(targets.reshape(n_batch, T, n), Q.reshape(n_batch, T, r, r), validate)
         gains = gains.reshape(*batch, T, m, n + 1)
-        K, k = gains[..., :n], -gains[..., n]
-        split = n // 2 if n % 2 == 0 else n
-        return LQTGains(K, k, K[..., :split], K[..., split:])
+        return LQTGains(gains[..., :n], -gains[..., n])
 
     def _solve_flat(self, targets: torch.Tensor, Q: torch.Tensor, validate: bool) -> torch.Tensor:
-        """targets (Bt, T, n), Q (Bt, T, r, r), r ∈ {n, n/2} → homogeneous gains K̃ (Bt, T, m, n+1), u = −K̃ [x; 1]."""
+        """targets (Bt, T, n), Q (Bt, T, r, r), r ∈ {n, n/2} → gains K̃ (Bt, T, m, n+1) with u = −K̃ [x; 1]."""
         n, m, n1 = self.n, self.m, self.n + 1
         N = m + n1
         Bt, T, r = targets.shape[0], targets.shape[1], Q.shape[-1]
@@ -334,66 +333,59 @@ class LQTSolver:
         n_blocks = -(-T // k)
         Tp = n_blocks * k
         pad = Tp - T  # unused steps are prepended: they have no cost and cannot influence later steps
+        first = pad + 1  # padded index of the first weighted step (x_1); index Tp is the terminal x_T
         km = k * m
 
-        # Weight of x_t in the homogeneous state z = [x; 1]: (x − x̂)ᵀQ(x − x̂) = |V z|², V = Lᵀ [I_r 0, −x̂_r]
-        # with Q = L Lᵀ (Cholesky, or a square root from eigh when Q is only semi-definite).
-        factor_q, info = torch.linalg.cholesky_ex(Q)
-        if bool((info != 0).any()):
+        # Weight of x_t on the homogeneous state z = [x; 1]: (x − x̂)ᵀQ(x − x̂) = zᵀ W z with
+        # W = [[Q, −Q x̂], [−x̂ᵀQ, x̂ᵀQ x̂]] (only the first r coordinates of x are weighted).
+        x_r = targets[..., :r]
+        Qx = (Q @ x_r.unsqueeze(-1)).squeeze(-1)  # (Bt, T, r)
+        xQx = (x_r * Qx).sum(-1)  # (Bt, T)
+        # Shift λ: S + λI is carried instead of the singular S. λ = eps^¼ · (largest weight) keeps S + λI
+        # safely positive definite while removing it again costs only ~eps^¼ of the rounding error.
+        lam = Q.diagonal(dim1=-2, dim2=-1).amax((-2, -1))
+        lam = (torch.where(lam > 0, lam, 1.0) * torch.finfo(Q.dtype).eps ** 0.25)[:, None, None]  # (Bt, 1, 1)
+
+        # Step Hessians over [u_s; z_s] (shifted); row s carries the weight of x_{s-pad}, row Tp the
+        # terminal weight of x_T; x_0 and the padding steps carry none.
+        D = Q.new_zeros(Bt, Tp + 1, N, N)
+        D[:, first:, m : m + r, m : m + r] = Q
+        D[:, first:, m : m + r, N - 1] = -Qx
+        D[:, first:, N - 1, m : m + r] = -Qx
+        D[:, first:, N - 1, N - 1] = xQx
+        terminal, info = torch.linalg.cholesky_ex(D[:, Tp, m:, m:] + lam * blk.eye)
+        D_steps = D[:, :Tp] + (blk.step_R + lam * blk.step_shift).unsqueeze(1)
+
+        # Lifted k-step blocks: Σ_j φ_jᵀ W_j φ_j = Yᵀ Y with Y_j = V_j φ_j and W = Vᵀ V,
+        # V = Lᵀ [I_r 0, −x̂_r] for Q = L Lᵀ (Cholesky, or a square root from eigh if Q is singular).
+        factor_q, info_q = torch.linalg.cholesky_ex(Q)
+        if bool((info_q != 0).any()):
             eigenvalues, vectors = torch.linalg.eigh(Q)
             factor_q = vectors * eigenvalues.clamp(min=0).sqrt().unsqueeze(-2)
-        LT = factor_q.mT
-        V = torch.cat([LT, LT.new_zeros(Bt, T, r, n - r), -(LT @ targets[..., :r, None])], -1)  # (Bt, T, r, n1)
-        # step s (padded index) carries the weight of x_{s-pad}; x_0 and the padding steps carry none
-        V_steps = F.pad(V[:, : T - 1], (0, 0, 0, 0, pad + 1, 0))  # (Bt, Tp, r, n1)
-        W_steps = V_steps.mT @ V_steps  # (Bt, Tp, n1, n1)
-        terminal_W = V[:, T - 1].mT @ V[:, T - 1]
-
-        # Shift λ_s of the value matrix S_s (s = 0 … Tp): the largest weight still ahead, so λ stays on the
-        # scale of S_s and removing it again loses nothing beyond rounding.
-        ahead = Q.diagonal(dim1=-2, dim2=-1).amax(-1).flip(-1).cummax(-1).values.flip(-1)  # (Bt, T)
-        ahead = torch.where(ahead > 0, ahead, torch.ones_like(ahead))
-        lam = ahead[:, (torch.arange(Tp + 1, device=Q.device) - pad - 1).clamp(min=0)]  # (Bt, Tp+1)
-
-        eye_n1 = blk.step_J[m:, m:]
-        D_steps = (
-            F.pad(W_steps + lam[:, :Tp, None, None] * eye_n1, (m, 0, m, 0))
-            + blk.step_R
-            - lam[:, 1:, None, None] * blk.FtF
-        )  # (Bt, Tp, N, N)
-        Y = (V_steps.reshape(Bt, n_blocks, k, r, n1) @ blk.phi).reshape(Bt * n_blocks, k * r, -1)
+        LT = factor_q[:, : T - 1].mT
+        V = Q.new_zeros(Bt, Tp, r, n1)
+        V[:, first:, :, :r] = LT
+        V[:, first:, :, n] = -(LT @ x_r[:, : T - 1, :, None]).squeeze(-1)
+        Y = (V.reshape(Bt, n_blocks, k, r, n1) @ blk.phi).reshape(Bt * n_blocks, k * r, km + n1)
         D_blocks = (Y.mT @ Y).reshape(Bt, n_blocks, km + n1, km + n1) + (
-            blk.block_R + lam[:, 0:Tp:k, None, None] * blk.block_J - lam[:, k : Tp + 1 : k, None, None] * blk.end_gram
-        )
+            blk.block_R + lam * blk.block_shift
+        ).unsqueeze(1)
 
-        infos = []
-        terminal, info = torch.linalg.cholesky_ex(terminal_W + lam[:, Tp, None, None] * eye_n1)
-        infos.append(info)
+        infos = [info]
         # Coarse pass over blocks: factor of S + λI at every block boundary, ends[b] at the end of block b.
-        if Bt == 1:
-            factor, end_t = terminal[0], blk.end_t
-            D_list = D_blocks[0].unbind(0)
-            ends = [factor] * n_blocks
-            for b in range(n_blocks - 1, 0, -1):
-                E = end_t @ factor
-                L, info = torch.linalg.cholesky_ex(torch.addmm(D_list[b], E, E.mT))
-                factor = L[km:, km:]
-                ends[b - 1] = factor
-                if validate:
-                    infos.append(info)
-            factor = torch.stack(ends)
-        else:
-            factor, end_t = terminal, blk.end_t
-            D_list = D_blocks.unbind(1)
-            ends = [factor] * n_blocks
-            for b in range(n_blocks - 1, 0, -1):
-                E = end_t @ factor
-                L, info = torch.linalg.cholesky_ex(torch.baddbmm(D_list[b], E, E.mT))
-                factor = L[:, km:, km:]
-                ends[b - 1] = factor
-                if validate:
-                    infos.append(info)
-            factor = torch.stack(ends, 1).reshape(Bt * n_blocks, n1, n1)
+        single = Bt == 1  # plain matrices dispatch faster than batches of one
+        rank_update = torch.addmm if single else torch.baddbmm
+        factor = terminal[0] if single else terminal
+        D_list = (D_blocks[0] if single else D_blocks.transpose(0, 1)).unbind(0)
+        ends = [factor] * n_blocks
+        for b in range(n_blocks - 1, 0, -1):
+            E = blk.end_t @ factor
+            L, info = torch.linalg.cholesky_ex(rank_update(D_list[b], E, E.mT))
+            factor = L[..., km:, km:]
+            ends[b - 1] = factor
+            if validate:
+                infos.append(info)
+        factor = torch.stack(ends, 0 if single else 1).reshape(Bt * n_blocks, n1, n1)
         # Fine pass: the k steps of every block at once.
         D_list = D_steps.reshape(Bt * n_blocks, k, N, N).unbind(1)
         Ft = blk.Ft.expand(Bt * n_blocks, N, n1)
@@ -405,7 +397,7 @@ class LQTSolver:
             factor = L[:, m:, m:]
             if validate:
                 infos.append(info)
-        if validate and any(bool((i != 0).any()) for i in infos):
+        if validate and bool(torch.cat([i.reshape(-1) for i in infos]).any()):
             raise ValueError("the Riccati recursion lost positive definiteness; Q or R is too ill-conditioned")
         L = torch.stack(factors, 1).reshape(Bt, Tp, N, N)[:, pad:]
         # u minimises the [u; z] quadratic: K̃ = G_uu⁻¹ G_uz = L_uu⁻ᵀ L_zuᵀ.
@@ -431,7 +423,7 @@ def lqt_riccati(
     Shapes:
         A: (n, n); B: (n, m); targets: (..., T, n) or (..., T, n/2);
         Q: (..., T, n, n) or position precision (..., T, n/2, n/2); R: float or (m, m).
-        Returns LQTGains(K (..., T, m, n), k (..., T, m), K_P (..., T, m, n/2), K_V (..., T, m, n/2)).
+        Returns LQTGains(K (..., T, m, n), k (..., T, m)); its properties K_P, K_V are (..., T, m, n/2).
     """
     solver = LQTSolver(A, B, R, block_size=block_size, validate=validate)
     return solver.solve(targets, Q, validate=validate)
@@ -448,7 +440,9 @@ def lqt_rollout(A: torch.Tensor, B: torch.Tensor, gains: LQTGains, x0: torch.Ten
     _check_tensor(x0, "x0", A.dtype)
     K, k = gains.K, gains.k
     if K.dim() < 3 or K.shape[-2:] != (m, n) or k.shape != K.shape[:-1]:
-        raise ValueError(f"gains have K {tuple(K.shape)}, k {tuple(k.shape)}; expected (..., T, {m}, {n}) and (..., T, {m})")
+        raise ValueError(
+            f"gains have K {tuple(K.shape)}, k {tuple(k.shape)}; expected (..., T, {m}, {n}) and (..., T, {m})"
+        )
     if x0.dim() < 1 or x0.shape[-1] != n:
         raise ValueError(f"x0 has shape {tuple(x0.shape)}; expected (..., {n})")
     x = x0
@@ -463,7 +457,9 @@ def lqt_rollout(A: torch.Tensor, B: torch.Tensor, gains: LQTGains, x0: torch.Ten
     return LQTSolution(torch.stack(controls, -2), torch.stack(states, -2))
 
 
-def lqt_batch(A: torch.Tensor, B: torch.Tensor, x0: torch.Tensor, targets: torch.Tensor, Q: torch.Tensor, R) -> LQTSolution:
+def lqt_batch(
+    A: torch.Tensor, B: torch.Tensor, x0: torch.Tensor, targets: torch.Tensor, Q: torch.Tensor, R
+) -> LQTSolution:
     """Optimal open-loop solution of eq. 15 by lifted (batch) least squares — the test oracle.
 
     Stacks ``x_{1…T} = S_x x_0 + S_u u`` (eq. 17 unrolled) and solves the normal equations
@@ -486,12 +482,13 @@ def lqt_batch(A: torch.Tensor, B: torch.Tensor, x0: torch.Tensor, targets: torch
     powers = [torch.eye(n, dtype=A.dtype, device=A.device)]
     for _ in range(T):
         powers.append(A @ powers[-1])
-    S_u = A.new_zeros(T, n, T, m)  # block (t, s): effect of u_s on x_{t+1}
-    for t in range(T):
-        for s in range(t + 1):
-            S_u[t, :, s, :] = powers[t - s] @ B
-    S_u = S_u.reshape(T, n, T * m)
-    free = (torch.stack(powers[1:]) @ x0.unsqueeze(-1).unsqueeze(-3)).squeeze(-1)  # (..., T, n): A^t x0
+    powers = torch.stack(powers)  # (T+1, n, n): A^t
+    # block (t, s) of S_u is the effect of u_s on x_{t+1}: A^{t-s} B for s ≤ t, else 0
+    t = torch.arange(T, device=A.device)
+    lag = t[:, None] - t[None, :]
+    S_u = torch.where((lag >= 0)[:, :, None, None], (powers[:T] @ B)[lag.clamp(min=0)], 0.0)  # (T, T, n, m)
+    S_u = S_u.permute(0, 2, 1, 3).reshape(T, n, T * m)
+    free = (powers[1:] @ x0.unsqueeze(-1).unsqueeze(-3)).squeeze(-1)  # (..., T, n): A^t x0
     hessian = torch.einsum("tia,...tij,tjb->...ab", S_u, Q, S_u) + torch.kron(
         torch.eye(T, dtype=A.dtype, device=A.device), R
     )
@@ -512,7 +509,7 @@ def lqt_cost(x: torch.Tensor, u: torch.Tensor, targets: torch.Tensor, Q: torch.T
         Returns (...,).
     """
     _check_tensor(x, "x")
-    _check_tensor(u, "u", x.dtype)
+    _check_tensor(u, "u", x.dtype, like="x")
     n, m = x.shape[-1], u.shape[-1]
     if x.dim() < 2 or u.dim() < 2 or x.shape[-2] != u.shape[-2] + 1:
         raise ValueError(f"x has shape {tuple(x.shape)} and u {tuple(u.shape)}; expected (..., T+1, n) and (..., T, m)")
@@ -539,12 +536,14 @@ def tracking_reference(gains: LQTGains, target_position: torch.Tensor) -> torch.
         Returns (..., T, n).
     """
     K_P, K_V, k = gains.K_P, gains.K_V, gains.k
-    _check_tensor(target_position, "target_position", k.dtype)
+    _check_tensor(target_position, "target_position", k.dtype, like="gains")
     d = K_P.shape[-1]
     if K_V.shape[-1] != d or K_V.shape[-2] != d:
         raise ValueError(f"gains have K of shape {tuple(gains.K.shape)}; expected (..., T, d, 2d) with square K^V")
     if target_position.dim() < 2 or target_position.shape[-2:] != (K_P.shape[-3], d):
-        raise ValueError(f"target_position has shape {tuple(target_position.shape)}; expected (..., {K_P.shape[-3]}, {d})")
+        raise ValueError(
+            f"target_position has shape {tuple(target_position.shape)}; expected (..., {K_P.shape[-3]}, {d})"
+        )
     rhs = k - (K_P @ target_position.unsqueeze(-1)).squeeze(-1)
     velocity, info = torch.linalg.solve_ex(K_V, rhs)
     if bool((info != 0).any()):

@@ -89,20 +89,26 @@ class Filter:
         return emission_log_prob(y.unsqueeze(0), means, L)[0]
 
     @torch.no_grad()
-    def step(self, y: Tensor) -> FilterStep:
+    def step(self, y: Optional[Tensor]) -> FilterStep:
         """Absorb observation ``y`` (len(dims),) at the next time step.
 
+        ``y=None`` advances one step without an observation (durations and transitions only: the
+        time-only baseline); its log_increment is 0.
         Returns :class:`FilterStep` with probs (K,) and log_increment ().
         """
-        y = self._check_y(y, self.dims)
-        le = self.log_emission(y, self.dims)
+        if y is None:
+            le = torch.zeros(self.n_states, dtype=self.dtype)
+        else:
+            y = self._check_y(y, self.dims)
+            le = self.log_emission(y, self.dims)
         if self.table is None:
             pred = self._log_init.exp().unsqueeze(-1) * self._dur
         else:
             pred, _ = propagate(self.table, self._trans, self._dur)
         self.table, self._mass, log_inc = emit_step(pred, le)
         self.t += 1
-        self.last_y = y
+        if y is not None:
+            self.last_y = y
         return FilterStep(self._mass.clone(), log_inc)
 
     @torch.no_grad()
@@ -126,6 +132,8 @@ class Filter:
         if mode == "transitions":
             factor = torch.ones(K, dtype=self.dtype)
         else:
+            if y is None and self.last_y is None:
+                raise ValueError("y is required: no observation has been seen yet")
             if y is None:
                 y = self.last_y[[self.dims.index(d) for d in self.predict_dims]] if set(self.predict_dims) <= set(self.dims) else None
                 if y is None:

@@ -1,0 +1,143 @@
+"""Relative-time encoding and Gaussian mixture regression on the phase φ (paper sec. 2.3, eq. 2-4).
+
+After the HSMM is fitted on spatial data, each demonstration's Viterbi path cuts it into segments;
+inside a segment the relative time φ runs from −1 (entering the state) to +1 (leaving it). Per
+state and per frame we then fit the joint Gaussian of ``[φ, ξ⁽ʲ⁾]`` (eq. 2): the frames stay
+block-diagonal among themselves while φ is correlated with every block. At run time each frame
+block is conditioned on φ (eq. 3-4) before the frames are combined (eq. 5-8).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from .gaussian import condition
+
+__all__ = ["PhaseModel", "relative_time", "fit_phase", "gmr", "static_targets", "phase_schedule"]
+
+
+class PhaseModel(NamedTuple):
+    """Per state and frame, the joint Gaussian of [φ, ξ⁽ʲ⁾] (eq. 2).
+
+    loc (K, P, 1 + d) with φ first; cov (K, P, 1 + d, 1 + d); counts (K,) data points per state.
+    """
+
+    loc: Tensor
+    cov: Tensor
+    counts: Tensor
+
+
+def relative_time(path: Tensor) -> Tensor:
+    """φ = linspace(−1, 1, ℓ) over every run of ℓ equal states (φ = 0 for a run of one step).
+
+    Shapes: path (T,) int → φ (T,) in the default float dtype of ``torch.float64``.
+    """
+    if not isinstance(path, Tensor) or path.ndim != 1 or path.numel() == 0:
+        raise ValueError(f"path must be a non-empty 1-D tensor of states; got shape {tuple(getattr(path, 'shape', ()))}")
+    T = path.shape[0]
+    change = torch.ones(T, dtype=torch.bool)
+    change[1:] = path[1:] != path[:-1]
+    starts = change.nonzero().flatten()
+    lengths = torch.diff(torch.cat([starts, torch.tensor([T])]))
+    run_start = starts.repeat_interleave(lengths)
+    run_len = lengths.repeat_interleave(lengths).to(torch.float64)
+    tau = torch.arange(T, dtype=torch.float64) - run_start
+    return torch.where(run_len > 1, -1 + 2 * tau / (run_len - 1).clamp(min=1), torch.zeros_like(tau))
+
+
+def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float = 0.05) -> PhaseModel:
+    """Joint Gaussians of [φ, ξ⁽ʲ⁾] per state from the Viterbi segmentation of each demo.
+
+    Args:
+        model: a fitted :class:`~torchhsmm.sensorimotor.SensorimotorHSMM`.
+        ys: the observation sequences it was fitted on, each (T_n, n).
+        reg: σ added to the spatial variances (eq. 19); reg_phase: σ added to the φ variance.
+
+    A state that no Viterbi path visits keeps its spatial Gaussian with φ uncorrelated
+    (φ ~ uniform on [−1, 1]: mean 0, variance 1/3).
+    """
+    if not ys:
+        raise ValueError("ys is empty; expected the observation sequences of the demonstrations")
+    K, P, d = model.n_states, model.n_frames, model.motor_dim
+    dtype = model.hsmm.means.dtype
+    phis, motor, states = [], [], []
+    for i, y in enumerate(ys):
+        path = model.hsmm.viterbi(y).path
+        phis.append(relative_time(path).to(dtype))
+        motor.append(y[:, : P * d].to(dtype))
+        states.append(path)
+    phi, xi, z = torch.cat(phis), torch.cat(motor).view(-1, P, d), torch.cat(states)
+    means, covs = model.frame_gaussians()
+    loc = torch.zeros(K, P, 1 + d, dtype=dtype)
+    cov = torch.zeros(K, P, 1 + d, 1 + d, dtype=dtype)
+    counts = torch.zeros(K, dtype=dtype)
+    reg_diag = torch.cat([torch.tensor([reg_phase ** 2], dtype=dtype), torch.full((d,), reg ** 2, dtype=dtype)])
+    for k in range(K):
+        sel = z == k
+        counts[k] = sel.sum()
+        if sel.sum() < 2:
+            loc[k, :, 0] = 0.0
+            loc[k, :, 1:] = means[k]
+            cov[k, :, 0, 0] = 1.0 / 3.0
+            cov[k, :, 1:, 1:] = covs[k]
+            continue
+        data = torch.cat([phi[sel, None, None].expand(-1, P, 1), xi[sel]], -1)  # (n_k, P, 1 + d)
+        mu = data.mean(0)
+        diff = (data - mu).permute(1, 0, 2)  # (P, n_k, 1 + d)
+        loc[k] = mu
+        cov[k] = diff.transpose(-1, -2) @ diff / sel.sum() + torch.diag(reg_diag)
+    return PhaseModel(loc, cov, counts)
+
+
+def gmr(phase: PhaseModel, states: Tensor, phi: Tensor):
+    """Frame targets conditioned on the relative time (eq. 3-4), each frame block on its own.
+
+    Shapes: states (H,) int, phi (H,) → loc (H, P, d), cov (H, P, d, d).
+    """
+    loc = phase.loc[states]  # (H, P, 1 + d)
+    cov = phase.cov[states]
+    value = phi.to(loc.dtype)[:, None, None].expand(-1, loc.shape[1], 1)
+    out = condition(loc, cov, [0], value)
+    return out.loc, out.cov
+
+
+def static_targets(model, states: Tensor):
+    """Frame targets of the discrete states, without φ (the variant Fig. 13 compares against).
+
+    Shapes: states (H,) int → loc (H, P, d), cov (H, P, d, d).
+    """
+    means, covs = model.frame_gaussians()
+    return means[states], covs[states]
+
+
+def phase_schedule(states: Tensor, expected: Tensor, elapsed: Optional[int] = None) -> Tensor:
+    """φ for a planned state sequence (sec. 2.3, at run time).
+
+    With ``elapsed`` given, the first run continues the current segment: ``φ = −1 + 2τ/(ℓ−1)``
+    with τ = elapsed, elapsed + 1, … and ℓ the state's expected duration. Every other run uses its
+    planned length, except a run cut by the end of the horizon, which uses
+    ``max(expected, planned so far)``. φ is clipped to [−1, 1]; a one-step segment gets φ = 0.
+
+    Shapes: states (H,) int; expected (K,) expected durations in steps → φ (H,).
+    """
+    H = states.shape[0]
+    dtype = expected.dtype
+    change = torch.ones(H, dtype=torch.bool)
+    change[1:] = states[1:] != states[:-1]
+    starts = change.nonzero().flatten()
+    lengths = torch.diff(torch.cat([starts, torch.tensor([H])]))
+    length = lengths.to(dtype)
+    exp_len = expected[states[starts]]
+    ell = length.clone()
+    ell[-1] = torch.maximum(exp_len[-1], length[-1])  # cut by the horizon
+    offset = torch.zeros_like(length)
+    if elapsed is not None:
+        ell[0] = exp_len[0]
+        offset[0] = float(elapsed)
+    tau = torch.arange(H, dtype=dtype) - starts.repeat_interleave(lengths).to(dtype) + offset.repeat_interleave(lengths)
+    ell_t = ell.repeat_interleave(lengths)
+    phi = torch.where(ell_t > 1, -1 + 2 * tau / (ell_t - 1).clamp(min=1), torch.zeros_like(tau))
+    return phi.clamp(-1.0, 1.0)

@@ -1,0 +1,249 @@
+"""The receding-horizon policy of the paper (sec. 3, DESIGN §1 steps 1-4) and its rollout loop.
+
+Every replanning tick (the HSMM's time step, 100 Hz by default):
+
+1. filter the current state with the sensorimotor reading (eq. 9-11, 14);
+2. predict the state sequence over the horizon (eq. 13 "sensory-constant", eq. 12
+   "transitions", or "time-only", which ignores sensing as the paper's baseline) and take the most
+   probable state per step;
+3. φ per step, GMR in every frame (eq. 3-4), transform (eq. 5) and product over frames (eq. 6-8)
+   give the targets ``{x̂_t, Σ̂_t}``;
+4. minimal-intervention LQT with ``Q_t = Σ̂_t⁻¹`` on the position (eq. 15-17) gives the gains.
+
+A controller at a higher rate (500 Hz by default) applies the first step's feedback,
+``u = K^P (x̂^P − x^P) + K^V (x̂^V − x^V)`` (eq. 16), to a plant: the :class:`PointMass` here, or
+any object with ``position``, ``velocity`` and ``step(u, f_ext)`` (the Baxter arm in ``robots``).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, List, NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+from .frames import frame_gaussians_to_world, validate_frames
+from .lqt import LQTSolver, double_integrator, tracking_reference
+from .online import Filter
+from .phase import PhaseModel, gmr, phase_schedule, static_targets
+
+__all__ = ["Plan", "ReplanningPolicy", "PointMass", "Rollout", "rollout", "POLICY_MODES"]
+
+POLICY_MODES = ("sensory-constant", "transitions", "time-only")
+
+
+class Plan(NamedTuple):
+    """One replanning tick.
+
+    filtered (K,) p(z_t | y_0..t); probs (H, K) predicted; states (H,) argmax per step;
+    phi (H,); target (H, d) and target_cov (H, d, d) = x̂_t, Σ̂_t for t+1..t+H;
+    K_P, K_V (H, d, d) gains of eq. 16; feedforward (H, d): u_t = k_t − K_t x_t;
+    reference (d2,) = [x̂^P; x̂^V] of the first step in eq. 16 form.
+    """
+
+    filtered: Tensor
+    probs: Tensor
+    states: Tensor
+    phi: Tensor
+    target: Tensor
+    target_cov: Tensor
+    K_P: Tensor
+    K_V: Tensor
+    feedforward: Tensor
+    reference: Tensor
+
+
+class ReplanningPolicy:
+    """Steps 1-4 of the reproduction loop for a fitted :class:`~torchhsmm.sensorimotor.SensorimotorHSMM`.
+
+    Args:
+        model: the fitted sensorimotor (or motor-only) model.
+        phase: a :class:`~torchhsmm.phase.PhaseModel` for relative-time GMR, or None for one
+            static target per state (the variant of Fig. 13).
+        dt: seconds per HSMM step = replanning period.
+        horizon: T of the plan, in steps.
+        mode: "sensory-constant" (eq. 13), "transitions" (eq. 12) or "time-only" (no sensing).
+        control_weight: R of eq. 15 (R = r I), in (m/s²)⁻² for a unit mass.
+        observe: what the filter sees at each tick: "sensorimotor" (robot position in every frame
+            and the sensory reading, eq. 1) or "sensory" (the sensory reading alone, eq. 13).
+            Ignored in "time-only" mode.
+    """
+
+    def __init__(self, model, phase: Optional[PhaseModel] = None, dt: float = 0.01, horizon: int = 100,
+                 mode: str = "sensory-constant", control_weight: float = 1e-3, observe: str = "sensorimotor"):
+        if mode not in POLICY_MODES:
+            raise ValueError(f"mode must be one of {POLICY_MODES}; got {mode!r}")
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1; got {horizon!r}")
+        if not (isinstance(dt, (int, float)) and dt > 0):
+            raise ValueError(f"dt must be a positive float (seconds); got {dt!r}")
+        if mode != "time-only" and mode == "sensory-constant" and not model.sensory_dim:
+            raise ValueError("mode 'sensory-constant' needs a model with sensory dimensions; "
+                             "use 'transitions' or 'time-only' for a motor-only model")
+        if observe not in ("sensorimotor", "sensory"):
+            raise ValueError(f"observe must be 'sensorimotor' or 'sensory'; got {observe!r}")
+        if observe == "sensory" and not model.sensory_dim and mode != "time-only":
+            raise ValueError("observe='sensory' needs a model with sensory dimensions")
+        self.model, self.phase, self.dt, self.horizon, self.mode = model, phase, dt, horizon, mode
+        self.observe = observe
+        d = model.motor_dim
+        self.dtype = model.hsmm.means.dtype
+        predict_dims = model.sensory_dims or None
+        dims = model.sensory_dims if observe == "sensory" and mode != "time-only" else None
+        self.filter = Filter(model.hsmm, dims=dims, predict_dims=predict_dims)
+        self.system = double_integrator(d, dt, dtype=self.dtype)
+        self.solver = LQTSolver(self.system.A, self.system.B, control_weight)
+        self.expected = model.hsmm.dur_mean.detach().clone()
+        self.reset()
+
+    def reset(self) -> None:
+        self.filter.reset()
+        self.current: Optional[int] = None
+        self.elapsed = 0
+
+    def _check(self, x, v, s, A, b):
+        d, ds = self.model.motor_dim, self.model.sensory_dim
+        for name, value, size in (("x", x, d), ("v", v, d)):
+            if not isinstance(value, Tensor) or value.shape != (d,):
+                raise ValueError(f"{name} has shape {tuple(getattr(value, 'shape', ()))}; expected ({d},)")
+        if ds:
+            if not isinstance(s, Tensor) or s.shape != (ds,):
+                raise ValueError(f"s has shape {tuple(getattr(s, 'shape', ()))}; expected ({ds},) sensory values")
+        validate_frames(A, b)
+        if A.shape != (self.model.n_frames, d, d):
+            raise ValueError(f"A has shape {tuple(A.shape)}; expected ({self.model.n_frames}, {d}, {d})")
+
+    @torch.no_grad()
+    def replan(self, x: Tensor, v: Tensor, s: Optional[Tensor], A: Tensor, b: Tensor, validate: bool = True) -> Plan:
+        """One tick: filter, predict, targets, gains (steps 1-4).
+
+        Shapes: x, v (d,) robot position and velocity (world); s (ds,) sensory reading (or None
+        for a motor-only model); A (P, d, d), b (P, d) the current frames. Returns :class:`Plan`.
+        """
+        if validate:
+            self._check(x, v, s, A, b)
+        x, v = x.to(self.dtype), v.to(self.dtype)
+        # 1. filter
+        if self.mode == "time-only":
+            step = self.filter.step(None)
+        elif self.observe == "sensory":
+            step = self.filter.step(s.to(self.dtype))
+        else:
+            y = self.model.observations(x[None], None if s is None else s[None].to(self.dtype), A, b)[0]
+            step = self.filter.step(y)
+        current = int(step.probs.argmax())
+        self.elapsed = self.elapsed + 1 if current == self.current else 0
+        self.current = current
+        # 2. plan
+        mode = "sensory-constant" if self.mode == "sensory-constant" else "transitions"
+        probs = self.filter.predict(self.horizon, mode=mode)
+        states = probs.argmax(-1)
+        # 3. targets
+        continues = bool(states[0] == current)
+        phi = phase_schedule(states, self.expected, self.elapsed + 1 if continues else None)
+        if self.phase is not None:
+            loc, cov = gmr(self.phase, states, phi)
+        else:
+            loc, cov = static_targets(self.model, states)
+        world = frame_gaussians_to_world(loc, cov, A.to(self.dtype), b.to(self.dtype), validate=False)
+        # 4. gains
+        gains = self.solver.solve(world.loc, world.precision, validate=False)
+        reference = tracking_reference(gains, world.loc)[0]
+        return Plan(step.probs, probs, states, phi, world.loc, world.cov, gains.K_P, gains.K_V, gains.k, reference)
+
+    @staticmethod
+    def control(plan: Plan, x: Tensor, v: Tensor) -> Tensor:
+        """Eq. 16 with the first step's gains: u = K^P (x̂^P − x) + K^V (x̂^V − v). Shapes (d,) → (d,)."""
+        d = x.shape[-1]
+        return plan.K_P[0] @ (plan.reference[:d] - x) + plan.K_V[0] @ (plan.reference[d:] - v)
+
+
+class PointMass:
+    """Unit-mass point in d dimensions, ``m ẍ = u + f_ext``, semi-implicit Euler at ``dt``."""
+
+    def __init__(self, position: Tensor, velocity: Optional[Tensor] = None, dt: float = 0.002, mass: float = 1.0):
+        self.position = position.clone()
+        self.velocity = torch.zeros_like(position) if velocity is None else velocity.clone()
+        self.dt, self.mass = dt, mass
+
+    def step(self, u: Tensor, f_ext: Optional[Tensor] = None) -> None:
+        force = u if f_ext is None else u + f_ext
+        self.velocity = self.velocity + self.dt * force / self.mass
+        self.position = self.position + self.dt * self.velocity
+
+
+class Rollout(NamedTuple):
+    """Record of a rollout: control ticks (N) and replanning ticks (M).
+
+    t (N,) seconds; x, v, u, f_ext (N, d); plan_t (M,); filtered (M, K); states (M, H);
+    phi (M, H); targets (M, H, d); target_cov (M, H, d, d); K_P, K_V (M, d, d) first-step gains;
+    reference (M, 2d) first-step eq. 16 reference; extra: plant-specific records (dict of lists).
+    """
+
+    t: Tensor
+    x: Tensor
+    v: Tensor
+    u: Tensor
+    f_ext: Tensor
+    plan_t: Tensor
+    filtered: Tensor
+    states: Tensor
+    phi: Tensor
+    targets: Tensor
+    target_cov: Tensor
+    K_P: Tensor
+    K_V: Tensor
+    reference: Tensor
+    extra: dict
+
+
+def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[float], Optional[Tensor]],
+            frames: Callable[[float], tuple], force: Optional[Callable[[float, Tensor, Tensor], Tensor]] = None,
+            substeps: int = 5, record: Optional[Callable[[object], dict]] = None) -> Rollout:
+    """Drive ``plant`` with the policy for ``n_ticks`` replanning ticks of ``policy.dt``.
+
+    Args:
+        plant: has ``position``, ``velocity`` (d,) and ``step(u, f_ext)`` at ``policy.dt / substeps``.
+        sensory: t → sensory reading (the person may move), or None for a motor-only model.
+        frames: t → (A (P, d, d), b (P, d)), the current task parameters.
+        force: optional (t, x, v) → external force (d,) on the plant (a push).
+        substeps: control ticks per replanning tick (500 Hz for 100 Hz planning: 5).
+        record: optional plant → dict of extra per-control-tick values (e.g. joint states).
+    """
+    if isinstance(n_ticks, bool) or not isinstance(n_ticks, int) or n_ticks < 1:
+        raise ValueError(f"n_ticks must be an int >= 1; got {n_ticks!r}")
+    policy.reset()
+    dt_c = policy.dt / substeps
+    log = {k: [] for k in ("t", "x", "v", "u", "f")}
+    plans: List[Plan] = []
+    plan_t = []
+    extra: dict = {}
+    for i in range(n_ticks):
+        t = i * policy.dt
+        A, b = frames(t)
+        plan = policy.replan(plant.position, plant.velocity, sensory(t), A, b)
+        plans.append(plan)
+        plan_t.append(t)
+        for j in range(substeps):
+            tc = t + j * dt_c
+            x, v = plant.position, plant.velocity
+            u = policy.control(plan, x, v)
+            f = force(tc, x, v) if force is not None else torch.zeros_like(u)
+            log["t"].append(tc)
+            log["x"].append(x)
+            log["v"].append(v)
+            log["u"].append(u)
+            log["f"].append(f)
+            if record is not None:
+                for k, value in record(plant).items():
+                    extra.setdefault(k, []).append(value)
+            plant.step(u, f)
+    stack = torch.stack
+    dtype = policy.dtype
+    return Rollout(
+        torch.tensor(log["t"], dtype=dtype), stack(log["x"]), stack(log["v"]), stack(log["u"]), stack(log["f"]),
+        torch.tensor(plan_t, dtype=dtype), stack([p.filtered for p in plans]), stack([p.states for p in plans]),
+        stack([p.phi for p in plans]), stack([p.target for p in plans]), stack([p.target_cov for p in plans]),
+        stack([p.K_P[0] for p in plans]), stack([p.K_V[0] for p in plans]), stack([p.reference for p in plans]),
+        {k: torch.stack(v) if isinstance(v[0], Tensor) else v for k, v in extra.items()},
+    )
