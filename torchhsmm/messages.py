@@ -295,7 +295,16 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
         expected_transitions (..., K, K), expected_durations (..., K, Dmax).
 
     A sequence whose likelihood is zero (log_likelihood = -inf) gets all-zero posteriors.
+
+    The outputs carry no autograd graph: they are themselves the gradients of log p(y)
+    (∂/∂log_emit, ∂/∂log_trans, ∂/∂log_dur); differentiate
+    ``filter_messages(...).log_likelihood`` to get them, or to train through the likelihood.
     """
+    with torch.no_grad():
+        return _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate)
+
+
+def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
     batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
     T, K = log_emit.shape[-2:]
     alpha, entry, log_c, last = _forward(init, trans, dur, log_emit, lengths)
@@ -313,22 +322,23 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
     gamma[..., T - 1, :] = (alpha[..., T - 1, :, :] * beta).sum(-1)
     first_end = int(lengths.min()) - 1 if lengths is not None else T - 1
     for t in range(T - 2, -1, -1):
-        # w(j, r): weight of being at (j, r) at t+1, including its emission and the scale
+        # w(j, r) = beta(j, r) * scale(j): weight of being at (j, r) at t+1, with its emission and
+        # the forward scale; never formed as a table, only through its uses below
         scale = (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
         if lengths is not None:
             scale = scale * (t + 1 < lengths).unsqueeze(-1)
-        w = beta * scale.unsqueeze(-1)
-        u = torch.linalg.vecdot(w, dur)
+        u = scale * torch.linalg.vecdot(beta, dur)
         exit_next[..., t + 1, :] = u
-        dur_acc.addcmul_(entry[..., t + 1, :].unsqueeze(-1), w)
-        beta = torch.empty_like(w)
-        beta[..., 0] = (trans @ u.unsqueeze(-1)).squeeze(-1)
-        beta[..., 1:] = w[..., :-1]
+        dur_acc.addcmul_((entry[..., t + 1, :] * scale).unsqueeze(-1), beta)
+        new_beta = torch.empty_like(beta)
+        new_beta[..., 0] = (trans @ u.unsqueeze(-1)).squeeze(-1)
+        torch.mul(beta[..., :-1], scale.unsqueeze(-1), out=new_beta[..., 1:])
+        beta = new_beta
         if t >= first_end:  # some sequence ends at or before t: it restarts from its end condition
             beta = torch.where((t >= lengths - 1)[..., None, None], beta_end, beta)
         a_t = alpha[..., t, :, :]
         # unreachable entries may carry huge backward weights; they must not meet a zero alpha
-        beta = torch.where(a_t > 0, beta, 0.0)
+        beta.masked_fill_(a_t == 0, 0.0)
         gamma[..., t, :] = torch.linalg.vecdot(a_t, beta)
     scale0 = (log_emit[..., 0, :] - log_c[..., 0, None]).clamp(max=700.0).exp()
     dur_acc = dur_acc + init.unsqueeze(-1) * beta * scale0.unsqueeze(-1)
