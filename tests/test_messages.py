@@ -275,3 +275,19 @@ def test_validate_rows():
     with pytest.raises(ValueError, match=r"log_trans rows must normalise"):
         forward_backward(*params, validate=True)
     forward_backward(*good(), validate=True)
+
+
+def test_hmm_fast_path_falls_back_when_the_reachable_state_emits_far_below_the_best():
+    from torchhsmm.messages import _hmm_safe, hmm_forward_backward
+
+    log_init = torch.tensor([0.0, float("-inf")], dtype=F64)
+    log_trans = torch.tensor([[math.log(0.9), math.log(0.1)], [float("-inf"), 0.0]], dtype=F64)
+    log_emit = torch.zeros(6, 2, dtype=F64)
+    log_emit[:, 0] = -1e4  # the only reachable state at t = 0 is 1e4 nats below state 1
+    post = hmm_forward_backward(log_init, log_trans, log_emit)
+    ref = _hmm_safe(torch.Size([]), None, log_init, log_trans, log_emit)
+    assert torch.isfinite(post.log_likelihood)
+    # t = 0 must be state 0, then switch to state 1 at once: log p = -1e4 + log 0.1
+    torch.testing.assert_close(post.log_likelihood, torch.tensor(-1e4 + math.log(0.1), dtype=F64))
+    torch.testing.assert_close(post.state_marginals, ref.state_marginals)
+    torch.testing.assert_close(post.state_marginals[0], torch.tensor([1.0, 0.0], dtype=F64))

@@ -451,13 +451,71 @@ def _check_hmm(log_init, log_trans, log_emit, lengths):
 def hmm_forward_backward(log_init, log_trans, log_emit, lengths=None):
     """Scaled forward-backward of a plain HMM with self-transitions (paper eq. 9-10).
 
-    Used by the ``hmm-then-count`` baseline procedure. Same numerics as :func:`forward_backward`.
+    Used by the ``hmm-then-count`` baseline procedure. A fast pass shifts each emission by its
+    maximum over states (precomputed for all t, five small operations per step); when that
+    collapses (every reachable state emits ~e⁻⁷⁰⁰ below the best one) or overflows, the pass is
+    redone with the per-step reachable shift of :func:`forward_backward`. Not differentiable.
 
     Shapes:
         log_init (..., K); log_trans (..., K, K) (from, to), diagonal allowed; log_emit (..., T, K);
         lengths (...,) or None. Returns :class:`HMMPosterior`.
     """
     batch, lengths = _check_hmm(log_init, log_trans, log_emit, lengths)
+    with torch.no_grad():
+        out = _hmm_fast(batch, lengths, log_init, log_trans, log_emit)
+        if out is None:
+            out = _hmm_safe(batch, lengths, log_init, log_trans, log_emit)
+    return out
+
+
+def _hmm_fast(batch, lengths, log_init, log_trans, log_emit):
+    T, K = log_emit.shape[-2:]
+    trans = log_trans.exp().expand(*batch, K, K)
+    log_emit = log_emit.expand(*batch, T, K)
+    shift = log_emit.amax(-1, keepdim=True)
+    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    emit = (log_emit - shift).exp()
+    alpha = log_emit.new_empty(*batch, T, K)
+    norms = log_emit.new_empty(*batch, T, 1)
+    pred = log_init.exp().expand(*batch, K).unsqueeze(-2)  # (..., 1, K)
+    for t in range(T):
+        a = torch.mul(pred.squeeze(-2), emit[..., t, :], out=alpha[..., t, :])
+        n = torch.sum(a, -1, keepdim=True, out=norms[..., t, :])
+        a.div_(n)
+        pred = a.unsqueeze(-2) @ trans
+    if lengths is not None:
+        live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)  # (..., T)
+        norms = torch.where(live.unsqueeze(-1), norms, torch.ones_like(norms))
+    if not (norms > 0).all():
+        return None
+    log_c = (norms.log() + shift).squeeze(-1)
+    scale = emit / norms  # (..., T, K): emission over the forward normaliser, for the backward pass
+    if lengths is not None:
+        log_c = log_c * live
+        scale = scale * live.unsqueeze(-1)
+    first_end = int(lengths.min()) - 1 if lengths is not None else T - 1
+    weights = torch.zeros_like(alpha)
+    betas = torch.empty_like(alpha)
+    beta = torch.ones_like(alpha[..., 0, :])
+    betas[..., T - 1, :] = beta
+    trans_t = trans.transpose(-1, -2)
+    for t in range(T - 2, -1, -1):
+        w = torch.mul(beta, scale[..., t + 1, :], out=weights[..., t + 1, :])
+        beta = (w.unsqueeze(-2) @ trans_t).squeeze(-2)
+        if t >= first_end:
+            beta = torch.where((t >= lengths - 1).unsqueeze(-1), torch.ones_like(beta), beta)
+        beta.masked_fill_(alpha[..., t, :] == 0, 0.0)
+        betas[..., t, :] = beta
+    gamma = alpha * betas
+    xi = trans * (alpha[..., :-1, :].transpose(-1, -2) @ weights[..., 1:, :])
+    if lengths is not None:
+        gamma = gamma * live.unsqueeze(-1)
+    if not (torch.isfinite(gamma).all() and torch.isfinite(xi).all()):
+        return None
+    return HMMPosterior(log_c.sum(-1), gamma, xi)
+
+
+def _hmm_safe(batch, lengths, log_init, log_trans, log_emit):
     T, K = log_emit.shape[-2:]
     trans = log_trans.exp().expand(*batch, K, K)
     log_emit = log_emit.expand(*batch, T, K)
