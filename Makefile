@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(PY) -m experiments.hsmm_recovery
+	$(PY) -m experiments.dressing
 
 test: $(STAMP)
 	$(PY) -m pytest -q
