@@ -327,7 +327,7 @@ def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored,
         scale = (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
         if lengths is not None:
             scale = scale * (t + 1 < lengths).unsqueeze(-1)
-        u = scale * torch.linalg.vecdot(beta, dur)
+        u = scale * (beta * dur).sum(-1)
         exit_next[..., t + 1, :] = u
         dur_acc.addcmul_((entry[..., t + 1, :] * scale).unsqueeze(-1), beta)
         new_beta = torch.empty_like(beta)
@@ -339,7 +339,7 @@ def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored,
         a_t = alpha[..., t, :, :]
         # unreachable entries may carry huge backward weights; they must not meet a zero alpha
         beta.masked_fill_(a_t == 0, 0.0)
-        gamma[..., t, :] = torch.linalg.vecdot(a_t, beta)
+        gamma[..., t, :] = (a_t * beta).sum(-1)
     scale0 = (log_emit[..., 0, :] - log_c[..., 0, None]).clamp(max=700.0).exp()
     dur_acc = dur_acc + init.unsqueeze(-1) * beta * scale0.unsqueeze(-1)
 
