@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -67,14 +68,29 @@ class Settings:
         self.restarts, self.control_weight, self.horizon = restarts, control_weight, horizon
 
 
+def duration_bound(demos: Demos) -> int:
+    """Dmax from the data: a state may cover a whole demonstration (waiting), with margin for its spread."""
+    return int(1.3 * int(demos.lengths.max())) + 10
+
+
+FIT_WARNINGS: List[str] = []  # what EM warned about (a waiting state's duration beyond Dmax, a re-seeded state)
+
+
 def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, seed: int):
-    """Fit the HSMM (with or without the sensory block) and its relative-time model on ``train``."""
+    """Fit the HSMM (with or without the sensory block) and its relative-time model on ``train``.
+
+    EM's warnings are collected into ``FIT_WARNINGS`` and reported in metrics.json: a waiting
+    state is time-independent (a wide duration), so its table is often cut by Dmax, harmlessly.
+    """
     g = torch.Generator().manual_seed(seed)
     model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1] if sensory else 0,
                              cfg.max_duration, dtype=demos.x.dtype)
     ys = [model.demo_observations(demos)[n] for n in train]
-    model.fit(ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory), n_restarts=cfg.restarts,
-              init=cfg.init, generator=g, verbose=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        model.fit(ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory), n_restarts=cfg.restarts,
+                  init=cfg.init, generator=g, verbose=False)
+    FIT_WARNINGS.extend(str(w.message) for w in caught if issubclass(w.category, RuntimeWarning))
     phase = fit_phase(model, ys, reg=cfg.reg_motor)
     return model, phase
 
@@ -215,10 +231,9 @@ def main(argv=None) -> dict:
     p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.datasets)")
     args = p.parse_args(argv)
     t0 = time.time()
+    FIT_WARNINGS.clear()
     torch.set_num_threads(1)  # many small ops: one thread is faster on a shared 2-core machine
     quick = args.quick
-    cfg = Settings(n_states=10, max_duration=300, reg_motor=0.01, reg_sensory=0.3, restarts=3 if quick else 10,
-                   control_weight=1e-3, horizon=100)
     if args.demos is not None:
         demos = load_demos_npz(args.demos)
         source = str(args.demos)
@@ -227,6 +242,8 @@ def main(argv=None) -> dict:
         data = synthetic_dressing(3 if quick else 5, 2 if quick else 3, task=synthetic_task(quick), generator=g)
         demos = data.demos
         source = "synthetic"
+    cfg = Settings(n_states=10, max_duration=duration_bound(demos), reg_motor=0.01, reg_sensory=0.3,
+                   restarts=3 if quick else 10, control_weight=1e-3, horizon=100)
     print(f"data: {source}, {demos.n_demos} demonstrations ({', '.join(demos.labels or [])}), dt = {demos.dt} s")
     res = evaluate(demos, cfg, args.seed, loo=None, label="synthetic" if args.demos is None else "npz")
     models = res.pop("models")
@@ -253,7 +270,7 @@ def main(argv=None) -> dict:
             metrics["pbdlib_test_wait"] = {"skipped": reason}
         else:
             rec = load_pbdlib_test_wait()
-            rec_cfg = Settings(n_states=8, max_duration=300, reg_motor=0.01, reg_sensory=0.3,
+            rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
                                restarts=3 if quick else 10, control_weight=1e-3, horizon=40)
             rec_res = evaluate(rec, rec_cfg, args.seed, loo=[0, 1] if quick else None, label="pbdlib")
             rec_models = rec_res.pop("models")
@@ -264,6 +281,9 @@ def main(argv=None) -> dict:
             sections.append(("recorded pbdlib demos HMR/test_wait", rec_text))
             _reproduction_figure(rec, rec_models["sm"], rec_cfg, [0, 4], args.out / "pbdlib_reproduction.png",
                                  title="pbdlib HMR/test_wait")
+    metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
+    if FIT_WARNINGS:
+        print(f"\nEM warned {len(FIT_WARNINGS)} time(s), e.g.: {FIT_WARNINGS[0]}")
     metrics["seconds"] = time.time() - t0
     write_outputs(args.out, metrics, "\n\n".join(f"## {t}\n\n{s}" for t, s in sections),
                   "Dressing: RMSE between demonstrations and reproductions (Table 1)")
