@@ -4,6 +4,9 @@ Workload (issue 2): 5 demos of lengths 180/190/196/202/212 (980 points), 15 dims
 Dmax = 100, full covariance, sampled from a fixed left-to-right HSMM with a fixed seed.
 
 Prints a markdown table and writes ``benchmarks/results/em.json`` (seconds unless named).
+Every timing runs on one thread, torch and BLAS alike (threadpoolctl): on a shared 2-core machine
+small torch ops slow down by 10× or more when their second thread waits for a busy core, and the
+peer (hmmlearn, C and numpy) gets the same single core.
 Run: ``python benchmarks/em.py [--repeats N]``.
 """
 
@@ -76,7 +79,14 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "em.json"))
     args = parser.parse_args(argv)
+    import logging
+
     from hmmlearn.hmm import GaussianHMM
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(1)
+    threadpool_limits(1)
+    logging.getLogger("hmmlearn").setLevel(logging.ERROR)  # its "not converging" notes on stderr
 
     demos = workload()
     X = torch.cat(demos).numpy()
@@ -93,6 +103,13 @@ def main(argv=None):
         return res
 
     em_20_s, res = timed(fit20, R)
+
+    def fit20_f32():
+        m = HSMM(K, N_DIMS, DMAX, dtype=torch.float32)
+        return m.fit([d.float() for d in demos], n_restarts=20, tol=TOL, generator=torch.Generator().manual_seed(0),
+                     verbose=False)
+
+    em_20_f32_s, res32 = timed(fit20_f32, R)
 
     def hmmlearn_fits(n, **kw):
         iters = []
@@ -111,8 +128,7 @@ def main(argv=None):
     hl_iter_s, _ = timed(lambda: hmmlearn_fits(1, n_iter=10, tol=-np.inf), R)
     hl_iter_s /= 10
 
-    # online latency: step + 100-step prediction on the fitted model, one thread
-    torch.set_num_threads(1)
+    # online latency: step + 100-step prediction on the fitted model
     model = HSMM(K, N_DIMS, DMAX)
     model.set_params(res.params.index(res.best))
     f = Filter(model)
@@ -134,6 +150,8 @@ def main(argv=None):
         "em_iter_ms_20": em_iter_20 * 1e3,
         "em_20_restarts_s": em_20_s,
         "em_20_restarts_iterations": [int(n) for n in res.n_iter],
+        "em_20_restarts_float32_s": em_20_f32_s,
+        "em_20_restarts_float32_iterations": [int(n) for n in res32.n_iter],
         "hmmlearn_1_fit_s": hl_1_s,
         "hmmlearn_20_fits_s": hl_20_s,
         "hmmlearn_iterations_default": hl_iters20,
@@ -154,6 +172,8 @@ def main(argv=None):
         ("HSMM EM iteration, 20 restarts batched", f"{out['em_iter_ms_20']:.1f} ms",
          f"{out['em_iter_ms_20'] / out['em_iter_ms_1'] / 20:.2f}× of 20 × one restart"),
         ("HSMM EM, 20 restarts to convergence", f"{em_20_s:.2f} s", f"iterations {min(out['em_20_restarts_iterations'])}-{max(out['em_20_restarts_iterations'])}"),
+        ("HSMM EM, 20 restarts to convergence, float32", f"{em_20_f32_s:.2f} s",
+         f"ratio {em_20_f32_s / hl_20_s:.2f} to hmmlearn 20 fits"),
         ("hmmlearn GaussianHMM fit (defaults), 1 fit", f"{hl_1_s:.3f} s", f"{hl_iters[0]} iterations"),
         ("hmmlearn GaussianHMM fit (defaults), 20 fits", f"{hl_20_s:.2f} s", ""),
         ("ratio HSMM 20 restarts / hmmlearn 20 fits", f"{out['ratio_20_vs_hmmlearn']:.2f}", "target < 1.0"),

@@ -291,3 +291,22 @@ def test_hmm_fast_path_falls_back_when_the_reachable_state_emits_far_below_the_b
     torch.testing.assert_close(post.log_likelihood, torch.tensor(-1e4 + math.log(0.1), dtype=F64))
     torch.testing.assert_close(post.state_marginals, ref.state_marginals)
     torch.testing.assert_close(post.state_marginals[0], torch.tensor([1.0, 0.0], dtype=F64))
+
+
+@pytest.mark.parametrize("censored", [True, False])
+def test_fast_and_masked_backward_agree(censored):
+    """The start/end form of the marginals (fast pass) equals the table form (masked pass)."""
+    from torchhsmm.messages import _backward, _end_weights, _forward, _prepare
+
+    params = random_params(3, 6, 40, batch=(4,), seed=21)
+    lengths = torch.tensor([40, 33, 7, 21])
+    batch, lengths, init, trans, dur, log_emit = _prepare(*params, lengths, False)
+    alpha, entry, log_c, last = _forward(init, trans, dur, log_emit, lengths)
+    end = _end_weights(last, censored)
+    beta_end = end / (last * end).sum((-2, -1))[..., None, None]
+    fast = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, False)
+    masked = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, True)
+    live = (torch.arange(40) < lengths[:, None]).unsqueeze(-1)
+    torch.testing.assert_close(fast[0] * live, masked[0] * live, rtol=0, atol=1e-12)
+    torch.testing.assert_close(fast[1], masked[1], rtol=0, atol=1e-12)
+    torch.testing.assert_close(fast[2], masked[2], rtol=0, atol=1e-12)

@@ -315,11 +315,45 @@ def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored,
     beta_end = end / torch.where(ok, z_end, torch.ones_like(z_end))[..., None, None]
     ll = log_c.sum(-1) + z_end.log()
 
-    gamma = log_emit.new_zeros(*batch, T, K)
-    exit_next = log_emit.new_zeros(*batch, T, K)  # u_t(j) = Σ_d p_j(d) w_t(j, d): value of entering j at t
+    # fast pass first; if an unreachable entry's backward weight overflowed into the statistics,
+    # redo it with those entries masked at every step (exact, two more passes per step)
+    gamma, exit_next, dur_acc = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, False)
+    if not (torch.isfinite(gamma).all() and torch.isfinite(exit_next).all() and torch.isfinite(dur_acc).all()):
+        gamma, exit_next, dur_acc = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, True)
+
+    expected_durations = dur_acc * dur
+    expected_transitions = trans * (alpha[..., :-1, :, 0].transpose(-1, -2) @ exit_next[..., 1:, :])
+    if lengths is not None:
+        live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)
+        gamma = gamma * live.unsqueeze(-1)
+    okf = ok.to(gamma.dtype)
+    return Posterior(
+        ll,
+        gamma * okf[..., None, None],
+        expected_transitions * okf[..., None, None],
+        expected_durations * okf[..., None, None],
+    )
+
+
+def _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, masked):
+    """Backward pass on the scaled residual-time table; returns gamma, u and the duration sums.
+
+    ``u_t(j) = scale_t(j) Σ_d p_j(d) β_t(j, d)`` is the weight of entering j at t. Unmasked, the
+    state marginals come from segment starts and ends, ``γ_t = Σ_{s≤t} start_s − Σ_{s<t} end_s``,
+    so a step costs three passes over the table. Masked, every backward entry facing a zero
+    forward entry is zeroed (they may overflow) and γ is summed from the table itself.
+    """
+    T, K = log_emit.shape[-2:]
+    batch = log_emit.shape[:-2]
+    exit_next = log_emit.new_zeros(*batch, T, K)
+    ends = log_emit.new_zeros(*batch, T, K)
+    gamma = log_emit.new_zeros(*batch, T, K) if masked else None
     dur_acc = torch.zeros_like(dur)
-    beta = torch.where(alpha[..., T - 1, :, :] > 0, beta_end, torch.zeros_like(beta_end))
-    gamma[..., T - 1, :] = (alpha[..., T - 1, :, :] * beta).sum(-1)
+    beta = beta_end
+    if masked:
+        beta = torch.where(alpha[..., T - 1, :, :] > 0, beta_end, torch.zeros_like(beta_end))
+        gamma[..., T - 1, :] = (alpha[..., T - 1, :, :] * beta).sum(-1)
+    ends[..., T - 1, :] = alpha[..., T - 1, :, 0] * beta[..., 0]
     first_end = int(lengths.min()) - 1 if lengths is not None else T - 1
     for t in range(T - 2, -1, -1):
         # w(j, r) = beta(j, r) * scale(j): weight of being at (j, r) at t+1, with its emission and
@@ -337,24 +371,20 @@ def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored,
         if t >= first_end:  # some sequence ends at or before t: it restarts from its end condition
             beta = torch.where((t >= lengths - 1)[..., None, None], beta_end, beta)
         a_t = alpha[..., t, :, :]
-        # unreachable entries may carry huge backward weights; they must not meet a zero alpha
-        beta.masked_fill_(a_t == 0, 0.0)
-        gamma[..., t, :] = (a_t * beta).sum(-1)
+        if masked:
+            # unreachable entries may carry huge backward weights; they must not meet a zero alpha
+            beta.masked_fill_(a_t == 0, 0.0)
+            gamma[..., t, :] = (a_t * beta).sum(-1)
+        ends[..., t, :] = a_t[..., 0] * beta[..., 0]
     scale0 = (log_emit[..., 0, :] - log_c[..., 0, None]).clamp(max=700.0).exp()
-    dur_acc = dur_acc + init.unsqueeze(-1) * beta * scale0.unsqueeze(-1)
-
-    expected_durations = dur_acc * dur
-    expected_transitions = trans * (alpha[..., :-1, :, 0].transpose(-1, -2) @ exit_next[..., 1:, :])
-    if lengths is not None:
-        live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)
-        gamma = gamma * live.unsqueeze(-1)
-    okf = ok.to(gamma.dtype)
-    return Posterior(
-        ll,
-        gamma * okf[..., None, None],
-        expected_transitions * okf[..., None, None],
-        expected_durations * okf[..., None, None],
-    )
+    w0 = beta * scale0.unsqueeze(-1)
+    dur_acc = dur_acc + init.unsqueeze(-1) * w0
+    if not masked:
+        starts = entry * exit_next
+        starts[..., 0, :] = init * (w0 * dur).sum(-1)
+        # rounding can leave a marginal a hair below zero
+        gamma = (starts.cumsum(-2) - (ends.cumsum(-2) - ends)).clamp_(min=0.0)
+    return gamma, exit_next, dur_acc
 
 
 def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
