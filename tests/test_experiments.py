@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-EXPERIMENTS = ["hsmm_recovery", "dressing"]
+EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing"]
 
 
 def test_every_script_is_listed():
