@@ -96,3 +96,51 @@ def test_bad_input():
         f.predict(3, mode="psychic")
     with pytest.raises(ValueError, match=r"dims must be distinct indices in 0..2; got \[5\]"):
         Filter(m, dims=[5])
+
+
+# ------------------------------------------------------------------------------ blocked prediction
+
+
+def _oracle(m, x, future, H):
+    """Exact log-space reference: the offline forward pass over the data followed by H steps whose
+    emissions are the (constant) prediction log-factors."""
+    log_emit = torch.cat([m.log_emissions(x), future.expand(H, m.n_states)])
+    return filter_messages(m.log_init, m.log_trans, m.log_duration(), log_emit).filtered[x.shape[0]:]
+
+
+@pytest.mark.parametrize("D", [6, 40])
+@pytest.mark.parametrize("block", [1, 5, 34])
+def test_blocked_prediction_equals_the_exact_forward_recursion(D, block):
+    """Horizons shorter and longer than Dmax and the block, ordinary and out-of-range factors."""
+    groups = {"motor": [0, 1], "sensory": [2]}
+    for seed in range(3):
+        m = random_model(D=D, seed=seed, groups=groups)
+        _, x = m.sample(12, generator=torch.Generator().manual_seed(10 + seed))
+        f = Filter(m)
+        f._block_size = block
+        for t in range(12):
+            f.step(x[t])
+        table = f.table.clone()
+        # the last reading, far ones (factors e^-1000 per step and beyond: blocks leave the
+        # floating-point range and are redone, checked, down to single exact steps) and the
+        # transitions-only prediction
+        for y_s in (x[-1, 2:], x[-1, 2:] * 40 + 3, torch.tensor([50.0], dtype=F64)):
+            le = f.log_emission(y_s, (2,))
+            for H in (1, 7, 60):
+                torch.testing.assert_close(f.predict(H, y=y_s), _oracle(m, x, le, H), rtol=0, atol=1e-10)
+        for H in (3, 50):
+            torch.testing.assert_close(f.predict(H, mode="transitions"), _oracle(m, x, torch.zeros(4, dtype=F64), H),
+                                       rtol=0, atol=1e-10)
+        assert torch.equal(f.table, table)
+
+
+def test_blocked_prediction_follows_changing_factors_and_tables():
+    """Cached per-factor constants must not leak into a prediction with other factors or another table."""
+    m = random_model(D=30, seed=5, groups={"motor": [0, 1], "sensory": [2]})
+    _, x = m.sample(20, generator=torch.Generator().manual_seed(6))
+    f = Filter(m)
+    for t in range(20):
+        f.step(x[t])
+        for y_s in (x[t, 2:], x[max(t - 3, 0), 2:] + 0.5):
+            le = f.log_emission(y_s, (2,))
+            torch.testing.assert_close(f.predict(45, y=y_s), _oracle(m, x[:t + 1], le, 45), rtol=0, atol=1e-10)

@@ -336,36 +336,29 @@ class LQTSolver:
         first = pad + 1  # padded index of the first weighted step (x_1); index Tp is the terminal x_T
         km = k * m
 
-        # Weight of x_t on the homogeneous state z = [x; 1]: (x − x̂)ᵀQ(x − x̂) = zᵀ W z with
-        # W = [[Q, −Q x̂], [−x̂ᵀQ, x̂ᵀQ x̂]] (only the first r coordinates of x are weighted).
+        # Weight of x_t on the homogeneous state z = [x; 1]: (x − x̂)ᵀQ(x − x̂) = zᵀ W z = |V z|² with
+        # V = Lᵀ [I_r 0 −x̂_r] for Q = L Lᵀ (Cholesky, or a square root from eigh if Q is singular;
+        # only the first r coordinates of x are weighted). One factor serves the steps and the blocks.
         x_r = targets[..., :r]
-        Qx = (Q @ x_r.unsqueeze(-1)).squeeze(-1)  # (Bt, T, r)
-        xQx = (x_r * Qx).sum(-1)  # (Bt, T)
+        factor_q, info_q = torch.linalg.cholesky_ex(Q)
+        if bool((info_q != 0).any()):
+            eigenvalues, vectors = torch.linalg.eigh(Q)
+            factor_q = vectors * eigenvalues.clamp(min=0).sqrt().unsqueeze(-2)
+        LT = factor_q.mT
+        V = torch.cat([LT, LT.new_zeros(Bt, T, r, n - r), -(LT @ x_r.unsqueeze(-1))], -1)  # (Bt, T, r, n1)
+        W = V.mT @ V  # (Bt, T, n1, n1)
         # Shift λ: S + λI is carried instead of the singular S. λ = eps^¼ · (largest weight) keeps S + λI
         # safely positive definite while removing it again costs only ~eps^¼ of the rounding error.
         lam = Q.diagonal(dim1=-2, dim2=-1).amax((-2, -1))
         lam = (torch.where(lam > 0, lam, 1.0) * torch.finfo(Q.dtype).eps ** 0.25)[:, None, None]  # (Bt, 1, 1)
 
-        # Step Hessians over [u_s; z_s] (shifted); row s carries the weight of x_{s-pad}, row Tp the
-        # terminal weight of x_T; x_0 and the padding steps carry none.
-        D = Q.new_zeros(Bt, Tp + 1, N, N)
-        D[:, first:, m : m + r, m : m + r] = Q
-        D[:, first:, m : m + r, N - 1] = -Qx
-        D[:, first:, N - 1, m : m + r] = -Qx
-        D[:, first:, N - 1, N - 1] = xQx
-        terminal, info = torch.linalg.cholesky_ex(D[:, Tp, m:, m:] + lam * blk.eye)
-        D_steps = D[:, :Tp] + (blk.step_R + lam * blk.step_shift).unsqueeze(1)
+        # Step Hessians over [u_s; z_s] (shifted); row s carries the weight of x_{s-pad}, the terminal
+        # weight of x_T is factored apart; x_0 and the padding steps carry none.
+        terminal, info = torch.linalg.cholesky_ex(W[:, T - 1] + lam * blk.eye)
+        D_steps = F.pad(W[:, : T - 1], (m, 0, m, 0, first, 0)) + (blk.step_R + lam * blk.step_shift).unsqueeze(1)
 
-        # Lifted k-step blocks: Σ_j φ_jᵀ W_j φ_j = Yᵀ Y with Y_j = V_j φ_j and W = Vᵀ V,
-        # V = Lᵀ [I_r 0, −x̂_r] for Q = L Lᵀ (Cholesky, or a square root from eigh if Q is singular).
-        factor_q, info_q = torch.linalg.cholesky_ex(Q)
-        if bool((info_q != 0).any()):
-            eigenvalues, vectors = torch.linalg.eigh(Q)
-            factor_q = vectors * eigenvalues.clamp(min=0).sqrt().unsqueeze(-2)
-        LT = factor_q[:, : T - 1].mT
-        V = Q.new_zeros(Bt, Tp, r, n1)
-        V[:, first:, :, :r] = LT
-        V[:, first:, :, n] = -(LT @ x_r[:, : T - 1, :, None]).squeeze(-1)
+        # Lifted k-step blocks: Σ_j φ_jᵀ W_j φ_j = Yᵀ Y with Y_j = V_j φ_j.
+        V = F.pad(V[:, : T - 1], (0, 0, 0, 0, first, 0))  # (Bt, Tp, r, n1)
         Y = (V.reshape(Bt, n_blocks, k, r, n1) @ blk.phi).reshape(Bt * n_blocks, k * r, km + n1)
         D_blocks = (Y.mT @ Y).reshape(Bt, n_blocks, km + n1, km + n1) + (
             blk.block_R + lam * blk.block_shift
@@ -401,7 +394,22 @@ class LQTSolver:
             raise ValueError("the Riccati recursion lost positive definiteness; Q or R is too ill-conditioned")
         L = torch.stack(factors, 1).reshape(Bt, Tp, N, N)[:, pad:]
         # u minimises the [u; z] quadratic: K̃ = G_uu⁻¹ G_uz = L_uu⁻ᵀ L_zuᵀ.
-        return torch.linalg.solve_triangular(L[..., :m, :m].mT, L[..., m:, :m].mT, upper=True)
+        return _solve_upper(L[..., :m, :m].mT, L[..., m:, :m].mT)
+
+
+def _solve_upper(U: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """U⁻¹ rhs for upper-triangular U (..., m, m), rhs (..., m, c): back substitution row by row for
+    small m (a few batched elementwise ops beat one batched LAPACK call per matrix), else trsm."""
+    m = U.shape[-1]
+    if m > 4:
+        return torch.linalg.solve_triangular(U, rhs, upper=True)
+    rows = [None] * m
+    for i in range(m - 1, -1, -1):
+        acc = rhs[..., i, :]
+        for j in range(i + 1, m):
+            acc = torch.addcmul(acc, U[..., i, j : j + 1], rows[j], value=-1.0)
+        rows[i] = acc / U[..., i, i : i + 1]
+    return torch.stack(rows, -2)
 
 
 def lqt_riccati(

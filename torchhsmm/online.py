@@ -2,22 +2,47 @@
 
 :class:`Filter` carries the filtered (K × Dmax) residual-time table: fixed memory, O(K·Dmax) per
 step, and the same numbers as the offline :func:`~torchhsmm.messages.filter_messages` at every t.
-Prediction starts from the current table (elapsed time is not forgotten) and leaves it unchanged.
+Prediction starts from the current table (elapsed time is not forgotten) and leaves it unchanged;
+it solves the renewal equation of the prediction a block of steps at a time (Filter._predict_blocked).
 """
 
 from __future__ import annotations
 
+import math
+from collections import OrderedDict
 from typing import Dict, NamedTuple, Optional, Sequence, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-from .em import emission_log_prob
 from .messages import emit_step, propagate
 
 __all__ = ["Filter", "FilterStep", "PREDICT_MODES"]
 
 PREDICT_MODES = ("sensory-constant", "transitions")
+PREDICT_BLOCK = 34  # steps per block of the renewal prediction (3 blocks for a 100-step horizon)
+_CONSTANTS_KEPT = 32  # per-factor block constants kept (least recently used dropped), ~0.6 MB each at K = 8
+
+
+class _RenewalBlocks(NamedTuple):
+    """Constants of the blocked prediction for one block size B (they depend on the durations only)."""
+
+    size: int
+    dur: Tensor  # (K, B) p_k(d), d = 1..B (zero beyond Dmax)
+    surv: Tensor  # (K, B) S_k(l) = P(d ≥ l), l = 1..B
+    exponents: Tensor  # (B + 1,) 0, 1, …, B
+    lag_end: Tensor  # (B, B) column of kern[h-1-j] for j < h, else B (a zero slot)
+    lag_surv: Tensor  # (B, B) column of S(h-m+1) g^(h-m+1) for m ≤ h, else B
+
+
+def _renewal_blocks(dur: Tensor, surv: Tensor, B: int) -> _RenewalBlocks:
+    D = dur.shape[-1]
+    h = torch.arange(B).unsqueeze(-1)
+    j = torch.arange(B).unsqueeze(0)
+    return _RenewalBlocks(B, F.pad(dur, (0, max(0, B - D)))[:, :B].contiguous(),
+                          F.pad(surv, (0, max(0, B - D)))[:, :B].contiguous(), torch.arange(B + 1, dtype=dur.dtype),
+                          torch.where(j < h, h - 1 - j, B), torch.where(j <= h, h - j, B))
 
 
 class FilterStep(NamedTuple):
@@ -51,17 +76,31 @@ class Filter:
             self._dur = model.log_duration().detach().exp()
             # survival S(j) = Σ_{d ≥ j} p(d), j = 1..D, for the state marginals of a prediction
             self._surv = self._dur.flip(-1).cumsum(-1).flip(-1)
-            self._emission: Dict[Tuple[int, ...], Tuple[Tensor, Tensor]] = {}
+            self._trans_t = self._trans.T.contiguous()
+            self._neg_trans_t = -self._trans_t  # [a, c] = −p(c → a)
+            self._block_size = PREDICT_BLOCK  # prediction in blocks of this many steps (_predict_blocked)
+            tiny = torch.finfo(self.dtype).tiny
+            self._band = (tiny ** (1 / 3), tiny ** (-1 / 3))  # 1e±102 in float64, 1e±12 in float32
+            self._blocks: Dict[int, _RenewalBlocks] = {}
+            self._hankels: Dict[Tuple[int, int], Tensor] = {}
+            self._gather_indices: Dict[Tuple[str, int, int], Tensor] = {}
+            self._constants: "OrderedDict[Tuple[int, ...], Tuple[Tensor, ...]]" = OrderedDict()  # _block_constants
+            self._drifts: Dict[Tuple[int, int, int], int] = {}  # see _predict_blocked
+            self._constants_for: Optional[Tensor] = None
+            self._emission: Dict[Tuple[int, ...], tuple] = {}  # dims → (means, scale_tril, (n log 2π, ½ log det))
             self.dims = tuple(range(model.n_dims)) if dims is None else tuple(model._check_dims(dims))
             if predict_dims is None:
                 predict_dims = model.groups.get("sensory", self.dims)
             self.predict_dims = tuple(model._check_dims(predict_dims))
             for d in {self.dims, self.predict_dims}:
                 if d == tuple(range(model.n_dims)):
-                    self._emission[d] = (model.means.detach().clone(), model.scale_tril.detach().clone())
+                    means, L = model.means.detach().clone(), model.scale_tril.detach().clone()
                 else:
-                    means, L = model.marginal(d)
-                    self._emission[d] = (means.detach().clone(), L.detach().clone())
+                    means, L = (t.detach().clone() for t in model.marginal(d))
+                half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (K,)
+                self._emission[d] = (means, L, (len(d) * math.log(2 * math.pi), half_logdet))
+            self._zeros = torch.zeros(self.n_states, dtype=self.dtype)
+            self._zero_column = torch.zeros(self.n_states, 1, dtype=self.dtype)
         self.reset()
 
     def reset(self) -> None:
@@ -85,8 +124,10 @@ class Filter:
         if dims not in self._emission:
             raise ValueError(f"dims {list(dims)} are neither the filter's dims {list(self.dims)} "
                              f"nor its predict_dims {list(self.predict_dims)}")
-        means, L = self._emission[dims]
-        return emission_log_prob(y.unsqueeze(0), means, L)[0]
+        means, L, constant = self._emission[dims]
+        # the expression of em.emission_log_prob, with the log-determinant term computed once
+        white = torch.linalg.solve_triangular(L, (y - means).unsqueeze(-1), upper=False)
+        return -0.5 * (white.pow(2).sum((-2, -1)) + constant[0]) - constant[1]
 
     @torch.no_grad()
     def step(self, y: Optional[Tensor]) -> FilterStep:
@@ -96,20 +137,35 @@ class Filter:
         time-only baseline); its log_increment is 0.
         Returns :class:`FilterStep` with probs (K,) and log_increment ().
         """
+        return self._step(None if y is None else self._check_y(y, self.dims))
+
+    def _step(self, y: Optional[Tensor]) -> FilterStep:
+        """:meth:`step` on a trusted observation (right shape, dtype and finite)."""
         if y is None:
-            le = torch.zeros(self.n_states, dtype=self.dtype)
+            le = self._zeros
         else:
-            y = self._check_y(y, self.dims)
             le = self.log_emission(y, self.dims)
         if self.table is None:
             pred = self._log_init.exp().unsqueeze(-1) * self._dur
-        else:
-            pred, _ = propagate(self.table, self._trans, self._dur)
-        self.table, self._mass, log_inc = emit_step(pred, le)
+        else:  # messages.propagate
+            entry = (self.table[:, 0].unsqueeze(-2) @ self._trans).squeeze(-2)
+            pred = torch.cat([self.table[:, 1:], self._zero_column], -1).addcmul_(entry.unsqueeze(-1), self._dur)
+        # messages.emit_step for one stream, with the scalars as Python floats (fewer tensor ops)
+        mass = pred.sum(-1)
+        shift = float((le + mass.log()).amax())
+        if not math.isfinite(shift):
+            shift = 0.0
+        factor = (le - shift).clamp_(max=700.0).exp_()
+        weighted = mass * factor
+        norm = float(weighted.sum())
+        safe = norm if norm > 0 else 1.0
+        self.table = pred * (factor / safe).unsqueeze(-1)
+        self._mass = weighted / safe
+        log_inc = torch.tensor(shift + (math.log(norm) if norm > 0 else -math.inf), dtype=self.dtype)
         self.t += 1
         if y is not None:
             self.last_y = y
-        return FilterStep(self._mass.clone(), log_inc)
+        return FilterStep(self._mass, log_inc)
 
     @torch.no_grad()
     def predict(self, horizon: int, mode: str = "sensory-constant", y: Optional[Tensor] = None) -> Tensor:
@@ -128,9 +184,8 @@ class Filter:
             raise ValueError(f"mode must be one of {PREDICT_MODES}; got {mode!r}")
         if self.table is None:
             raise ValueError("predict needs at least one observation: call step(y) first")
-        K, D = self._dur.shape
         if mode == "transitions":
-            factor = torch.ones(K, dtype=self.dtype)
+            log_factor = self._zeros
         else:
             if y is None and self.last_y is None:
                 raise ValueError("y is required: no observation has been seen yet")
@@ -141,45 +196,175 @@ class Filter:
                                      f"predict_dims {list(self.predict_dims)}")
             else:
                 y = self._check_y(y, self.predict_dims)
-            le = self.log_emission(y, self.predict_dims)
-            factor = (le - le.max()).exp()
-        probs = self._predict_renewal(factor, horizon)
-        if probs is None:  # every reachable path underflowed: exact, normalised step-by-step pass
-            probs = self._predict_stepwise(factor, horizon)
-        return probs
+            log_factor = self.log_emission(y, self.predict_dims)
+        return self._predict(log_factor, horizon)
 
-    def _predict_renewal(self, factor: Tensor, H: int) -> Optional[Tensor]:
-        """Renewal form: O(H) steps of two small ops, then one convolution for the marginals.
+    def _predict(self, log_factor: Tensor, horizon: int) -> Tensor:
+        """(horizon, K) predicted state probabilities with constant per-state log-factors (K,)."""
+        return self._predict_blocked(log_factor, horizon)
 
-        With constant per-state emission factors e_k a segment of k lasting d carries
-        p_k(d) e_k^d; ``end[h]`` holds the mass of segments ending at t+h and ``start[h]`` the
-        mass entering a state at t+h.
+    def _blocks_for(self, size: int) -> _RenewalBlocks:
+        blocks = self._blocks.get(size)
+        if blocks is None:
+            blocks = self._blocks[size] = _renewal_blocks(self._dur, self._surv, size)
+        return blocks
+
+    def _durations_to(self, width: int) -> Tensor:
+        """(K, width + 1): p(1) … p(width), then the tail S(width + 1) = P(d > width)."""
+        dur = F.pad(self._dur, (0, max(0, width - self.max_duration)))[:, :width]
+        surv = F.pad(self._surv, (0, max(0, width + 1 - self.max_duration)))
+        return torch.cat([dur, surv[:, width:width + 1]], -1)
+
+    def _hankel(self, B: int, width: int) -> Tensor:
+        """(K, width + 1, B): p(B − m + r) for a segment entered at block step m = 1..B with residual
+        r = 1..width after the block, then the tail S(B − m + width + 1) = P(residual > width) (cached)."""
+        hankel = self._hankels.get((B, width))
+        if hankel is None:
+            D = self.max_duration
+            m = torch.arange(1, B + 1).unsqueeze(-1)
+            dur = F.pad(self._dur, (0, max(0, B + width - D)))
+            surv = F.pad(self._surv, (0, max(0, B + width + 1 - D)))
+            body = dur[:, (B - m) + torch.arange(width)]  # column d - 1 = B - m + r - 1
+            hankel = torch.cat([body, surv[:, B - m + width]], -1).transpose(1, 2).contiguous()
+            self._hankels[(B, width)] = hankel
+        return hankel
+
+    def _block_constants(self, blk: _RenewalBlocks, log_factor: Tensor, ref: int, drift: int, n: int):
+        """What a block needs besides the table, for factors g = e / e_ref · exp(−drift) (cached).
+
+        Returns powers (K, B + 1) = g^0 … g^B; the n·K × n·K system whose strict lower part holds
+        the blocks −diag(p(l) g^l) Aᵀ at lag l (layout (h, a, j, c)); the survival Toeplitz
+        (K, n, n) S(h−m+1) g^(h−m+1); and g^(B−m+1) for m = 1..B. The cache is cleared by
+        :meth:`_predict_blocked` whenever the factors change.
         """
-        K, D = self._dur.shape
-        dtype = self.dtype
-        powers = factor.unsqueeze(-1) ** torch.arange(D + H + 1, dtype=dtype)  # (K, D+H+1): e_k^j
-        kern = (self._dur * powers[:, 1:D + 1]).T.contiguous()  # (D, K): p_k(d) e_k^d
-        end = torch.zeros(H + D, K, dtype=dtype)
-        # pending segments: (k, r) ends at t + r - 1 after r - 1 more emissions
-        end[:D] = (self.table * powers[:, :D]).T
-        start = torch.empty(H + 1, K, dtype=dtype)
-        trans_t = self._trans.T.contiguous()  # start = Aᵀ end, written in place
-        for h in range(1, H + 1):
-            torch.mv(trans_t, end[h - 1], out=start[h])
-            end[h:h + D].addcmul_(start[h], kern)
-        hs = torch.arange(1, H + 1)
-        # pending part: Σ_{r > h} table(k, r) e_k^h
-        suffix = torch.cat([self.table.flip(-1).cumsum(-1).flip(-1), torch.zeros(K, H + 1, dtype=dtype)], -1)
-        probs = (suffix[:, hs] * powers[:, hs]).T  # (H, K)
-        # started part: Σ_m start[m] S_k(h - m + 1) e_k^(h - m + 1), a causal convolution
-        surv = torch.cat([torch.zeros(K, 1, dtype=dtype), self._surv, torch.zeros(K, H, dtype=dtype)], -1)
-        lag = (hs[:, None] - hs[None, :] + 1).clamp(min=0)  # (H, H); lag 0 picks S(0) := 0
-        toeplitz = (surv * powers)[:, lag]  # (K, H, H)
-        probs = probs + (toeplitz @ start[1:].T.unsqueeze(-1)).squeeze(-1).T
-        total = probs.sum(-1, keepdim=True)
-        if not (total > 0).all() or not torch.isfinite(total).all():
-            return None
-        return probs / total
+        key = (ref, drift, blk.size, n)
+        constants = self._constants.get(key)
+        if constants is not None:
+            self._constants.move_to_end(key)
+            return constants
+        K, B = self.n_states, blk.size
+        powers = ((log_factor - (log_factor[ref] + drift)).unsqueeze(-1) * blk.exponents).exp()
+        g = powers[:, 1:]
+        kern = F.pad(blk.dur * g, (0, 1))  # (K, B + 1): p(d) g^d for d = 1..B, then a zero slot
+        blocks = kern.unsqueeze(-1) * self._neg_trans_t.unsqueeze(1)  # (K, B + 1, K): [a, l, c]
+        system = blocks.view(-1).index_select(0, self._gather_index("system", blk, n)).view(n * K, n * K)
+        survival = F.pad(blk.surv * g, (0, 1))  # (K, B + 1): S(l) g^l for l = 1..B, then a zero slot
+        toeplitz = survival.view(-1).index_select(0, self._gather_index("survival", blk, n)).view(K, n, n)
+        constants = (powers, system, toeplitz, g.flip(-1))
+        self._constants[key] = constants
+        if len(self._constants) > _CONSTANTS_KEPT:
+            self._constants.popitem(last=False)
+        return constants
+
+    def _gather_index(self, name: str, blk: _RenewalBlocks, n: int) -> Tensor:
+        """Flat gather indices (cached; index_select is much faster than advanced indexing here).
+
+        "system": into the (K, B + 1, K) lag blocks [a, l, c], giving the (h, a, j, c) layout;
+        "survival": into the (K, B + 1) survival powers [k, l], giving (k, h, m).
+        """
+        index = self._gather_indices.get((name, blk.size, n))
+        if index is None:
+            K, L = self.n_states, blk.size + 1
+            k = torch.arange(K)
+            if name == "system":
+                lag = blk.lag_end[:n, :n].view(n, 1, n, 1)
+                index = (k.view(1, K, 1, 1) * L + lag) * K + k.view(1, 1, 1, K)
+            else:
+                index = k.view(K, 1, 1) * L + blk.lag_surv[:n, :n]
+            index = self._gather_indices[(name, blk.size, n)] = index.reshape(-1)
+        return index
+
+    def _predict_blocked(self, log_factor: Tensor, H: int) -> Tensor:
+        """Renewal form of the prediction, solved ``block_size`` steps at a time.
+
+        With constant per-state emission factors e_k, a segment of state k lasting d steps carries
+        p_k(d) e_k^d. Inside a block of B steps the masses of segments ending at each step solve
+        one unit lower-triangular system of size B·K (ends = pending + Σ kern ∘ Aᵀ ends); the
+        state marginals follow from the survival function, and the residual-time table after the
+        block (renormalised) starts the next one. Only residual times within the rest of the
+        horizon are kept one by one; a last column sums the longer ones.
+
+        Range. The factors of a block are taken relative to its most probable state. The block's
+        unnormalised totals must stay within 1e±102 in float64 (the middle third of the exponent
+        range), so that a mass 1e-200 times smaller than the dominant one, which may become the
+        dominant one later, is kept. The factors are also divided by exp(drift) per step, the
+        drift that kept the same block in range at the previous call (0 at first). A block
+        outside the band is redone once with the drift corrected by its mean decay per step,
+        then halved; at size 1, one exact step of the filter recursion (eq. 14) is taken.
+        """
+        if self._constants_for is None or not torch.equal(self._constants_for, log_factor):
+            self._constants.clear()
+            self._constants_for = log_factor.clone()
+        # (K, H + 1): residual times 1..H one by one, then all longer ones summed
+        table = self.table
+        D = self.max_duration
+        if D > H:
+            table = torch.cat([table[:, :H], table[:, H:].sum(-1, keepdim=True)], -1)
+        else:
+            table = F.pad(table, (0, H + 1 - D))
+        out = []
+        done, size = 0, min(self._block_size, H)
+        while done < H:
+            n = min(size, H - done)
+            blk, more = self._blocks_for(size), done + n < H
+            ref = int(table.sum(-1).argmax())
+            key = (done, size, ref)
+            drift = self._drifts.get(key, 0)  # what kept this block in range last time (ticks are alike)
+            probs, next_table, total = self._renewal_block(blk, table, log_factor, ref, drift, n, more)
+            if not self._in_band(total):
+                last = float(total[n - 1])
+                usable = 0 < last < math.inf
+                if usable:
+                    drift += round(math.log(last) / n)
+                    probs, next_table, total = self._renewal_block(blk, table, log_factor, ref, drift, n, more)
+                if not usable or not self._in_band(total):
+                    if size > 1:
+                        size = (size + 1) // 2
+                        continue
+                    probs, next_table = self._exact_step(table, log_factor)
+                else:
+                    self._drifts[key] = drift
+            out.append(probs)
+            table = next_table
+            done += n
+        return (torch.cat(out, -1) if len(out) > 1 else out[0]).T.contiguous()
+
+    def _in_band(self, total: Tensor) -> bool:
+        low, high = torch.aminmax(total)
+        return self._band[0] <= float(low) and float(high) <= self._band[1]  # False for NaN
+
+    def _renewal_block(self, blk: _RenewalBlocks, table: Tensor, log_factor: Tensor, ref: int, drift: int, n: int,
+                       more: bool):
+        """n ≤ B predicted steps from ``table`` (K, R + 1), R ≥ n the steps left in the horizon, as
+        probabilities (K, n); if ``more`` (then n = B), the renormalised table (K, R − B + 1) after
+        the block (else None); and the unnormalised totals of both, whose range shows whether the
+        block kept its precision."""
+        K = self.n_states
+        powers, system, toeplitz, g_rev = self._block_constants(blk, log_factor, ref, drift, n)
+        pending = (table[:, :n] * powers[:, :n]).T.reshape(n * K, 1)  # segments of the table ending at h
+        ends = torch.linalg.solve_triangular(system, pending, upper=False, unitriangular=True)
+        starts = self._trans_t @ ends.view(n, K).T  # (K, n): mass entering each state at step m
+        running = table.flip(-1).cumsum(-1).flip(-1)  # column h: Σ_{r > h} table(k, r), still running at h
+        mass = torch.baddbmm((running[:, 1:n + 1] * powers[:, 1:n + 1]).unsqueeze(-1), toeplitz,
+                             starts.unsqueeze(-1)).squeeze(-1)
+        total = mass.sum(0)
+        probs = mass / total
+        if not more:
+            return probs, None, total
+        # table after the block: segments entered in it, and the pending ones shifted by B steps
+        after = torch.bmm(self._hankel(n, table.shape[-1] - 1 - n), (starts * g_rev).unsqueeze(-1)).squeeze(-1)
+        after += table[:, n:] * powers[:, n:]
+        after_total = after.sum()
+        return probs, after / after_total, torch.cat([total, after_total.unsqueeze(0)])
+
+    def _exact_step(self, table: Tensor, log_factor: Tensor):
+        """One step of the filter recursion (eq. 14) on a (K, R + 1) table whose last column sums
+        residual times > R: the range-safe fallback of :meth:`_predict_blocked`."""
+        width = table.shape[-1] - 2  # exact residual times after the step
+        entry = table[:, 0] @ self._trans
+        pred = table[:, 1:] + entry.unsqueeze(-1) * self._durations_to(width)
+        new, mass, _ = emit_step(pred, log_factor)
+        return mass.unsqueeze(-1), new
 
     def _predict_stepwise(self, factor: Tensor, H: int) -> Tensor:
         le = factor.log()

@@ -9,8 +9,10 @@ block is conditioned on φ (eq. 3-4) before the frames are combined (eq. 5-8).
 
 from __future__ import annotations
 
+import numbers
 from typing import NamedTuple, Optional, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -97,6 +99,14 @@ def gmr(phase: PhaseModel, states: Tensor, phi: Tensor):
 
     Shapes: states (H,) int, phi (H,) → loc (H, P, d), cov (H, P, d, d).
     """
+    K = phase.loc.shape[0]
+    if not isinstance(states, Tensor) or states.ndim != 1 or states.is_floating_point():
+        raise ValueError(f"states must be a 1-D integer tensor; got {_describe(states)}")
+    if not isinstance(phi, Tensor) or phi.shape != states.shape:
+        raise ValueError(f"phi has shape {tuple(getattr(phi, 'shape', ()))}; expected {tuple(states.shape)} like states")
+    if states.numel() and (int(states.min()) < 0 or int(states.max()) >= K):
+        raise ValueError(f"states must lie in 0..{K - 1} for a PhaseModel of {K} states; "
+                         f"got values in {int(states.min())}..{int(states.max())}")
     loc = phase.loc[states]  # (H, P, 1 + d)
     cov = phase.cov[states]
     value = phi.to(loc.dtype)[:, None, None].expand(-1, loc.shape[1], 1)
@@ -123,21 +133,41 @@ def phase_schedule(states: Tensor, expected: Tensor, elapsed: Optional[int] = No
 
     Shapes: states (H,) int; expected (K,) expected durations in steps → φ (H,).
     """
+    if not isinstance(states, Tensor) or states.ndim != 1 or states.numel() == 0 or states.is_floating_point():
+        raise ValueError(f"states must be a non-empty 1-D integer tensor; got {_describe(states)}")
+    if not isinstance(expected, Tensor) or expected.ndim != 1 or not expected.is_floating_point():
+        raise ValueError(f"expected must be a 1-D float tensor of expected durations (K,); got {_describe(expected)}")
+    if int(states.min()) < 0 or int(states.max()) >= expected.shape[0]:
+        raise ValueError(f"states must lie in 0..{expected.shape[0] - 1} (expected has {expected.shape[0]} "
+                         f"durations); got values in {int(states.min())}..{int(states.max())}")
+    if elapsed is not None and (isinstance(elapsed, bool) or not isinstance(elapsed, numbers.Integral) or elapsed < 0):
+        raise ValueError(f"elapsed must be None or an int >= 0; got {elapsed!r}")
+    return torch.from_numpy(_schedule(states.cpu().numpy(), expected.detach().cpu().numpy(),
+                                      None if elapsed is None else int(elapsed)))
+
+
+def _describe(value) -> str:
+    if isinstance(value, Tensor):
+        return f"a {value.dtype} tensor of shape {tuple(value.shape)}"
+    return type(value).__name__
+
+
+def _schedule(states: np.ndarray, expected: np.ndarray, elapsed: Optional[int]) -> np.ndarray:
+    """:func:`phase_schedule` on numpy arrays (a dozen small array operations per replanning tick)."""
     H = states.shape[0]
-    dtype = expected.dtype
-    change = torch.ones(H, dtype=torch.bool)
-    change[1:] = states[1:] != states[:-1]
-    starts = change.nonzero().flatten()
-    lengths = torch.diff(torch.cat([starts, torch.tensor([H])]))
-    length = lengths.to(dtype)
+    change = np.empty(H, dtype=bool)
+    change[0] = True
+    np.not_equal(states[1:], states[:-1], out=change[1:])
+    starts = np.flatnonzero(change)
+    lengths = np.diff(starts, append=H)
+    ell = lengths.astype(expected.dtype)
     exp_len = expected[states[starts]]
-    ell = length.clone()
-    ell[-1] = torch.maximum(exp_len[-1], length[-1])  # cut by the horizon
-    offset = torch.zeros_like(length)
+    ell[-1] = max(exp_len[-1], ell[-1])  # cut by the horizon
+    offset = np.zeros_like(ell)
     if elapsed is not None:
         ell[0] = exp_len[0]
-        offset[0] = float(elapsed)
-    tau = torch.arange(H, dtype=dtype) - starts.repeat_interleave(lengths).to(dtype) + offset.repeat_interleave(lengths)
-    ell_t = ell.repeat_interleave(lengths)
-    phi = torch.where(ell_t > 1, -1 + 2 * tau / (ell_t - 1).clamp(min=1), torch.zeros_like(tau))
-    return phi.clamp(-1.0, 1.0)
+        offset[0] = elapsed
+    tau = np.arange(H, dtype=expected.dtype) - np.repeat(starts, lengths).astype(expected.dtype) + np.repeat(offset, lengths)
+    ell_t = np.repeat(ell, lengths)
+    phi = np.where(ell_t > 1, -1 + 2 * tau / np.maximum(ell_t - 1, 1), 0).astype(expected.dtype, copy=False)
+    return np.clip(phi, -1.0, 1.0, out=phi)

@@ -22,10 +22,11 @@ from typing import Callable, List, NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .frames import frame_gaussians_to_world, validate_frames
-from .lqt import LQTSolver, double_integrator, tracking_reference
+from .frames import validate_frames
+from .gaussian import _cholesky, condition
+from .lqt import LQTSolver, double_integrator
 from .online import Filter
-from .phase import PhaseModel, gmr, phase_schedule, static_targets
+from .phase import PhaseModel, _schedule
 
 __all__ = ["Plan", "ReplanningPolicy", "PointMass", "Rollout", "rollout", "POLICY_MODES"]
 
@@ -38,7 +39,9 @@ class Plan(NamedTuple):
     filtered (K,) p(z_t | y_0..t); probs (H, K) predicted; states (H,) argmax per step;
     phi (H,); target (H, d) and target_cov (H, d, d) = x̂_t, Σ̂_t for t+1..t+H;
     K_P, K_V (H, d, d) gains of eq. 16; feedforward (H, d): u_t = k_t − K_t x_t;
-    reference (d2,) = [x̂^P; x̂^V] of the first step in eq. 16 form.
+    reference (d2,) = [x̂^P; x̂^V] of the first step in eq. 16 form;
+    gain (d, 2d) = [K^P K^V] of the first step, contiguous for :meth:`ReplanningPolicy.control`
+    (optional: None in plans built elsewhere).
     """
 
     filtered: Tensor
@@ -51,6 +54,7 @@ class Plan(NamedTuple):
     K_V: Tensor
     feedforward: Tensor
     reference: Tensor
+    gain: Optional[Tensor] = None
 
 
 class ReplanningPolicy:
@@ -94,6 +98,20 @@ class ReplanningPolicy:
         self.system = double_integrator(d, dt, dtype=self.dtype)
         self.solver = LQTSolver(self.system.A, self.system.B, control_weight)
         self.expected = model.hsmm.dur_mean.detach().clone()
+        if phase is not None:
+            K, P = model.n_states, model.n_frames
+            if tuple(phase.loc.shape) != (K, P, 1 + d) or tuple(phase.cov.shape) != (K, P, 1 + d, 1 + d):
+                raise ValueError(f"phase has loc {tuple(phase.loc.shape)} and cov {tuple(phase.cov.shape)}; expected "
+                                 f"({K}, {P}, {1 + d}) and ({K}, {P}, {1 + d}, {1 + d}) for this model")
+        # Per-tick work is kept to what changes between ticks; see _frame_targets and _check.
+        with torch.no_grad():
+            self._local = _local_targets(model, phase)
+        self._expected_np = self.expected.numpy()
+        self._world_for: Optional[tuple] = None  # (A, b) copies the per-state world targets belong to
+        self._world: Optional[tuple] = None
+        self._validated: Optional[tuple] = None  # (A, version, b, version) last validated by _check
+        self._sensory_for: Optional[Tensor] = None  # the reading the prediction factors belong to
+        self._sensory_factor: Optional[Tensor] = None
         self.reset()
 
     def reset(self) -> None:
@@ -103,59 +121,144 @@ class ReplanningPolicy:
 
     def _check(self, x, v, s, A, b):
         d, ds = self.model.motor_dim, self.model.sensory_dim
-        for name, value, size in (("x", x, d), ("v", v, d)):
+        for name, value in (("x", x), ("v", v)):
             if not isinstance(value, Tensor) or value.shape != (d,):
                 raise ValueError(f"{name} has shape {tuple(getattr(value, 'shape', ()))}; expected ({d},)")
         if ds:
             if not isinstance(s, Tensor) or s.shape != (ds,):
                 raise ValueError(f"s has shape {tuple(getattr(s, 'shape', ()))}; expected ({ds},) sensory values")
-        validate_frames(A, b)
-        if A.shape != (self.model.n_frames, d, d):
-            raise ValueError(f"A has shape {tuple(A.shape)}; expected ({self.model.n_frames}, {d}, {d})")
+        readings = (("x", x), ("v", v), ("s", s)) if ds else (("x", x), ("v", v))
+        if not bool(torch.isfinite(torch.cat([value.to(self.dtype) for _, value in readings])).all()):
+            bad = next(name for name, value in readings if not bool(torch.isfinite(value).all()))
+            raise ValueError(f"{bad} contains NaN or inf")
+        # frames are usually the same tensors tick after tick: validate them again only when changed
+        if (self._validated is None or A is not self._validated[0] or b is not self._validated[2]
+                or A._version != self._validated[1] or b._version != self._validated[3]):
+            validate_frames(A, b)
+            if A.shape != (self.model.n_frames, d, d):
+                raise ValueError(f"A has shape {tuple(A.shape)}; expected ({self.model.n_frames}, {d}, {d})")
+            self._validated = (A, A._version, b, b._version)
 
-    @torch.no_grad()
+    def _frame_targets(self, A: Tensor, b: Tensor):
+        """Per-state world targets for these frames (eq. 5-8), recomputed only when the frames change.
+
+        Returns m0, m1 (K, d), cov (K, d, d) and precision (K, d, d): the target of state k at
+        relative time φ is N(m0_k + φ m1_k, cov_k) (the product mean is linear in the frame means,
+        which are affine in φ; the covariances do not depend on φ).
+        """
+        if self._world_for is not None and torch.equal(A, self._world_for[0]) and torch.equal(b, self._world_for[1]):
+            return self._world
+        self._world = _world_targets(*self._local, A, b)
+        self._world_for = (A.clone(), b.clone())
+        return self._world
+
+    def _prediction_factor(self, s: Tensor) -> Tensor:
+        """(K,) sensory log-densities of eq. 13 for the reading held constant over the horizon."""
+        if self._sensory_for is None or not torch.equal(s, self._sensory_for):
+            self._sensory_factor = self.filter.log_emission(s, self.filter.predict_dims)
+            self._sensory_for = s.clone()
+        return self._sensory_factor
+
+    @torch.inference_mode()
     def replan(self, x: Tensor, v: Tensor, s: Optional[Tensor], A: Tensor, b: Tensor, validate: bool = True) -> Plan:
         """One tick: filter, predict, targets, gains (steps 1-4).
 
         Shapes: x, v (d,) robot position and velocity (world); s (ds,) sensory reading (or None
         for a motor-only model); A (P, d, d), b (P, d) the current frames. Returns :class:`Plan`.
+        ``validate=False`` skips the input checks (a trusted loop; frames are re-validated only
+        when they change anyway). Runs in inference mode (less per-operation overhead than
+        no_grad): the Plan's tensors are inference tensors, to be read or cloned, not modified
+        in place.
         """
         if validate:
             self._check(x, v, s, A, b)
-        x, v = x.to(self.dtype), v.to(self.dtype)
-        # 1. filter
-        if self.mode == "time-only":
-            step = self.filter.step(None)
-        elif self.observe == "sensory":
-            step = self.filter.step(s.to(self.dtype))
+        dtype = self.dtype
+        x, A, b = x.to(dtype), A.to(dtype), b.to(dtype)
+        if s is not None and self.model.sensory_dim:
+            s = s.to(dtype)
         else:
-            y = self.model.observations(x[None], None if s is None else s[None].to(self.dtype), A, b)[0]
-            step = self.filter.step(y)
+            s = None
+        # 1. filter (eq. 9-11, 14) on the observation of eq. 1: ξ_j = A_j⁻¹ (x − b_j), then s
+        if self.mode == "time-only":
+            step = self.filter._step(None)
+        elif self.observe == "sensory":
+            step = self.filter._step(s)
+        else:
+            xi = torch.linalg.solve(A, (x - b).unsqueeze(-1)).reshape(-1)
+            step = self.filter._step(xi if s is None else torch.cat([xi, s]))
         current = int(step.probs.argmax())
         self.elapsed = self.elapsed + 1 if current == self.current else 0
         self.current = current
-        # 2. plan
-        mode = "sensory-constant" if self.mode == "sensory-constant" else "transitions"
-        probs = self.filter.predict(self.horizon, mode=mode)
+        # 2. plan (eq. 12 or 13) and the most probable state per step
+        factor = self._prediction_factor(s) if self.mode == "sensory-constant" else self.filter._zeros
+        probs = self.filter._predict(factor, self.horizon)
         states = probs.argmax(-1)
-        # 3. targets
-        continues = bool(states[0] == current)
-        phi = phase_schedule(states, self.expected, self.elapsed + 1 if continues else None)
-        if self.phase is not None:
-            loc, cov = gmr(self.phase, states, phi)
-        else:
-            loc, cov = static_targets(self.model, states)
-        world = frame_gaussians_to_world(loc, cov, A.to(self.dtype), b.to(self.dtype), validate=False)
-        # 4. gains
-        gains = self.solver.solve(world.loc, world.precision, validate=False)
-        reference = tracking_reference(gains, world.loc)[0]
-        return Plan(step.probs, probs, states, phi, world.loc, world.cov, gains.K_P, gains.K_V, gains.k, reference)
+        # 3. targets: φ per step, GMR (eq. 3-4), frames and their product (eq. 5-8)
+        planned = states.numpy()
+        continues = int(planned[0]) == current
+        phi = torch.from_numpy(_schedule(planned, self._expected_np, self.elapsed + 1 if continues else None))
+        m0, m1, cov, precision = self._frame_targets(A, b)
+        target = torch.addcmul(m0.index_select(0, states), m1.index_select(0, states), phi.unsqueeze(-1))
+        precision = precision.index_select(0, states)
+        # 4. gains (eq. 15-17) and the eq. 16 reference of the first step
+        gains = self.solver.solve(target, precision, validate=False)
+        reference = _first_reference(gains, target[0])
+        return Plan(step.probs, probs, states, phi, target, cov.index_select(0, states), gains.K_P, gains.K_V,
+                    gains.k, reference, gains.K[0].contiguous())
 
     @staticmethod
     def control(plan: Plan, x: Tensor, v: Tensor) -> Tensor:
         """Eq. 16 with the first step's gains: u = K^P (x̂^P − x) + K^V (x̂^V − v). Shapes (d,) → (d,)."""
+        if plan.gain is not None:  # [K^P K^V] ([x̂^P; x̂^V] − [x; v]) in one product
+            return plan.gain @ (plan.reference - torch.cat([x, v]))
         d = x.shape[-1]
         return plan.K_P[0] @ (plan.reference[:d] - x) + plan.K_V[0] @ (plan.reference[d:] - v)
+
+
+def _local_targets(model, phase: Optional[PhaseModel]):
+    """Per state and frame, the target in the frame as an affine function of φ (eq. 3-4).
+
+    Returns intercept, slope (K, P, d) and cov (K, P, d, d): N(intercept + φ slope, cov), with
+    slope Σ^Oφ Σ^φ⁻¹ and cov the conditional covariance of eq. 4 (independent of φ). Without a
+    phase model: the static frame Gaussians of the states, slope 0.
+    """
+    if phase is None:
+        means, covs = model.frame_gaussians()
+        return means.detach().clone(), torch.zeros_like(means), covs.detach().clone()
+    loc, cov = phase.loc.detach(), phase.cov.detach()
+    at_zero = condition(loc, cov, [0], torch.zeros_like(loc[..., :1]))
+    return at_zero.loc, cov[..., 1:, 0] / cov[..., :1, 0], at_zero.cov
+
+
+def _world_targets(intercept: Tensor, slope: Tensor, cov: Tensor, A: Tensor, b: Tensor):
+    """Eq. 5-8 for every state at once, as in :func:`~torchhsmm.frames.frame_gaussians_to_world`.
+
+    The world precision of frame j is (A_j Σ_j A_jᵀ)⁻¹ from its Cholesky factor; the product's
+    mean is Λ⁻¹ Σ_j Λ_j μ_j, linear in the frame means, so intercept and slope are carried as two
+    right-hand sides. Returns m0, m1 (K, d), cov (K, d, d), precision (K, d, d).
+    """
+    world_cov = A @ cov @ A.mT
+    world_cov = 0.5 * (world_cov + world_cov.mT)
+    loc0 = (A @ intercept.unsqueeze(-1)).squeeze(-1) + b
+    loc1 = (A @ slope.unsqueeze(-1)).squeeze(-1)  # directions: not translated
+    precisions = torch.cholesky_inverse(_cholesky(world_cov, "the world covariance of a frame target"))
+    info = (precisions @ torch.stack([loc0, loc1], -1)).sum(-3)  # (K, d, 2)
+    precision = precisions.sum(-3)
+    precision = 0.5 * (precision + precision.mT)
+    tril = _cholesky(precision, "the summed precision of a state's frames")
+    means = torch.cholesky_solve(info, tril)
+    return means[..., 0], means[..., 1], torch.cholesky_inverse(tril), precision
+
+
+def _first_reference(gains, target_position: Tensor) -> Tensor:
+    """:func:`~torchhsmm.lqt.tracking_reference` of the first step only: [x̂^P; (K^V)⁻¹ (k − K^P x̂^P)]."""
+    d = target_position.shape[-1]
+    K0 = gains.K[0]
+    rhs = gains.k[0] - (K0[:, :d] @ target_position.unsqueeze(-1)).squeeze(-1)
+    velocity, info = torch.linalg.solve_ex(K0[:, d:], rhs)
+    if int(info) != 0:
+        raise ValueError("gains.K_V is singular at the first step; use u = −K x + k (lqt_rollout) instead of eq. 16")
+    return torch.cat([target_position, velocity])
 
 
 class PointMass:
@@ -218,6 +321,7 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[fl
     plans: List[Plan] = []
     plan_t = []
     extra: dict = {}
+    no_force = None
     for i in range(n_ticks):
         t = i * policy.dt
         A, b = frames(t)
@@ -228,7 +332,11 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[fl
             tc = t + j * dt_c
             x, v = plant.position, plant.velocity
             u = policy.control(plan, x, v)
-            f = force(tc, x, v) if force is not None else torch.zeros_like(u)
+            if force is not None:
+                f = force(tc, x, v)
+            else:  # one zero tensor for every tick (the log stacks copies)
+                no_force = torch.zeros_like(u) if no_force is None else no_force
+                f = no_force
             log["t"].append(tc)
             log["x"].append(x)
             log["v"].append(v)

@@ -1,0 +1,167 @@
+"""Benchmark: one replanning tick of the receding-horizon policy and one controller tick (paper sec. 3).
+
+Workload (issue 3 §7): a SensorimotorHSMM (K = 8, Dmax = 300, P = 2 frames in 3-D plus the 3-D
+hand position) fitted on ``synthetic_dressing(dim=3)`` demos with a fixed seed, a relative-time
+PhaseModel, and a ReplanningPolicy with horizon 100 in "sensory-constant" mode. A point mass is
+driven through a dressing situation; every replanning tick (filter step + 100-step prediction +
+φ + GMR + product of the 2 frames + LQT over 100 steps) is timed on its own.
+
+Peers in the same run: the same tick with the plain one-step Riccati recursion
+(``LQTSolver(block_size=1)``) and with the naive step-by-step prediction
+(``Filter._predict_stepwise``: one filter step per horizon step), and the controller tick against
+``lqt.feedback_control``. The first 10 ticks of each measurement are dropped (warm-up); the
+policy's caches (frame targets, prediction constants) are filled during the run, as in a rollout.
+
+Prints a markdown table and writes ``benchmarks/results/policy.json`` (times in ms / µs as named).
+Run: ``python benchmarks/policy.py [--ticks N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from torchhsmm.datasets import synthetic_dressing
+from torchhsmm.lqt import LQTSolver, feedback_control
+from torchhsmm.phase import fit_phase
+from torchhsmm.policy import PointMass, ReplanningPolicy
+from torchhsmm.sensorimotor import SensorimotorHSMM
+
+K, DMAX, HORIZON = 8, 300, 100
+
+
+def fitted_model(seed=0):
+    data = synthetic_dressing(6, 3, dim=3, generator=torch.Generator().manual_seed(seed))
+    model = SensorimotorHSMM(K, data.demos.n_frames, 3, 3, DMAX)
+    ys = model.demo_observations(data.demos)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a duration reaching beyond Dmax only truncates its table
+        model.fit(ys, reg=model.regularisation(0.01, 0.02), n_restarts=5, max_iter=50,
+                  generator=torch.Generator().manual_seed(seed), verbose=False)
+    return data, model, fit_phase(model, ys)
+
+
+def percentile(values, q):
+    values = sorted(values)
+    return values[max(0, int(math.ceil(q * len(values))) - 1)]
+
+
+def replan_times(policy, demo, n_ticks, validate):
+    """Seconds per replan call while a point mass follows the plans (5 control ticks per plan)."""
+    policy.reset()
+    plant = PointMass(demo.x[0], dt=policy.dt / 5)
+    s = demo.s[0]
+    times, plan = [], None
+    for _ in range(n_ticks):
+        t0 = time.perf_counter()
+        plan = policy.replan(plant.position, plant.velocity, s, demo.A, demo.b, validate=validate)
+        times.append(time.perf_counter() - t0)
+        for _ in range(5):
+            plant.step(policy.control(plan, plant.position, plant.velocity))
+    return times[10:], plan  # the first ticks warm up caches
+
+
+def per_call(fn, n):
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=300, help="replanning ticks per measurement")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "policy.json"))
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+
+    data, model, phase = fitted_model()
+    demo = data.demos.demo(0)  # a dressing situation: the hand is within reach
+    policy = ReplanningPolicy(model, phase, dt=data.demos.dt, horizon=HORIZON, mode="sensory-constant")
+
+    fast, plan = replan_times(policy, demo, args.ticks, validate=False)
+    checked, _ = replan_times(policy, demo, args.ticks, validate=True)
+
+    solver = policy.solver
+    policy.solver = LQTSolver(solver.A, solver.B, solver.R, block_size=1)
+    one_step_lqt, _ = replan_times(policy, demo, args.ticks, validate=False)
+    policy.solver = solver
+
+    # the naive prediction: one filter step per horizon step, in place of the one replan calls
+    filt = policy.filter
+    if hasattr(filt, "_predict"):
+        filt._predict = lambda log_factor, horizon: filt._predict_stepwise((log_factor - log_factor.max()).exp(),
+                                                                           horizon)
+    else:  # library versions before the blocked prediction: replan calls predict
+        def naive(horizon, mode="sensory-constant", y=None):
+            le = filt.log_emission(filt.last_y[[filt.dims.index(d) for d in filt.predict_dims]], filt.predict_dims)
+            return filt._predict_stepwise((le - le.max()).exp(), horizon)
+        filt.predict = naive
+    stepwise_predict, _ = replan_times(policy, demo, args.ticks, validate=False)
+    filt.__dict__.pop("_predict", None)
+    filt.__dict__.pop("predict", None)
+
+    x, v = demo.x[0] + 0.01, torch.zeros(3, dtype=demo.x.dtype)
+    control = per_call(lambda: policy.control(plan, x, v), 5000)[100:]
+    state = torch.cat([x, v])
+    peer_control = per_call(lambda: feedback_control(plan.K_P[0], plan.K_V[0], plan.reference, state), 5000)[100:]
+
+    ms = 1e3
+    out = {
+        "n_states": model.n_states,
+        "max_duration": model.hsmm.max_duration,
+        "horizon": HORIZON,
+        "n_frames": model.n_frames,
+        "motor_dim": model.motor_dim,
+        "ticks": len(fast),
+        "replan_median_ms": statistics.median(fast) * ms,
+        "replan_p99_ms": percentile(fast, 0.99) * ms,
+        "replan_validated_median_ms": statistics.median(checked) * ms,
+        "replan_validated_p99_ms": percentile(checked, 0.99) * ms,
+        "replan_one_step_lqt_median_ms": statistics.median(one_step_lqt) * ms,
+        "replan_stepwise_predict_median_ms": statistics.median(stepwise_predict) * ms,
+        "control_tick_us": statistics.median(control) * 1e6,
+        "feedback_control_us": statistics.median(peer_control) * 1e6,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+    }
+    out["ratio_one_step_lqt"] = out["replan_one_step_lqt_median_ms"] / out["replan_median_ms"]
+    out["ratio_stepwise_predict"] = out["replan_stepwise_predict_median_ms"] / out["replan_median_ms"]
+    out["ratio_validated"] = out["replan_validated_median_ms"] / out["replan_median_ms"]
+    out["ratio_feedback_control"] = out["feedback_control_us"] / out["control_tick_us"]
+    rows = [
+        (f"replanning tick (K={K}, Dmax={DMAX}, H={HORIZON}, P=2, 3-D), median", f"{out['replan_median_ms']:.3f} ms",
+         "target ≤ 1 ms"),
+        ("replanning tick, p99", f"{out['replan_p99_ms']:.3f} ms", ""),
+        ("replanning tick with input validation, median", f"{out['replan_validated_median_ms']:.3f} ms",
+         f"{out['ratio_validated']:.2f}× the unvalidated tick"),
+        ("peer: tick with one-step Riccati (block_size=1), median", f"{out['replan_one_step_lqt_median_ms']:.3f} ms",
+         f"{out['ratio_one_step_lqt']:.2f}× the tick"),
+        ("peer: tick with step-by-step prediction, median", f"{out['replan_stepwise_predict_median_ms']:.3f} ms",
+         f"{out['ratio_stepwise_predict']:.2f}× the tick"),
+        ("controller tick (ReplanningPolicy.control), median", f"{out['control_tick_us']:.1f} µs", "target ≤ 50 µs"),
+        ("peer: lqt.feedback_control, median", f"{out['feedback_control_us']:.1f} µs",
+         f"{out['ratio_feedback_control']:.2f}× the controller tick"),
+    ]
+    print("| measure | value | note |\n|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]} |")
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    print(f"\nwrote {path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
