@@ -93,9 +93,10 @@ def main(argv=None):
     lengths = list(LENGTHS)
     R = args.repeats
 
-    em_iter_1, _ = timed(lambda: em_iterations(demos, 1, 10), R)
-    em_iter_20, _ = timed(lambda: em_iterations(demos, 20, 5), R)
-    hmm_iter_1, _ = timed(lambda: em_iterations(demos, 1, 10, procedure="hmm-then-count"), R)
+    # em_iterations returns seconds per iteration (initialisation excluded); keep the best of R runs
+    em_iter_1 = min(em_iterations(demos, 1, 10) for _ in range(R))
+    em_iter_20 = min(em_iterations(demos, 20, 5) for _ in range(R))
+    hmm_iter_1 = min(em_iterations(demos, 1, 10, procedure="hmm-then-count") for _ in range(R))
 
     def fit20():
         m = HSMM(K, N_DIMS, DMAX)
@@ -124,9 +125,10 @@ def main(argv=None):
     # hmmlearn run to the same convergence criterion: its tol is absolute on the total log-likelihood
     abs_tol = TOL * abs(float(res.log_likelihood[res.best]))
     hl_conv_s, hl_conv_iters = timed(lambda: hmmlearn_fits(20, n_iter=1000, tol=abs_tol), 1)
-    # one hmmlearn iteration: a 10-iteration fit without early stop, divided by 10
-    hl_iter_s, _ = timed(lambda: hmmlearn_fits(1, n_iter=10, tol=-np.inf), R)
-    hl_iter_s /= 10
+    # one hmmlearn iteration: (30-iteration fit - 10-iteration fit) / 20, which cancels its initialisation
+    hl_10, _ = timed(lambda: hmmlearn_fits(1, n_iter=10, tol=-np.inf), R)
+    hl_30, _ = timed(lambda: hmmlearn_fits(1, n_iter=30, tol=-np.inf), R)
+    hl_iter_s = (hl_30 - hl_10) / 20
 
     # online latency: step + 100-step prediction on the fitted model
     model = HSMM(K, N_DIMS, DMAX)

@@ -220,13 +220,15 @@ def _forward(init, trans, dur, log_emit, lengths):
     if grad:
         tables, entries, log_cs = [], [init], []
     else:
-        alpha = log_emit.new_empty(*batch, T, K, D)
+        # time-major storage: the table written at each step is one contiguous block
+        alpha_tm = log_emit.new_empty(T, *batch, K, D)
+        alpha = alpha_tm.movedim(0, -3)
         entry = log_emit.new_empty(*batch, T, K)
         log_c = log_emit.new_empty(*batch, T)
         entry[..., 0, :] = init
     pred = init.unsqueeze(-1) * dur
     for t in range(T):
-        a, _, lc = emit_step(pred, log_emit[..., t, :], out=None if grad else alpha[..., t, :, :])
+        a, _, lc = emit_step(pred, log_emit[..., t, :], out=None if grad else alpha_tm[t])
         if grad:
             tables.append(a)
             log_cs.append(lc)
