@@ -13,7 +13,6 @@ Run: ``python benchmarks/em.py [--repeats N]``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import statistics
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _report import report  # benchmarks/ is on sys.path when a script runs
 
 from torchhsmm.em import pack_demos, params_from_labels, run_em
 from torchhsmm.hsmm import HSMM
@@ -186,13 +186,7 @@ def main(argv=None):
         ("online step + predict(100), median", f"{online_median:.0f} µs", "target ≤ 200 µs"),
         ("online step + predict(100), p99", f"{online_p99:.0f} µs", "target ≤ 1000 µs"),
     ]
-    print("| measure | value | note |\n|---|---|---|")
-    for r in rows:
-        print(f"| {r[0]} | {r[1]} | {r[2]} |")
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
-    print(f"\nwrote {path}")
+    report(rows, out, args.out)
     return out
 
 

@@ -19,7 +19,6 @@ Run: ``python benchmarks/policy.py [--ticks N]``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import statistics
@@ -28,6 +27,7 @@ import warnings
 from pathlib import Path
 
 import torch
+from _report import report  # benchmarks/ is on sys.path when a script runs
 
 from torchhsmm.datasets import synthetic_dressing
 from torchhsmm.lqt import LQTSolver, feedback_control
@@ -153,13 +153,7 @@ def main(argv=None):
         ("peer: lqt.feedback_control, median", f"{out['feedback_control_us']:.1f} µs",
          f"{out['ratio_feedback_control']:.2f}× the controller tick"),
     ]
-    print("| measure | value | note |\n|---|---|---|")
-    for r in rows:
-        print(f"| {r[0]} | {r[1]} | {r[2]} |")
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
-    print(f"\nwrote {path}")
+    report(rows, out, args.out)
     return out
 
 

@@ -16,7 +16,6 @@ configurations within 10x Pinocchio's loop.  Prints a markdown table and writes
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import torch
+from _report import report  # benchmarks/ is on sys.path when a script runs
 
 from robots.baxter import Baxter
 from robots.sim import ArmSimulator
@@ -144,17 +144,14 @@ def main(args) -> dict:
          f"<= {GRAVITY_RATIO_TARGET:g}x pinocchio", results["gravity_batch_ok"]),
         (f"mass matrix, batch of {args.batch}", mass_batch, pin_mass, "", None),
     ]
-    print("| quantity | torch (ms) | pinocchio (ms) | ratio | target | ok |")
-    print("|---|---:|---:|---:|---|---|")
+    table = []
     for name, ours, anchor, target, ok in rows:
         anchor_s = f"{anchor:.4f}" if anchor is not None else "–"
         ratio_s = f"{ours / anchor:.1f}x" if anchor is not None else "–"
         ok_s = "" if ok is None else ("yes" if ok else "NO")
-        print(f"| {name} | {ours:.4f} | {anchor_s} | {ratio_s} | {target} | {ok_s} |")
-
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "robot.json").write_text(json.dumps(results, indent=2) + "\n")
-    print(f"\nwrote {RESULTS / 'robot.json'}")
+        table.append((name, f"{ours:.4f}", anchor_s, ratio_s, target, ok_s))
+    report(table, results, RESULTS / "robot.json",
+           header=("quantity", "torch (ms)", "pinocchio (ms)", "ratio", "target", "ok"))
     return results
 
 

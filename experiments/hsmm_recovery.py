@@ -9,7 +9,6 @@ Run: ``python -m experiments.hsmm_recovery [--quick] [--seed N] [--out DIR]``.
 
 from __future__ import annotations
 
-import math
 import sys
 
 import torch

@@ -10,7 +10,6 @@ import torchhsmm.datasets as datasets
 from torchhsmm.datasets import (
     DRESSING_PHASES,
     PBDLIB_ENV_VAR,
-    Demos,
     DressingTask,
     dressing_ground_truth,
     load_demos_npz,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchhsmm.em import emission_log_prob
+from torchhsmm.gaussian import emission_log_prob
 from torchhsmm.hsmm import HSMM
 from torchhsmm.messages import filter_messages, hmm_forward_backward, hmm_viterbi
 

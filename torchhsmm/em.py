@@ -25,9 +25,10 @@ import torch
 from torch import Tensor
 
 from .duration import duration_moments, gaussian_log_durations
+from .gaussian import emission_log_prob
 from .messages import forward_backward, hmm_forward_backward, hmm_viterbi
 
-__all__ = ["Params", "FitResult", "PackedDemos", "pack_demos", "emission_log_prob", "gaussian_m_step", "run_em",
+__all__ = ["Params", "FitResult", "PackedDemos", "pack_demos", "gaussian_m_step", "run_em",
            "params_from_labels"]
 
 
@@ -92,19 +93,6 @@ def pack_demos(demos: Sequence[Tensor]) -> PackedDemos:
     valid = steps < lengths[:, None]
     index = torch.where(valid, offsets[:, None] + steps, torch.zeros_like(steps))
     return PackedDemos(X, lengths, index, valid)
-
-
-def emission_log_prob(X: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
-    """Gaussian log-densities of every point under every state.
-
-    Shapes: X (M, n); means (..., K, n); scale_tril (..., K, n, n) → (..., M, K).
-    """
-    diff = (X.unsqueeze(-3) - means.unsqueeze(-2)).transpose(-1, -2)  # (..., K, n, M)
-    white = torch.linalg.solve_triangular(scale_tril, diff, upper=False)
-    half_logdet = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)  # (..., K)
-    n = X.shape[-1]
-    out = -0.5 * (white.pow(2).sum(-2) + n * math.log(2 * math.pi)) - half_logdet.unsqueeze(-1)
-    return out.transpose(-1, -2)
 
 
 def gaussian_m_step(X: Tensor, weights: Tensor, reg_var: Tensor, block_mask: Optional[Tensor]):

@@ -18,6 +18,7 @@ __all__ = [
     "GaussianProduct",
     "affine_transform",
     "condition",
+    "emission_log_prob",
     "mvn_log_prob",
     "product",
 ]
@@ -38,6 +39,22 @@ def mvn_log_prob(x: torch.Tensor, loc: torch.Tensor, scale_tril: torch.Tensor) -
     half_logdet = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)
     d = x.shape[-1]
     return -0.5 * (white.pow(2).sum(-1) + d * math.log(2 * math.pi)) - half_logdet
+
+
+def emission_log_prob(X: torch.Tensor, means: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
+    """Log-densities of M points under each of K Gaussians (the HSMM emissions of eq. 1).
+
+    One triangular solve per Gaussian against all points at once, instead of broadcasting the
+    factors over the points as :func:`mvn_log_prob` would.
+
+    Shapes: X (M, n); means (..., K, n); scale_tril (..., K, n, n) → (..., M, K).
+    """
+    diff = (X.unsqueeze(-3) - means.unsqueeze(-2)).transpose(-1, -2)  # (..., K, n, M)
+    white = torch.linalg.solve_triangular(scale_tril, diff, upper=False)
+    half_logdet = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)  # (..., K)
+    n = X.shape[-1]
+    out = -0.5 * (white.pow(2).sum(-2) + n * math.log(2 * math.pi)) - half_logdet.unsqueeze(-1)
+    return out.transpose(-1, -2)
 
 
 class Gaussian(NamedTuple):

@@ -15,7 +15,8 @@ from torch import Tensor, nn
 
 from . import messages
 from .duration import gaussian_log_durations, warn_if_outside_support
-from .em import FitResult, Params, emission_log_prob, pack_demos, params_from_labels, run_em
+from .em import FitResult, Params, pack_demos, params_from_labels, run_em
+from .gaussian import emission_log_prob
 from .init import INIT_METHODS, initial_labels
 
 __all__ = ["HSMM"]

@@ -25,7 +25,7 @@ dropped, as in any scaled forward pass. Viterbi works in log space.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -113,7 +113,7 @@ def check_inputs(log_init, log_trans, log_dur, log_emit, lengths=None, validate=
     if log_emit.shape[-1] != K:
         raise ValueError(f"log_emit has shape {tuple(log_emit.shape)}; expected (..., T, {K})")
     if log_emit.shape[-2] < 1:
-        raise ValueError(f"log_emit has T = 0 time steps; expected T >= 1")
+        raise ValueError("log_emit has T = 0 time steps; expected T >= 1")
     diag = torch.diagonal(log_trans, dim1=-2, dim2=-1)
     if (diag != float("-inf")).any():
         raise ValueError("log_trans must have a -inf diagonal (an HSMM has no self-transitions); "

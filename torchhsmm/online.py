@@ -125,7 +125,7 @@ class Filter:
             raise ValueError(f"dims {list(dims)} are neither the filter's dims {list(self.dims)} "
                              f"nor its predict_dims {list(self.predict_dims)}")
         means, L, constant = self._emission[dims]
-        # the expression of em.emission_log_prob, with the log-determinant term computed once
+        # the expression of gaussian.emission_log_prob, with the log-determinant term computed once
         white = torch.linalg.solve_triangular(L, (y - means).unsqueeze(-1), upper=False)
         return -0.5 * (white.pow(2).sum((-2, -1)) + constant[0]) - constant[1]
 
@@ -242,7 +242,7 @@ class Filter:
         if constants is not None:
             self._constants.move_to_end(key)
             return constants
-        K, B = self.n_states, blk.size
+        K = self.n_states
         powers = ((log_factor - (log_factor[ref] + drift)).unsqueeze(-1) * blk.exponents).exp()
         g = powers[:, 1:]
         kern = F.pad(blk.dur * g, (0, 1))  # (K, B + 1): p(d) g^d for d = 1..B, then a zero slot

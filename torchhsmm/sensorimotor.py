@@ -8,7 +8,7 @@ Gaussian block per frame and one for the sensory data, regularised per group (eq
 
 from __future__ import annotations
 
-from typing import Dict, List, Mapping, Optional, Sequence, Union
+from typing import Dict, List, Mapping, Optional, Union
 
 import torch
 from torch import Tensor, nn
