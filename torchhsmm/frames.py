@@ -23,7 +23,8 @@ from typing import NamedTuple
 
 import torch
 
-from torchhsmm.gaussian import GaussianProduct, affine_transform, product
+from ._checks import check_batch_broadcast
+from .gaussian import GaussianProduct, affine_transform, product
 
 __all__ = ["Frames", "frame_gaussians_to_world", "lift_frames", "project", "to_world", "validate_frames"]
 
@@ -60,12 +61,7 @@ def validate_frames(A: torch.Tensor, b: torch.Tensor, *, max_cond: float | None 
         raise ValueError(
             f"b has shape {tuple(b.shape)}; expected (..., {n_frames}, {d}) to match A {tuple(A.shape)}"
         )
-    try:
-        torch.broadcast_shapes(A.shape[:-3], b.shape[:-2])
-    except RuntimeError:
-        raise ValueError(
-            f"A batch shape {tuple(A.shape[:-3])} does not broadcast with b batch shape {tuple(b.shape[:-2])}"
-        ) from None
+    check_batch_broadcast("A", A.shape[:-3], "b", b.shape[:-2])
     if not bool(torch.isfinite(A).all()):
         raise ValueError("A contains NaN or inf")
     if not bool(torch.isfinite(b).all()):

@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import torch
 
+from ._checks import check_batch_broadcast
+
 __all__ = [
     "Gaussian",
     "GaussianProduct",
@@ -95,13 +97,7 @@ def _check_loc_cov(loc: torch.Tensor, cov: torch.Tensor, loc_name: str = "loc", 
         )
     if cov.dtype != loc.dtype:
         raise TypeError(f"{cov_name} has dtype {cov.dtype}; expected {loc.dtype} like {loc_name}")
-    try:
-        torch.broadcast_shapes(loc.shape[:-1], cov.shape[:-2])
-    except RuntimeError:
-        raise ValueError(
-            f"{loc_name} batch shape {tuple(loc.shape[:-1])} does not broadcast with {cov_name} batch shape "
-            f"{tuple(cov.shape[:-2])}"
-        ) from None
+    check_batch_broadcast(loc_name, loc.shape[:-1], cov_name, cov.shape[:-2])
     return d
 
 

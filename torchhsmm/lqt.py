@@ -48,6 +48,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from ._checks import check_batch_broadcast
+
 __all__ = [
     "LQTGains",
     "LQTSolution",
@@ -194,13 +196,7 @@ def _tracking_weights(
                 f"targets has shape {tuple(targets.shape)}; expected (..., T, {' or '.join(map(str, allowed))}) "
                 f"with Q of shape {tuple(Q.shape)}"
             )
-        try:
-            torch.broadcast_shapes(targets.shape[:-2], Q.shape[:-3])
-        except RuntimeError:
-            raise ValueError(
-                f"targets batch shape {tuple(targets.shape[:-2])} does not broadcast with Q batch shape "
-                f"{tuple(Q.shape[:-3])}"
-            ) from None
+        check_batch_broadcast("targets", targets.shape[:-2], "Q", Q.shape[:-3])
         scale = Q.abs().amax()
         if not bool(((Q - Q.mT).abs() <= 1e-10 * scale).all()):
             raise ValueError("Q is not symmetric")
