@@ -214,9 +214,9 @@ def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Ten
     return Params(torch.stack(log_init), torch.stack(log_trans), torch.stack(dmean), torch.stack(dstd), means, scale_tril)
 
 
-def _padded_emissions(packed: PackedDemos, params: Params) -> Tensor:
-    flat = emission_log_prob(packed.X, params.means, params.scale_tril)  # (R, M, K)
-    return flat[..., packed.index, :]  # (R, N, Tmax, K); padding is ignored through lengths
+def _padded_emissions(packed: PackedDemos, means: Tensor, scale_tril: Tensor) -> Tensor:
+    """(R, N, Tmax, K) emission log-densities of every demo; padding is ignored through lengths."""
+    return emission_log_prob(packed.X, means, scale_tril)[..., packed.index, :]
 
 
 def _flat_weights(packed: PackedDemos, gamma: Tensor) -> Tensor:
@@ -282,7 +282,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Tens
             log_init, log_A, means, L = cur
         else:
             log_init, log_trans, dmean, dstd, means, L = cur
-        log_emit = emission_log_prob(X, means, L)[..., packed.index, :]
+        log_emit = _padded_emissions(packed, means, L)
         if hmm:
             post = hmm_forward_backward(log_init[:, None], log_A[:, None], log_emit, lengths=lengths_b.expand(len(active), -1))
         else:
@@ -351,7 +351,7 @@ def _count_from_viterbi(packed: PackedDemos, state, max_duration: int, min_std: 
     log_init, log_A, means, L = state
     R, K = log_init.shape
     dtype = means.dtype
-    log_emit = emission_log_prob(packed.X, means, L)[..., packed.index, :]
+    log_emit = _padded_emissions(packed, means, L)
     paths = hmm_viterbi(log_init[:, None], log_A[:, None], log_emit, lengths=packed.lengths.expand(R, -1)).path
     offdiag = ~torch.eye(K, dtype=torch.bool)
     default_mean = float(packed.lengths.double().mean()) / K

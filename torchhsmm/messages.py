@@ -554,13 +554,9 @@ def _hmm_safe(batch, lengths, log_init, log_trans, log_emit):
     pred = log_init.exp().expand(*batch, K)
     tables, log_c = [], []
     for t in range(T):
-        le = log_emit[..., t, :]
-        shift = (le + pred.log()).amax(-1, keepdim=True)
-        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-        a = pred * (le - shift).clamp(max=700.0).exp()
-        norm = a.sum(-1, keepdim=True)
-        a = a / torch.where(norm > 0, norm, torch.ones_like(norm))
-        lc = (shift + norm.log()).squeeze(-1)
+        # an HMM step is the HSMM's emission step on a table with a single residual time
+        a, _, lc = emit_step(pred.unsqueeze(-1), log_emit[..., t, :])
+        a = a.squeeze(-1)
         if lengths is not None and t > 0:
             live = t < lengths
             a = torch.where(live.unsqueeze(-1), a, tables[-1])
