@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+import warnings
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -46,3 +47,22 @@ def write_outputs(out: Path, metrics: dict, table: str, title: str) -> None:
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     (out / "results.md").write_text(f"# {title}\n\n{table}\n\n_torchhsmm {metrics['torchhsmm_version']}, "
                                     f"commit {metrics['git_commit']}_\n")
+
+
+def fit_collecting_notes(model, ys, **fit_kwargs):
+    """``model.fit(ys, **fit_kwargs)`` with EM's RuntimeWarnings returned as messages.
+
+    An experiment reports them in metrics.json (e.g. a waiting state, only ever seen cut by the end
+    of its demonstration, pushes its duration against Dmax) instead of stopping on them; other
+    warnings are re-issued. Returns (fit result, list of messages).
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = model.fit(ys, **fit_kwargs)
+    notes = []
+    for w in caught:
+        if issubclass(w.category, RuntimeWarning):
+            notes.append(str(w.message))
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return result, notes

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import sys
 import time
-import warnings
 from typing import NamedTuple
 
 import torch
@@ -53,7 +52,7 @@ from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import markdown_table, parser, write_outputs
+from ._common import fit_collecting_notes, markdown_table, parser, write_outputs
 
 NAME = "baxter_dressing"
 F64 = torch.float64
@@ -104,11 +103,13 @@ def main(argv=None) -> dict:
     ys = model.demo_observations(demos)
     # time bins (left-to-right) initialisation: k-means on this data splits the demos into
     # separate short paths (the over-fitting of Fig. 10) for most seeds
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        fit = model.fit(ys, reg=model.regularisation(0.01, 0.3), n_restarts=restarts, init="bins",
-                        generator=g, verbose=False)
-    fit_notes = _fit_notes(caught)
+    fit, fit_notes = fit_collecting_notes(model, ys, reg=model.regularisation(0.01, 0.3), n_restarts=restarts,
+                                          init="bins", generator=g, verbose=False)
+    # the expected note: the waiting state is only ever seen cut by the end of its demonstration
+    # (right-censored), so EM pushes its duration against max_duration whatever that bound is; the
+    # truncated table only drops the far tail of waiting, which the 3 s rollout never reaches
+    for note in fit_notes:
+        print(f"note from EM: {note}")
     phase = fit_phase(model, ys)
     policy = ReplanningPolicy(model, phase, dt=demos.dt, horizon=100, mode="sensory-constant",
                               observe="sensory", control_weight=CONTROL_WEIGHT)
@@ -162,24 +163,6 @@ def main(argv=None) -> dict:
 
 
 # --------------------------------------------------------------------------- set-up
-
-
-def _fit_notes(caught) -> list:
-    """EM's runtime warnings, kept as notes for metrics.json (other warnings are re-issued).
-
-    The expected one: the waiting state is only ever seen cut by the end of its demonstration
-    (right-censored), so its likelihood keeps rewarding longer durations and EM pushes its
-    duration against ``max_duration`` whatever that bound is (tried 300 and 400).  The truncated
-    table only drops the far tail of waiting, which the 3 s rollout never reaches.
-    """
-    notes = []
-    for w in caught:
-        if issubclass(w.category, RuntimeWarning):
-            notes.append(str(w.message))
-            print(f"note from EM: {w.message}")
-        else:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    return notes
 
 
 def _situation(task: DressingTask, hand: torch.Tensor) -> Situation:

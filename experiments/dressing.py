@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import sys
 import time
-import warnings
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -41,7 +40,7 @@ from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import markdown_table, parser, write_outputs
+from ._common import fit_collecting_notes, markdown_table, parser, write_outputs
 
 NAME = "dressing"
 VARIANTS = {
@@ -86,11 +85,9 @@ def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, se
     model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1] if sensory else 0,
                              cfg.max_duration, dtype=demos.x.dtype)
     ys = [model.demo_observations(demos)[n] for n in train]
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", RuntimeWarning)
-        model.fit(ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory), n_restarts=cfg.restarts,
-                  init=cfg.init, generator=g, verbose=False)
-    FIT_WARNINGS.extend(str(w.message) for w in caught if issubclass(w.category, RuntimeWarning))
+    _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
+                                    n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False)
+    FIT_WARNINGS.extend(notes)
     phase = fit_phase(model, ys, reg=cfg.reg_motor)
     return model, phase
 
