@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from torchhsmm.messages import filter_messages, forward_backward, viterbi
+from torchhsmm.messages import filter_messages, forward_backward, log_likelihood, viterbi
 
 F64 = torch.float64
 
@@ -310,3 +310,49 @@ def test_fast_and_masked_backward_agree(censored):
     torch.testing.assert_close(fast[0] * live, masked[0] * live, rtol=0, atol=1e-12)
     torch.testing.assert_close(fast[1], masked[1], rtol=0, atol=1e-12)
     torch.testing.assert_close(fast[2], masked[2], rtol=0, atol=1e-12)
+
+
+def _with_offdiag(K, off):
+    """A (..., K, K) log-transition matrix from free off-diagonal entries, -inf on the diagonal."""
+    eye = torch.eye(K, dtype=torch.bool)
+    full = off.new_full((*off.shape[:-1], K, K), float("-inf"))
+    return full.masked_scatter(~eye, off)
+
+
+@pytest.mark.parametrize("censored", [True, False])
+@pytest.mark.parametrize("with_lengths", [False, True])
+def test_log_likelihood_gradcheck(censored, with_lengths):
+    K, D, T = 3, 4, 7
+    log_init, log_trans, log_dur, log_emit = random_params(K, D, T, batch=(2,), seed=21)
+    off = log_trans[..., ~torch.eye(K, dtype=torch.bool)].reshape(2, K * (K - 1))
+    lengths = torch.tensor([7, 4]) if with_lengths else None
+
+    def f(init, off, dur, emit):
+        return log_likelihood(init, _with_offdiag(K, off), dur, emit, lengths=lengths, censored=censored)
+
+    inputs = [t.clone().requires_grad_(True) for t in (log_init, off, log_dur, log_emit)]
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("censored", [True, False])
+def test_log_likelihood_equals_unrolled_filter_gradient(censored):
+    """Value and gradient equal those of autograd through the unrolled filter, with broadcasting."""
+    K, D, T = 3, 5, 15
+    log_init, log_trans, log_dur, _ = random_params(K, D, T, batch=(2, 1), seed=4)
+    log_emit = torch.randn(2, 3, T, K, generator=torch.Generator().manual_seed(2), dtype=F64)
+    lengths = torch.tensor([[15, 9, 3], [1, 15, 11]])
+    off = log_trans[..., ~torch.eye(K, dtype=torch.bool)].reshape(2, 1, K * (K - 1))
+    grads = []
+    for fn in (log_likelihood, lambda *a, **k: filter_messages(*a, **k).log_likelihood):
+        inputs = [t.clone().requires_grad_(True) for t in (log_init, off, log_dur, log_emit)]
+        ll = fn(inputs[0], _with_offdiag(K, inputs[1]), inputs[2], inputs[3], lengths=lengths, censored=censored)
+        (ll * torch.arange(1.0, 7.0, dtype=F64).reshape(2, 3)).sum().backward()
+        grads.append((ll.detach(), *[t.grad for t in inputs]))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
+
+
+def test_log_likelihood_bad_input_names_the_argument():
+    log_init, log_trans, log_dur, log_emit = random_params(3, 4, 5)
+    with pytest.raises(ValueError, match="log_dur"):
+        log_likelihood(log_init, log_trans, log_dur[:2], log_emit)

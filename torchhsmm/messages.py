@@ -37,6 +37,7 @@ __all__ = [
     "filter_messages",
     "forward_backward",
     "viterbi",
+    "log_likelihood",
     "check_inputs",
     "emit_step",
     "propagate",
@@ -448,6 +449,59 @@ def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True,
             torch.where(active, torch.where(entered, back_e, cur_e - 1), cur_e),
         )
     return ViterbiResult(path, log_prob)
+
+
+def _sum_to(grad: Tensor, shape) -> Tensor:
+    """Reduce a broadcast gradient back to an input's shape."""
+    extra = grad.ndim - len(shape)
+    if extra:
+        grad = grad.sum(tuple(range(extra)))
+    keep = [i for i, n in enumerate(shape) if n == 1 and grad.shape[i] != 1]
+    return grad.sum(keep, keepdim=True) if keep else grad
+
+
+class _LogLikelihood(torch.autograd.Function):
+    """log p(y) whose backward is the E-step: one forward-backward, no stored graph."""
+
+    @staticmethod
+    def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
+        post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate)
+        ctx.shapes = (log_init.shape, log_trans.shape, log_dur.shape, log_emit.shape)
+        ctx.save_for_backward(post.state_marginals, post.expected_transitions, post.expected_durations)
+        return post.log_likelihood
+
+    @staticmethod
+    def backward(ctx, grad_ll):
+        gamma, xi, dur = ctx.saved_tensors
+        s_init, s_trans, s_dur, s_emit = ctx.shapes
+        g = grad_ll[..., None]
+        g2 = grad_ll[..., None, None]
+        grads = (
+            _sum_to(g * gamma[..., 0, :], s_init) if ctx.needs_input_grad[0] else None,
+            _sum_to(g2 * xi, s_trans) if ctx.needs_input_grad[1] else None,
+            _sum_to(g2 * dur, s_dur) if ctx.needs_input_grad[2] else None,
+            _sum_to(g2 * gamma, s_emit) if ctx.needs_input_grad[3] else None,
+        )
+        return (*grads, None, None, None)
+
+
+def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+    """Differentiable ``log p(y)`` of an explicit-duration HSMM at the cost of one forward-backward.
+
+    log p(y) = log Σ_paths Π (initial, transition, duration and emission factors) is multilinear
+    in the exponentiated parameters, so its gradient with respect to each log-parameter is that
+    factor's expected count under the posterior (Fisher's identity): the initial marginal
+    ``γ_0`` for ``log_init``, the expected switches for ``log_trans``, the expected segment
+    durations (a censored last segment spread over ``d ≥ ℓ``) for ``log_dur`` and the state
+    marginals for ``log_emit``. The backward pass therefore reuses :func:`forward_backward`'s
+    statistics instead of unrolling T steps of autograd (compare ``filter_messages``, which is
+    differentiable by unrolling and stores every step's graph). The gradient holds for
+    unnormalised parameters too; it is first order only (no double backward).
+
+    Shapes: as :func:`forward_backward`; returns (...,). A sequence with ``p(y) = 0`` gives
+    ``-inf`` and a zero gradient.
+    """
+    return _LogLikelihood.apply(log_init, log_trans, log_dur, log_emit, lengths, censored, validate)
 
 
 # ------------------------------------------------------------------ plain HMM (baseline procedure)
