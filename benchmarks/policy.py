@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 from _report import report  # benchmarks/ is on sys.path when a script runs
 
-from torchhsmm.datasets import synthetic_dressing
+from experiments.tasks.dressing import synthetic_dressing
 from torchhsmm.lqt import LQTSolver, feedback_control
 from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy

@@ -4,14 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import warnings
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Optional, Sequence
 
 import torchhsmm
+from torchhsmm.data import PBDLIB_ENV_VAR, pbdlib_data_dir
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def pbdlib_root() -> Optional[Path]:
+    """The pbdlib recordings for the experiments: ``$TORCHHSMM_PBDLIB_DATA`` if set, else
+    ``shared/data/pbdlib`` beside the checkout (the project's layout); None when absent."""
+    if os.environ.get(PBDLIB_ENV_VAR):
+        return pbdlib_data_dir()
+    return pbdlib_data_dir(REPO.parent / "shared" / "data" / "pbdlib")
 
 
 def parser(description: str, name: str) -> argparse.ArgumentParser:

@@ -13,7 +13,7 @@ Set-up (all in Baxter's ``base`` frame, which is the world frame):
 * start configuration ``Q0`` (gripper pointing down, in front of the robot, well inside the joint
   limits and away from singularities: smallest singular value of J_v ≈ 0.31 m/rad); the task's
   base frame sits at its end-effector position x0, so the demonstrations start where the arm does;
-* the synthetic dressing task of :func:`torchhsmm.datasets.synthetic_dressing` in 3-D, scaled to
+* the synthetic dressing task of :func:`experiments.tasks.dressing.synthetic_dressing` in 3-D, scaled to
   the arm's reach (``TASK``): the hand 15 cm forward and 15 cm below x0 (± 5 cm in each axis),
   the shoulder 15 cm forward and 15 cm above the hand; "waiting" hands 75 cm ahead of x0;
 * ``ArmPlant(mass=m)`` with m the mean eigenvalue of the operational-space inertia Λ(q0) (F = m u,
@@ -29,7 +29,7 @@ Set-up (all in Baxter's ``base`` frame, which is the world frame):
   filter observes the hand only (``observe="sensory"``), so the push does not change the planned
   state sequence: the yielding and the recovery are the LQT feedback's (eq. 16).
 
-The same-time error against :func:`~torchhsmm.datasets.dressing_ground_truth` mixes in timing
+The same-time error against :func:`~experiments.tasks.dressing.dressing_ground_truth` mixes in timing
 (the ground truth takes the mid-range phase durations, the policy its learned ones); the path
 error (distance from each ground-truth point to the nearest point of the path) does not.
 
@@ -47,7 +47,7 @@ import torch
 from robots.baxter import Baxter
 from robots.plant import ArmPlant
 from robots.sim import ArmSimulator
-from torchhsmm.datasets import DressingTask, dressing_ground_truth, synthetic_dressing
+from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM

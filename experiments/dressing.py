@@ -21,7 +21,7 @@ leave-one-out (mean ± std over demos, cm). For the waiting demonstrations the t
 far the robot travels from its start.
 
 Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz]``
-(``FILE.npz`` in the format of :mod:`torchhsmm.datasets`).
+(``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`).
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ from typing import Dict, List, Optional
 import torch
 from tqdm.auto import tqdm
 
-from torchhsmm.datasets import (DressingTask, Demos, dressing_ground_truth, load_demos_npz, load_pbdlib_test_wait,
-                                pbdlib_data_dir, synthetic_dressing)
+from torchhsmm.data import Demos, load_demos_npz, load_pbdlib_test_wait
 from torchhsmm.phase import fit_phase
-from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import fit_collecting_notes, markdown_table, parser, write_outputs
+from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_root, write_outputs
+from ._harness import leave_one_out, path_error_cm, reproduce as _reproduce, rmse_cm, stats, waiting_displacement_cm
+from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
 VARIANTS = {
@@ -93,26 +93,9 @@ def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, se
 
 
 def reproduce(model, phase, demos: Demos, n: int, mode: str, observe: str, cfg: Settings, n_ticks=None):
-    """Roll the policy out in the situation of demo n; returns the rollout and the positions per HSMM step."""
-    demo = demos.demo(n)
-    policy = ReplanningPolicy(model, phase, dt=demos.dt, horizon=cfg.horizon, mode=mode,
-                              control_weight=cfg.control_weight, observe=observe)
-    plant = PointMass(demo.x[0], dt=demos.dt / 5)
-    s0 = demo.s[0] if model.sensory_dim else None
-    ticks = demo.x.shape[0] if n_ticks is None else n_ticks
-    out = rollout(policy, plant, ticks, lambda t: s0, lambda t: (demo.A, demo.b), substeps=5)
-    return out, out.x[::5]
-
-
-def rmse_cm(x: torch.Tensor, ref: torch.Tensor) -> float:
-    """Time-aligned RMSE (the paper's metric): step t of the reproduction against step t of the demo."""
-    return 100 * float(((x - ref) ** 2).sum(-1).mean().sqrt())
-
-
-def path_error_cm(x: torch.Tensor, ref: torch.Tensor) -> float:
-    """Timing-free spatial error: mean distance of each path's points to the other path (symmetric)."""
-    d = torch.cdist(x, ref)
-    return 100 * float(0.5 * (d.min(1).values.mean() + d.min(0).values.mean()))
+    """The harness's reproduction with this data set's policy settings."""
+    return _reproduce(model, phase, demos, n, mode=mode, observe=observe, horizon=cfg.horizon,
+                      control_weight=cfg.control_weight, n_ticks=n_ticks)
 
 
 def evaluate(demos: Demos, cfg: Settings, seed: int, loo: Optional[List[int]] = None, label: str = "",
@@ -140,22 +123,20 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, loo: Optional[List[int]] = 
             x = reproduce(model, phase, demos, n, mode, observe, cfg)[1]
             train_err.append(rmse_cm(x, demos.demo(n).x))
             train_path.append(path_error_cm(x, demos.demo(n).x))
-        wait_disp = []
-        for n in waiting:
-            _, x = reproduce(model, phase, demos, n, mode, observe, cfg)
-            wait_disp.append(100 * float((x - x[0]).norm(dim=-1).max()))
+        wait_disp = [waiting_displacement_cm(reproduce(model, phase, demos, n, mode, observe, cfg)[1])
+                     for n in waiting]
         bar.update(1)
-        test_err, test_path = [], []
-        for n in loo:
-            held_out = [m for m in pool if m != n]
-            m_loo, ph_loo = fit_variant(demos, held_out, sensory, cfg, seed)
-            x = reproduce(m_loo, ph_loo, demos, n, mode, observe, cfg)[1]
-            test_err.append(rmse_cm(x, demos.demo(n).x))
-            test_path.append(path_error_cm(x, demos.demo(n).x))
-            bar.update(1)
+
+        def score(fitted_fold, n):
+            x = reproduce(*fitted_fold, demos, n, mode, observe, cfg)[1]
+            return rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x)
+
+        scores = leave_one_out(pool, loo, lambda train: fit_variant(demos, train, sensory, cfg, seed), score,
+                               progress=lambda: bar.update(1))
+        test_err, test_path = [e for e, _ in scores], [p for _, p in scores]
         results[name] = {
-            "train": _stats(train_err), "test": _stats(test_err),
-            "path_train": _stats(train_path), "path_test": _stats(test_path),
+            "train": stats(train_err), "test": stats(test_err),
+            "path_train": stats(train_path), "path_test": stats(test_path),
             "train_per_demo": train_err, "test_per_demo": test_err,
             "waiting_displacement_cm": max(wait_disp) if wait_disp else None,
             "waiting_displacement_per_demo": wait_disp,
@@ -174,11 +155,6 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, loo: Optional[List[int]] = 
     }
 
 
-def _stats(values: List[float]) -> dict:
-    t = torch.tensor(values, dtype=torch.float64)
-    return {"mean": float(t.mean()), "std": float(t.std(unbiased=False)) if len(values) > 1 else 0.0}
-
-
 def timing_floor_cm(demos: Demos, task: DressingTask) -> dict:
     """RMSE of the noise-free path at the mean pace against each dressing demo (same hand).
 
@@ -194,7 +170,7 @@ def timing_floor_cm(demos: Demos, task: DressingTask) -> dict:
         T = max(truth.shape[0], demo.x.shape[0])
         pad = lambda x: torch.cat([x, x[-1:].expand(T - x.shape[0], -1)])  # hold the last point
         errs.append(rmse_cm(pad(truth), pad(demo.x)))
-    return _stats(errs)
+    return stats(errs)
 
 
 def table(res: dict, paper: bool) -> str:
@@ -225,7 +201,7 @@ def synthetic_task(quick: bool) -> DressingTask:
 
 def main(argv=None) -> dict:
     p = parser(__doc__.splitlines()[0], NAME)
-    p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.datasets)")
+    p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.data.npz)")
     args = p.parse_args(argv)
     t0 = time.time()
     FIT_WARNINGS.clear()
@@ -258,7 +234,7 @@ def main(argv=None) -> dict:
     _figures(demos, models, cfg, args.out)
 
     # the recorded pbdlib demos, same pipeline
-    root = pbdlib_data_dir()
+    root = pbdlib_root()
     if args.demos is None:
         if root is None:
             reason = ("pbdlib recordings not found (set TORCHHSMM_PBDLIB_DATA to the folder holding HMR/ "
@@ -266,7 +242,7 @@ def main(argv=None) -> dict:
             print(f"\nskipped the recorded demos: {reason}")
             metrics["pbdlib_test_wait"] = {"skipped": reason}
         else:
-            rec = load_pbdlib_test_wait()
+            rec = load_pbdlib_test_wait(root)
             rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
                                restarts=3 if quick else 10, control_weight=1e-3, horizon=40)
             rec_res = evaluate(rec, rec_cfg, args.seed, loo=[0, 1] if quick else None, label="pbdlib")

@@ -7,7 +7,7 @@ import warnings
 import pytest
 import torch
 
-from torchhsmm.datasets import synthetic_dressing
+from experiments.tasks.dressing import synthetic_dressing
 from torchhsmm.frames import frame_gaussians_to_world
 from torchhsmm.lqt import LQTSolver, tracking_reference
 from torchhsmm.online import Filter

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from torchhsmm.datasets import synthetic_dressing
+from experiments.tasks.dressing import synthetic_dressing
 from torchhsmm.hsmm import HSMM
 from torchhsmm.sensorimotor import SensorimotorHSMM
 

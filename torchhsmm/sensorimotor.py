@@ -92,7 +92,7 @@ class SensorimotorHSMM(nn.Module):
         return xi
 
     def demo_observations(self, demos) -> List[Tensor]:
-        """Unpadded observation sequences of a :class:`torchhsmm.datasets.Demos`."""
+        """Unpadded observation sequences of a :class:`torchhsmm.data.Demos`."""
         out = []
         for n in range(demos.n_demos):
             demo = demos.demo(n)
