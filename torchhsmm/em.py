@@ -28,8 +28,8 @@ from .duration import duration_moments, gaussian_log_durations
 from .gaussian import emission_log_prob
 from .messages import forward_backward, hmm_forward_backward, hmm_viterbi
 
-__all__ = ["Params", "FitResult", "PackedDemos", "pack_demos", "gaussian_m_step", "run_em",
-           "params_from_labels"]
+__all__ = ["Params", "FitResult", "PackedDemos", "Stats", "pack_demos", "gaussian_stats", "tikhonov_covariance",
+           "gaussian_m_step", "e_step", "summarise", "m_step", "run_em", "params_from_labels"]
 
 
 class Params(NamedTuple):
@@ -60,6 +60,8 @@ class FitResult(NamedTuple):
         log-likelihood fell by more than rounding at some iteration (possible with eq. 19's
         regularisation or a re-seeded state, which make the M-step inexact).
     params: :class:`Params` of every restart, leading dimension R.
+    log_prior: (R,) final log-prior of each restart under MAP-EM (``fit(prior=...)``), else None;
+        then ``best`` maximises log-likelihood + log-prior and ``history`` holds that objective.
     """
 
     best: int
@@ -69,6 +71,7 @@ class FitResult(NamedTuple):
     converged: Tensor
     decreased: Tensor
     params: Params
+    log_prior: Optional[Tensor] = None
 
 
 class PackedDemos(NamedTuple):
@@ -95,12 +98,11 @@ def pack_demos(demos: Sequence[Tensor]) -> PackedDemos:
     return PackedDemos(X, lengths, index, valid)
 
 
-def gaussian_m_step(X: Tensor, weights: Tensor, reg_var: Tensor, block_mask: Optional[Tensor]):
-    """Weighted means and covariances with the Tikhonov term of eq. (19).
+def gaussian_stats(X: Tensor, weights: Tensor):
+    """Weighted sufficient statistics of the emissions (the Gaussian part of the E-step summary).
 
-    Shapes: X (M, n); weights (..., K, M); reg_var (n,) = σ_g² per dimension;
-    block_mask (n, n) bool keeping the within-group blocks, or None for full covariances.
-    Returns means (..., K, n), covariances (..., K, n, n), total weights (..., K).
+    Shapes: X (M, n); weights (..., K, M). Returns total weights N_k (..., K), weighted means
+    x̄_k (..., K, n) and weighted covariances S_k / N_k (..., K, n, n) (full, unregularised).
     """
     Nk = weights.sum(-1)
     safe = Nk.clamp_min(torch.finfo(X.dtype).tiny).unsqueeze(-1)
@@ -108,10 +110,25 @@ def gaussian_m_step(X: Tensor, weights: Tensor, reg_var: Tensor, block_mask: Opt
     diff = X - means.unsqueeze(-2)  # (..., K, M, n)
     cov = (diff * weights.unsqueeze(-1)).transpose(-1, -2) @ diff / safe.unsqueeze(-1)
     cov = 0.5 * (cov + cov.transpose(-1, -2))
+    return Nk, means, cov
+
+
+def tikhonov_covariance(cov: Tensor, reg_var: Tensor, block_mask: Optional[Tensor]) -> Tensor:
+    """Eq. (19): ``Σ ← S/N_k + σ_g² I``, restricted to the within-group blocks (block_mask (n, n)) if given."""
     if block_mask is not None:
         cov = cov * block_mask
-    cov = cov + torch.diag_embed(reg_var.expand_as(means))
-    return means, cov, Nk
+    return cov + torch.diag_embed(reg_var.expand(cov.shape[:-1]))
+
+
+def gaussian_m_step(X: Tensor, weights: Tensor, reg_var: Tensor, block_mask: Optional[Tensor]):
+    """Weighted means and covariances with the Tikhonov term of eq. (19).
+
+    Shapes: X (M, n); weights (..., K, M); reg_var (n,) = σ_g² per dimension;
+    block_mask (n, n) bool keeping the within-group blocks, or None for full covariances.
+    Returns means (..., K, n), covariances (..., K, n, n), total weights (..., K).
+    """
+    Nk, means, cov = gaussian_stats(X, weights)
+    return means, tikhonov_covariance(cov, reg_var, block_mask), Nk
 
 
 def _cholesky(cov: Tensor, what: str) -> Tensor:
@@ -232,7 +249,7 @@ def _reseed_collapsed(X, means, cov, Nk, threshold, generator, global_cov, resta
     idx = collapsed.nonzero().tolist()
     named = [(int(restarts[r]), k) for r, k in idx]
     warnings.warn(f"{len(idx)} state(s) lost their weight, as (restart, state): {named[:5]}; "
-                  "re-seeded at random data points", RuntimeWarning, stacklevel=4)
+                  "re-seeded at random data points", RuntimeWarning, stacklevel=6)
     picks = torch.randint(X.shape[0], (len(idx),), generator=generator)
     means = means.clone()
     cov = cov.clone()
@@ -242,12 +259,90 @@ def _reseed_collapsed(X, means, cov, Nk, threshold, generator, global_cov, resta
     return means, cov, collapsed
 
 
-def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Tensor, block_mask, max_iter: int,
+class Stats(NamedTuple):
+    """Expected sufficient statistics of one E-step, summed over demos (pomegranate's ``summarize``).
+
+    Every field carries the leading (restart) dimension R.
+    log_likelihood (R,) total log p(demos); weight (R, K) N_k = Σ_t γ_tk; mean (R, K, n) weighted
+    means x̄_k; cov (R, K, n, n) weighted covariances S_k / N_k (full, unregularised); init (R, K)
+    expected first states; trans (R, K, K) expected switches (from, to); durations (R, K, Dmax)
+    expected segment counts per duration, or None for the HMM procedure.
+    """
+
+    log_likelihood: Tensor
+    weight: Tensor
+    mean: Tensor
+    cov: Tensor
+    init: Tensor
+    trans: Tensor
+    durations: Optional[Tensor]
+
+    def index(self, idx) -> "Stats":
+        return Stats(*(None if p is None else p[idx] for p in self))
+
+
+def _posterior(packed: PackedDemos, params: Params, max_duration: int, censored: bool):
+    log_emit = _padded_emissions(packed, params.means, params.scale_tril)
+    log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
+    R = params.log_init.shape[0]
+    return forward_backward(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
+                            lengths=packed.lengths.expand(R, -1), censored=censored)
+
+
+def summarise(packed: PackedDemos, post) -> Stats:
+    """:class:`Stats` from a batched (R, N, ...) posterior of every demo."""
+    gamma = post.state_marginals
+    Nk, mean, cov = gaussian_stats(packed.X, _flat_weights(packed, gamma))
+    durations = getattr(post, "expected_durations", None)
+    return Stats(post.log_likelihood.sum(-1), Nk, mean, cov, gamma[:, :, 0, :].sum(1),
+                 post.expected_transitions.sum(1), None if durations is None else durations.sum(1))
+
+
+def e_step(packed: PackedDemos, params: Params, max_duration: int, censored: bool = True) -> Stats:
+    """E-step of HSMM EM for every restart of ``params`` (leading dimension R): one forward-backward."""
+    return summarise(packed, _posterior(packed, params, max_duration, censored))
+
+
+def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_mask: Optional[Tensor] = None,
+           min_dur_std: float = 1.0, prior=None, reseed=None) -> Params:
+    """M-step of HSMM EM from :class:`Stats` (pomegranate's ``from_summaries``, dynamax's ``m_step``).
+
+    Either the Tikhonov term of eq. (19) (``reg_var`` (n,) σ_g² per dimension, ``block_mask``)
+    or a conjugate prior (``prior``, a :class:`torchhsmm.bayes.HSMMPrior`: the MAP update). ``prev``
+    (R restarts) supplies what the statistics cannot decide: the transition row of a state that was
+    never left and the duration of a state never visited (Tikhonov only; a prior decides those by its
+    mode). ``reseed(means, cov, N_k) -> (means, cov)`` may replace collapsed states (Tikhonov only).
+    """
+    if prior is not None:
+        if reg_var is not None:
+            raise ValueError("m_step takes either reg_var (eq. 19) or prior, not both")
+        return prior.map_update(stats, prev)
+    K = stats.weight.shape[-1]
+    cov = tikhonov_covariance(stats.cov, reg_var, block_mask)
+    means = stats.mean
+    if reseed is not None:
+        means, cov = reseed(means, cov, stats.weight)
+    L = _cholesky(cov, "M-step")
+    log_init = (stats.init / stats.init.sum(-1, keepdim=True)).log()
+    log_trans = _row_log_normalise(stats.trans, prev.log_trans)
+    if stats.durations is None:  # HMM with self-loops: prev carries the (stay-including) matrix
+        return Params(log_init, log_trans, prev.dur_mean, prev.dur_std, means, L)
+    log_trans = log_trans.masked_fill(torch.eye(K, dtype=torch.bool), float("-inf"))
+    dmean, dstd, seg = duration_moments(stats.durations, min_dur_std)
+    # a state that was never visited keeps its duration (nothing to learn it from)
+    dmean = torch.where(seg > 0, dmean, prev.dur_mean)
+    dstd = torch.where(seg > 0, dstd, prev.dur_std)
+    return Params(log_init, log_trans, dmean, dstd, means, L)
+
+
+def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Optional[Tensor], block_mask, max_iter: int,
            tol: float, generator: torch.Generator, procedure: str = "hsmm", min_dur_std: float = 1.0,
-           censored: bool = True, verbose: bool = True) -> FitResult:
+           censored: bool = True, verbose: bool = True, prior=None) -> FitResult:
     """EM over all restarts at once; converged restarts leave the batch.
 
-    Convergence: ``|ΔL| ≤ tol · |L|`` for the mean log-likelihood per point L (relative tolerance).
+    With ``prior`` (HSMM procedure only) this is MAP-EM: the M-step is the prior's MAP update, no
+    state is re-seeded, and the objective recorded in ``history`` is (log-likelihood + log-prior)
+    per point. Convergence: ``|ΔL| ≤ tol · |L|`` for that objective per point L (relative tolerance).
     """
     from tqdm.auto import tqdm
 
@@ -255,17 +350,20 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Tens
     R, K = params.log_init.shape
     M = X.shape[0]
     dtype = X.dtype
-    _, g_cov, _ = gaussian_m_step(X, torch.ones(1, 1, M, dtype=dtype), reg_var, block_mask)
-    g_cov = g_cov[0, 0]
-    collapse_threshold = 1e-6 * M / K + torch.finfo(dtype).eps
     hmm = procedure == "hmm-then-count"
+    if prior is not None and hmm:
+        raise ValueError("prior works with procedure='hsmm' only; got procedure='hmm-then-count'")
+    if prior is None:
+        _, g_cov, _ = gaussian_m_step(X, torch.ones(1, 1, M, dtype=dtype), reg_var, block_mask)
+        g_cov = g_cov[0, 0]
+        collapse_threshold = 1e-6 * M / K + torch.finfo(dtype).eps
     if hmm:
         # HMM with self-loops: expected stay probability from the initial mean durations
         stay = (1.0 - 1.0 / params.dur_mean.clamp_min(1.0 + 1e-6)).log()
         leave = (1.0 - stay.exp()).log()
         log_A = (params.log_trans + leave.unsqueeze(-1)).clone()
         log_A.diagonal(dim1=-2, dim2=-1).copy_(stay)
-        state = [params.log_init, log_A, params.means, params.scale_tril]
+        state = [params.log_init, log_A, params.dur_mean, params.dur_std, params.means, params.scale_tril]
     else:
         state = list(params)
     history: List[List[float]] = [[] for _ in range(R)]
@@ -273,29 +371,27 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Tens
     decreased = torch.zeros(R, dtype=torch.bool)
     n_iter = torch.zeros(R, dtype=torch.long)
     final_ll = torch.full((R,), float("-inf"), dtype=dtype)
+    final_lp = torch.zeros(R, dtype=dtype)
     active = torch.arange(R)
     bar = tqdm(total=max_iter, desc=f"EM ({procedure}, {R} restarts)", disable=not verbose, leave=False)
     lengths_b = lengths.expand(1, -1)
     for it in range(max_iter):
-        cur = [p[active] for p in state]
+        cur = Params(*(p[active] for p in state))
         if hmm:
-            log_init, log_A, means, L = cur
+            log_emit = _padded_emissions(packed, cur.means, cur.scale_tril)
+            post = hmm_forward_backward(cur.log_init[:, None], cur.log_trans[:, None], log_emit,
+                                        lengths=lengths_b.expand(len(active), -1))
         else:
-            log_init, log_trans, dmean, dstd, means, L = cur
-        log_emit = _padded_emissions(packed, means, L)
-        if hmm:
-            post = hmm_forward_backward(log_init[:, None], log_A[:, None], log_emit, lengths=lengths_b.expand(len(active), -1))
-        else:
-            log_dur = gaussian_log_durations(dmean, dstd, max_duration)
-            post = forward_backward(log_init[:, None], log_trans[:, None], log_dur[:, None], log_emit,
-                                    lengths=lengths_b.expand(len(active), -1), censored=censored)
+            post = _posterior(packed, cur, max_duration, censored)
         ll = post.log_likelihood.sum(-1)
         if not torch.isfinite(ll).all():
             raise ValueError("the data has zero likelihood under the current parameters (a demo longer than "
                              f"max_duration × n_states allows?); got log-likelihood {ll.tolist()}")
+        lp = prior.log_prob(cur) if prior is not None else torch.zeros_like(ll)
+        objective = ll + lp
         done = torch.zeros(len(active), dtype=torch.bool)
         for i, r in enumerate(active.tolist()):
-            value = ll[i].item() / M
+            value = objective[i].item() / M
             if history[r]:
                 prev = history[r][-1]
                 delta = value - prev
@@ -305,6 +401,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Tens
                     done[i] = True
             history[r].append(value)
             final_ll[r] = ll[i]
+            final_lp[r] = lp[i]
             n_iter[r] = it + 1
         converged[active[done]] = True
         bar.update(1)
@@ -314,36 +411,27 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Tens
             break
         # ---- M-step for the restarts still running
         sel = keep.nonzero().flatten()
-        gamma = post.state_marginals[sel]
-        w = _flat_weights(packed, gamma)
         rows = active[sel]
-        means_new, cov, Nk = gaussian_m_step(X, w, reg_var, block_mask)
-        means_new, cov, _ = _reseed_collapsed(X, means_new, cov, Nk, collapse_threshold, generator, g_cov, rows)
-        L_new = _cholesky(cov, "M-step")
-        init_counts = gamma[:, :, 0, :].sum(1)
-        log_init_new = (init_counts / init_counts.sum(-1, keepdim=True)).log()
-        trans_counts = post.expected_transitions[sel].sum(1)
-        if hmm:
-            log_A_new = _row_log_normalise(trans_counts, state[1][rows])
-            for p, v in zip(state, (log_init_new, log_A_new, means_new, L_new)):
-                p[rows] = v
+        stats = summarise(packed, type(post)(*(p[sel] for p in post)))
+        if prior is not None:
+            new = m_step(stats, cur.index(sel), prior=prior)
         else:
-            log_trans_new = _row_log_normalise(trans_counts, state[1][rows]).masked_fill(
-                torch.eye(K, dtype=torch.bool), float("-inf"))
-            dmean_new, dstd_new, seg = duration_moments(post.expected_durations[sel].sum(1), min_dur_std)
-            # a state that was never visited keeps its duration (nothing to learn it from)
-            dmean_new = torch.where(seg > 0, dmean_new, state[2][rows])
-            dstd_new = torch.where(seg > 0, dstd_new, state[3][rows])
-            for p, v in zip(state, (log_init_new, log_trans_new, dmean_new, dstd_new, means_new, L_new)):
-                p[rows] = v
+            def reseed(means, cov, Nk):
+                means, cov, _ = _reseed_collapsed(X, means, cov, Nk, collapse_threshold, generator, g_cov, rows)
+                return means, cov
+            new = m_step(stats, cur.index(sel), reg_var, block_mask, min_dur_std, reseed=reseed)
+        for p, v in zip(state, new):
+            p[rows] = v
         active = active[sel]
     bar.close()
 
     if hmm:
-        state = _count_from_viterbi(packed, state, max_duration, min_dur_std)
+        state = _count_from_viterbi(packed, [state[0], state[1], state[4], state[5]], max_duration, min_dur_std)
     result_params = Params(*state)
-    best = int(final_ll.argmax())
-    return FitResult(best, final_ll, history, n_iter, converged, decreased, result_params)
+    score = final_ll + final_lp
+    best = int(score.argmax())
+    return FitResult(best, final_ll, history, n_iter, converged, decreased, result_params,
+                     final_lp if prior is not None else None)
 
 
 def _count_from_viterbi(packed: PackedDemos, state, max_duration: int, min_std: float):
