@@ -197,18 +197,24 @@ def _moments_from_runs(durs, cut, default_mean: float, min_std: float, dtype):
     return torch.stack(mean), torch.stack(std)
 
 
-def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Tensor, block_mask, min_std: float) -> Params:
+def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Optional[Tensor], block_mask,
+                       min_std: float, prior=None) -> Params:
     """Initial parameters of every restart from hard labels (R, M).
 
-    Emissions from the labelled points (M-step with one-hot weights), durations and
+    Emissions from the labelled points (M-step with one-hot weights: eq. 19 with ``reg_var``, or
+    the MAP update of ``prior``, whose mode also fills an empty cluster), durations and
     transitions from the label runs of each demo, with one pseudo-count per off-diagonal entry.
     """
     X, lengths = packed.X, packed.lengths
     dtype = X.dtype
     R = labels.shape[0]
     onehot = torch.nn.functional.one_hot(labels, K).to(dtype).transpose(-1, -2)  # (R, K, M)
-    means, cov, Nk = gaussian_m_step(X, onehot, reg_var, block_mask)
-    empty = Nk == 0
+    if prior is not None:
+        means, cov = prior.emission_map(*gaussian_stats(X, onehot))
+        empty = torch.zeros(1, dtype=torch.bool)
+    else:
+        means, cov, Nk = gaussian_m_step(X, onehot, reg_var, block_mask)
+        empty = Nk == 0
     if empty.any():
         # an empty cluster starts from the whole data set
         g_mean, g_cov, _ = gaussian_m_step(X, torch.ones(1, 1, X.shape[0], dtype=dtype), reg_var, block_mask)
@@ -228,7 +234,9 @@ def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Ten
         trans = trans + offdiag.to(dtype)
         log_trans.append(_row_log_normalise(trans * offdiag, _offdiag_uniform(K, (), dtype)).masked_fill(~offdiag, float("-inf")))
         log_init.append(((first + 1) / (first + 1).sum()).log())
-    return Params(torch.stack(log_init), torch.stack(log_trans), torch.stack(dmean), torch.stack(dstd), means, scale_tril)
+    params = Params(torch.stack(log_init), torch.stack(log_trans), torch.stack(dmean), torch.stack(dstd), means,
+                    scale_tril)
+    return prior.apply_masks(params) if prior is not None else params
 
 
 def _padded_emissions(packed: PackedDemos, means: Tensor, scale_tril: Tensor) -> Tensor:

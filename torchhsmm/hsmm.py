@@ -267,10 +267,10 @@ class HSMM(nn.Module):
             out.append(d.to(self.means.dtype))
         return out
 
-    def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping] = 1e-3,
+    def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
             max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
             procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True) -> FitResult:
+            verbose: bool = True, prior=None) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
 
         Args:
@@ -279,13 +279,17 @@ class HSMM(nn.Module):
             n_restarts: initialisations run together as one batch.
             init: "kmeans", "bins" (left-to-right, equal time bins) or "random".
             reg: σ of the Tikhonov term Σ += σ² I (eq. 19), a standard deviation in data units:
-                one float for every dimension or a dict group → σ.
+                one float for every dimension or a dict group → σ; 1e-3 when neither ``reg`` nor
+                ``prior`` is given.
             max_iter, tol: EM stops when the mean log-likelihood per point changes by at most
                 ``tol`` relative.
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
             min_duration_std: floor of the duration standard deviation, in steps.
             censored: the last segment of each demo is right-censored (cut by the recording).
             verbose: progress bar over EM iterations.
+            prior: a :class:`torchhsmm.bayes.HSMMPrior` in place of ``reg``: MAP-EM with conjugate
+                priors (the objective in ``history`` is log-likelihood + log-prior per point; no
+                state is re-seeded and ``min_duration_std`` is replaced by the duration prior).
 
         Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the best.
         """
@@ -299,16 +303,32 @@ class HSMM(nn.Module):
             raise ValueError(f"procedure must be one of {PROCEDURES}; got {procedure!r}")
         if not (isinstance(tol, (int, float)) and tol > 0):
             raise ValueError(f"tol must be a positive float; got {tol!r}")
-        reg_var = self._reg_variance(reg)
+        if prior is not None:
+            if reg is not None:
+                raise ValueError("give either reg (eq. 19) or prior, not both; got reg and prior")
+            from .bayes.prior import HSMMPrior
+
+            if not isinstance(prior, HSMMPrior):
+                raise TypeError(f"prior must be a torchhsmm.bayes.HSMMPrior; got {type(prior).__name__}")
+            prior.check(self)
+            if not prior.proper:
+                raise ValueError("prior must be proper for MAP-EM (its log-density is the objective); see HSMMPrior.proper")
+            if procedure != "hsmm":
+                raise ValueError(f"prior works with procedure='hsmm' only; got procedure={procedure!r}")
+            reg_var = None
+        else:
+            reg_var = self._reg_variance(1e-3 if reg is None else reg)
         if generator is None:
             generator = torch.Generator().manual_seed(0)
         packed = pack_demos(demos)
         if packed.X.shape[0] < self.n_states:
             raise ValueError(f"demos hold {packed.X.shape[0]} points in all; need at least n_states = {self.n_states}")
         labels = initial_labels(init, packed.X, packed.lengths.tolist(), self.n_states, n_restarts, generator)
-        start = params_from_labels(packed, labels, self.n_states, reg_var, self.block_mask(), min_duration_std)
+        start = params_from_labels(packed, labels, self.n_states, reg_var, self.block_mask(), min_duration_std,
+                                   prior=prior)
         result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
-                        procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose)
+                        procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose,
+                        prior=prior)
         self.set_params(result.params.index(result.best))
         warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration)
         return result
