@@ -118,7 +118,9 @@ def _dirichlet_log_prob(p: Tensor, alpha: Tensor, mask: Tensor) -> Tensor:
     """Dirichlet(α) log-density of p over the entries in mask (last dim); 0 for < 2 free entries."""
     a = torch.where(mask, alpha, torch.zeros_like(alpha))
     norm = torch.lgamma(a.sum(-1)) - torch.where(mask, torch.lgamma(alpha), torch.zeros_like(alpha)).sum(-1)
-    value = norm + torch.where(mask, torch.xlogy(alpha - 1, p), torch.zeros_like(p)).sum(-1)
+    # entries outside the mask are 0 by construction; keep them out of xlogy (and of its gradient)
+    value = norm + torch.where(mask, torch.xlogy(alpha - 1, torch.where(mask, p, torch.ones_like(p))),
+                               torch.zeros_like(p)).sum(-1)
     return torch.where(mask.sum(-1) >= 2, value, torch.zeros_like(value))
 
 
@@ -181,7 +183,7 @@ class HSMMPrior:
                                                 skip_diagonal=True)
         self.dur_loc = self._vector(dur_loc, "dur_loc", (K,))
         self.dur_kappa = self._vector(dur_kappa, "dur_kappa", (K,), low=0.0)
-        self.dur_shape = self._vector(dur_shape, "dur_shape", (K,), low=0.0)
+        self.dur_shape = self._vector(dur_shape, "dur_shape", (K,), low=-1.5)
         self.dur_rate = self._vector(dur_rate, "dur_rate", (K,), low=0.0)
         self.init_mask = self._mask(init_mask, "init_mask", (K,))
         off = ~torch.eye(K, dtype=torch.bool)
@@ -317,7 +319,10 @@ class HSMMPrior:
             m0, kappa, df, psi = self.niw[name]
             d = len(dims)
             idx = torch.tensor(dims)
-            Lg = torch.linalg.cholesky(cov[..., idx[:, None], idx[None, :]])
+            if dims == list(range(self.n_dims)):
+                Lg = params.scale_tril
+            else:
+                Lg = torch.linalg.cholesky(cov[..., idx[:, None], idx[None, :]])
             mu = params.means[..., idx]
             lp = (inverse_wishart_log_prob(Lg, psi, df) - 0.5 * d * math.log(2 * math.pi)
                   + 0.5 * d * torch.log(kappa) - 0.5 * _logdet(Lg) - 0.5 * kappa * _mvn_quad(Lg, mu - m0))

@@ -1,0 +1,271 @@
+"""The Bayesian variant: eq. 19 as a prior, MAP-EM with conjugate priors, the Pyro model."""
+
+import math
+
+import pytest
+import torch
+
+from experiments._priors_task import heldout_per_point, ring_model, sample_set
+from torchhsmm.bayes import NIW, HSMMPrior, prior_from_sigmas, tikhonov_prior, weak_prior
+from torchhsmm.em import Params, e_step, m_step, pack_demos, params_from_labels
+from torchhsmm.hsmm import HSMM
+from torchhsmm.init import initial_labels
+
+from test_hsmm import left_to_right_model, sample_demos
+
+F64 = torch.float64
+
+
+def start_params(model, demos, n_restarts=1, seed=0, reg=0.1):
+    packed = pack_demos(demos)
+    g = torch.Generator().manual_seed(seed)
+    labels = initial_labels("kmeans", packed.X, packed.lengths.tolist(), model.n_states, n_restarts, g)
+    reg_var = torch.full((model.n_dims,), reg ** 2, dtype=F64)
+    return packed, params_from_labels(packed, labels, model.n_states, reg_var, model.block_mask(), 1.0)
+
+
+def grouped_case():
+    g = torch.Generator().manual_seed(0)
+    demos = [torch.randn(40, 4, generator=g, dtype=F64) @ torch.randn(4, 4, generator=g, dtype=F64) for _ in range(3)]
+    return demos
+
+
+# ---------------------------------------------------------------------- §1 eq. 19 as a prior
+
+
+@pytest.mark.parametrize("covariance", ["block", "full"])
+def test_tikhonov_is_the_map_update_of_an_nk_dependent_improper_niw(covariance):
+    demos = grouped_case()
+    model = HSMM(3, 4, 30, groups={"a": [0, 1], "b": [2, 3]}, covariance=covariance)
+    packed, params = start_params(model, demos)
+    stats = e_step(packed, params, model.max_duration)
+    reg_var = torch.tensor([0.1, 0.1, 0.5, 0.5], dtype=F64) ** 2
+    tik = m_step(stats, params, reg_var, model.block_mask())
+    prior = tikhonov_prior(model, reg_var, stats.weight[0])
+    means, cov = prior.emission_map(stats.weight, stats.mean, stats.cov)
+    torch.testing.assert_close(means, tik.means, atol=1e-12, rtol=0)
+    torch.testing.assert_close(cov, tik.scale_tril @ tik.scale_tril.transpose(-1, -2), atol=1e-12, rtol=0)
+    assert not prior.proper
+
+
+# ---------------------------------------------------------------------- §2 MAP-EM
+
+
+def small_case(K=2):
+    true = left_to_right_model(K=K)
+    demos = sample_demos(true, n=3, T=60)
+    model = HSMM(K, 2, 60)
+    packed, params = start_params(model, demos)
+    return model, demos, packed, params
+
+
+def test_map_m_step_equals_a_brute_force_maximiser():
+    model, demos, packed, params = small_case(K=3)
+    prior = weak_prior(model, demos)
+    stats = e_step(packed, params, model.max_duration).index(0)
+    K, n = 3, 2
+    d = torch.arange(1, model.max_duration + 1, dtype=F64)
+
+    def objective(mu, raw_L, init_logits, trans_logits, dmean, log_dstd):
+        L = torch.tril(raw_L, -1) + torch.diag_embed(raw_L.diagonal(dim1=-2, dim2=-1).exp())
+        cov = L @ L.transpose(-1, -2)
+        N = stats.weight
+        dev = stats.mean - mu
+        scatter = N[:, None, None] * (stats.cov + dev.unsqueeze(-1) * dev.unsqueeze(-2))
+        logdet = 2 * L.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        q_emit = (-0.5 * N * logdet - 0.5 * torch.linalg.solve(cov, scatter).diagonal(dim1=-2, dim2=-1).sum(-1)).sum()
+        log_init = init_logits.log_softmax(-1)
+        eye = torch.eye(K, dtype=torch.bool)
+        log_trans = trans_logits.masked_fill(eye, float("-inf")).log_softmax(-1)
+        q_init = (stats.init * log_init).sum()
+        q_trans = (stats.trans * torch.where(eye, torch.zeros_like(log_trans), log_trans)).sum()
+        dstd = log_dstd.exp()
+        log_nd = -0.5 * ((d - dmean[:, None]) / dstd[:, None]) ** 2 - log_dstd[:, None]
+        q_dur = (stats.durations * log_nd).sum()
+        p = Params(log_init, log_trans, dmean, dstd, mu, L)
+        return q_emit + q_init + q_trans + q_dur + prior.log_prob(p)
+
+    x = [params.means[0].clone(), torch.linalg.cholesky(torch.eye(n, dtype=F64)).expand(K, n, n).clone(),
+         torch.zeros(K, dtype=F64), torch.zeros(K, K, dtype=F64), params.dur_mean[0].clone(),
+         params.dur_std[0].log()]
+    x = [v.contiguous().clone().requires_grad_() for v in x]
+    opt = torch.optim.LBFGS(x, lr=1, max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-14,
+                            line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = -objective(*x)
+        loss.backward()
+        return loss
+
+    for _ in range(2):
+        opt.step(closure)
+    mapped = prior.map_update(stats, params.index(0))
+    torch.testing.assert_close(x[0].detach(), mapped.means, atol=1e-6, rtol=0)
+    L = torch.tril(x[1], -1) + torch.diag_embed(x[1].diagonal(dim1=-2, dim2=-1).exp())
+    torch.testing.assert_close((L @ L.mT).detach(), mapped.scale_tril @ mapped.scale_tril.mT, atol=1e-6, rtol=0)
+    torch.testing.assert_close(x[2].detach().softmax(-1), mapped.log_init.exp(), atol=1e-6, rtol=0)
+    trans = x[3].detach().masked_fill(torch.eye(K, dtype=torch.bool), float("-inf")).softmax(-1)
+    torch.testing.assert_close(trans, mapped.log_trans.exp(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(x[4].detach(), mapped.dur_mean, atol=1e-5, rtol=0)
+    torch.testing.assert_close(x[5].detach().exp(), mapped.dur_std, atol=1e-5, rtol=0)
+    # the brute force reaches the same objective, not a better one
+    assert objective(*mapped_args(mapped)) >= objective(*[v.detach() for v in x]) - 1e-8
+
+
+def mapped_args(p):
+    L = p.scale_tril
+    raw = torch.tril(L, -1) + torch.diag_embed(L.diagonal(dim1=-2, dim2=-1).log())
+    return p.means, raw, p.log_init, p.log_trans.masked_fill(torch.isinf(p.log_trans), 0.0), p.dur_mean, p.dur_std.log()
+
+
+def weakened(model, eps):
+    """A prior whose every pseudo-count is eps above the flat/ML limit."""
+    K = model.n_states
+    blocks = {"all": list(range(model.n_dims))}
+    d = model.n_dims
+    niw = {"all": NIW(torch.zeros(d, dtype=F64), torch.tensor(eps, dtype=F64), torch.tensor(-(d + 2) + eps, dtype=F64),
+                      eps * torch.eye(d, dtype=F64))}
+    one = torch.ones(K, dtype=F64)
+    return HSMMPrior(K, d, blocks, niw, one + eps, torch.ones(K, K, dtype=F64) + eps, one, eps * one,
+                     (-1.5 + eps) * one, eps * one)
+
+
+def test_weakened_prior_tends_to_the_ml_m_step():
+    model, demos, packed, params = small_case(K=3)
+    stats = e_step(packed, params, model.max_duration)
+    ml = m_step(stats, params, torch.zeros(2, dtype=F64), None, min_dur_std=1e-12)
+    errors = []
+    for eps in (1e-2, 1e-4, 1e-6):
+        mp = m_step(stats, params, prior=weakened(model, eps))
+        errors.append(max(float((a.exp() - b.exp()).abs().max()) if i < 2 else float((a - b).abs().max())
+                          for i, (a, b) in enumerate(zip(mp, ml))))
+    # first order in eps: every 100-fold weakening brings the MAP step 100-fold closer to ML
+    assert errors[1] < errors[0] / 50 and errors[2] < errors[1] / 50 and errors[2] < 1e-3, errors
+
+
+def test_map_objective_never_decreases_with_durations_fixed():
+    model, demos, packed, params = small_case(K=3)
+    prior = weak_prior(model, demos)
+    params = prior.apply_masks(params)
+    values = []
+    for _ in range(15):
+        stats = e_step(packed, params, model.max_duration)
+        values.append(float(stats.log_likelihood + prior.log_prob(params)))
+        new = m_step(stats, params, prior=prior)
+        params = new._replace(dur_mean=params.dur_mean, dur_std=params.dur_std)
+    steps = torch.diff(torch.tensor(values))
+    assert (steps >= -1e-9 * abs(values[0])).all(), values
+    assert values[-1] > values[0]
+
+
+def test_fit_with_prior_reports_the_map_objective():
+    model, demos, packed, _ = small_case(K=3)
+    prior = weak_prior(model, demos)
+    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=20, verbose=False)
+    best = res.params.index(res.best)
+    total = res.log_likelihood[res.best] + res.log_prior[res.best]
+    torch.testing.assert_close(prior.log_prob(model.params()), res.log_prior[res.best])
+    M = sum(d.shape[0] for d in demos)
+    # the history's last value is the objective of the kept (final E-step) parameters
+    assert abs(res.history[res.best][-1] - float(total) / M) < 1e-12
+    assert torch.equal(best.means, model.means)
+
+
+def test_empty_state_gets_the_prior_mode_without_cholesky_error():
+    model, demos, packed, params = small_case(K=3)
+    prior = weak_prior(model, demos)
+    stats = e_step(packed, params, model.max_duration)
+    k = 1
+    empty = stats._replace(weight=stats.weight.index_fill(-1, torch.tensor([k]), 0.0),
+                           init=stats.init.index_fill(-1, torch.tensor([k]), 0.0),
+                           durations=stats.durations.index_fill(-2, torch.tensor([k]), 0.0))
+    new = prior.map_update(empty, params)
+    m0, kappa, df, psi = prior.niw["all"]
+    torch.testing.assert_close(new.means[0, k], m0)
+    torch.testing.assert_close(new.scale_tril[0, k] @ new.scale_tril[0, k].T, psi / (df + 2 + 2))
+    torch.testing.assert_close(new.dur_mean[0, k], prior.dur_loc[k])
+    torch.testing.assert_close(new.dur_std[0, k], (2 * prior.dur_rate[k] / (2 * prior.dur_shape[k] + 3)).sqrt())
+    # the plain fit re-seeds this case with a warning (test_hsmm); under the prior nothing warns
+    case = sample_demos(left_to_right_model(K=3), n=4)
+    m = HSMM(3, 2, 60)
+    res = m.fit(case, n_restarts=3, init="bins", prior=weak_prior(m, case), max_iter=30, verbose=False,
+                generator=torch.Generator().manual_seed(2))
+    assert torch.isfinite(res.log_likelihood).all() and not res.decreased.any()
+
+
+def test_structural_zeros_stay_exact_zeros():
+    model, demos, packed, params = small_case(K=3)
+    mask = torch.zeros(3, 3, dtype=torch.bool)
+    mask[0, 1] = mask[1, 2] = True  # left to right; the last state absorbs
+    init_mask = torch.tensor([True, False, False])
+    prior = weak_prior(model, demos, init_mask=init_mask, trans_mask=mask)
+    model.fit(demos, n_restarts=2, prior=prior, max_iter=10, verbose=False)
+    P = model.log_trans.exp()
+    assert (P[~mask] == 0).all() and (P[mask] == 1).all()
+    assert (model.log_init.exp()[1:] == 0).all()
+
+
+def test_weak_prior_closes_most_of_the_heldout_gap():
+    g = torch.Generator().manual_seed(0)
+    true = ring_model(g)
+    train = sample_set(true, 4, 60, 40, g)
+    test = sample_set(true, 10, 60, 40, g)
+    plain = HSMM(4, 3, 40)
+    plain.fit(train, n_restarts=4, reg=1e-3, verbose=False, generator=torch.Generator().manual_seed(1))
+    assert (plain.log_trans.exp() < 1e-30).sum() > 4  # unseen switches (beyond the diagonal) get probability ~0
+    bayes = HSMM(4, 3, 40)
+    bayes.fit(train, n_restarts=4, prior=weak_prior(bayes, train), verbose=False,
+              generator=torch.Generator().manual_seed(1))
+    a, b, c = heldout_per_point(true, test), heldout_per_point(plain, test), heldout_per_point(bayes, test)
+    closed = (c - b) / (a - b)
+    print(f"held-out nats/point: true {a:.4f}, eq. 19 {b:.4f}, weak_prior {c:.4f}; gap closed {closed:.1%}")
+    assert closed > 0.6, (a, b, c)
+
+
+def test_prior_from_sigmas_is_close_to_eq19_and_proper():
+    demos = grouped_case()
+    model = HSMM(3, 4, 30, groups={"a": [0, 1], "b": [2, 3]})
+    sig = {"a": 0.1, "b": 0.5}
+    prior = prior_from_sigmas(model, demos, sig)
+    assert prior.proper
+    packed, params = start_params(model, demos)
+    stats = e_step(packed, params, model.max_duration)
+    reg_var = model._reg_variance(sig)
+    cov = prior.emission_map(stats.weight, stats.mean, stats.cov)[1]
+    # the diagonal floor of eq. 19 holds up to the N/(N + 2d + 4) factor on the data term
+    n_bar = packed.X.shape[0] / 3
+    diag = cov.diagonal(dim1=-2, dim2=-1)
+    assert (diag >= reg_var * (n_bar + 8) / (stats.weight[..., None] + 8) * 0.999).all()
+
+
+def test_prior_errors_name_the_field():
+    demos = grouped_case()
+    model = HSMM(3, 4, 30, groups={"a": [0, 1], "b": [2, 3]})
+    prior = weak_prior(model, demos)
+    with pytest.raises(ValueError, match=r"give either reg \(eq. 19\) or prior, not both"):
+        model.fit(demos, reg=0.1, prior=prior)
+    with pytest.raises(TypeError, match=r"prior must be a torchhsmm.bayes.HSMMPrior; got dict"):
+        model.fit(demos, prior={})
+    other = HSMM(3, 4, 30, groups={"a": [0, 1, 2], "b": [3]})
+    with pytest.raises(ValueError, match=r"prior.blocks are .*the model's covariance blocks are"):
+        other.fit(demos, prior=prior)
+    with pytest.raises(ValueError, match=r"prior.n_states is 3; the model has n_states = 2"):
+        HSMM(2, 4, 30, groups={"a": [0, 1], "b": [2, 3]}).fit(demos, prior=prior)
+    niw = dict(prior.niw)
+    niw["a"] = niw["a"]._replace(loc=torch.zeros(3, dtype=F64))
+    with pytest.raises(ValueError, match=r"niw\['a'\].loc has shape \(3,\); expected a shape broadcastable to \(3, 2\)"):
+        HSMMPrior(3, 4, prior.blocks, niw, prior.init_concentration, prior.trans_concentration, prior.dur_loc,
+                  prior.dur_kappa, prior.dur_shape, prior.dur_rate)
+    with pytest.raises(ValueError, match=r"niw must have one entry per block \['a', 'b'\]"):
+        HSMMPrior(3, 4, prior.blocks, {"a": niw["b"]}, prior.init_concentration, prior.trans_concentration,
+                  prior.dur_loc, prior.dur_kappa, prior.dur_shape, prior.dur_rate)
+    with pytest.raises(ValueError, match=r"trans_concentration must be >= 1.0"):
+        HSMMPrior(3, 4, prior.blocks, prior.niw, prior.init_concentration, 0.5 * prior.trans_concentration,
+                  prior.dur_loc, prior.dur_kappa, prior.dur_shape, prior.dur_rate)
+    with pytest.raises(ValueError, match=r"trans_mask has shape \(2, 2\); expected \(3, 3\)"):
+        weak_prior(model, demos, trans_mask=torch.ones(2, 2, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"unknown group 'c'"):
+        prior_from_sigmas(model, demos, {"c": 0.1})
+    with pytest.raises(ValueError, match=r"prior works with procedure='hsmm' only"):
+        model.fit(demos, prior=prior, procedure="hmm-then-count")
