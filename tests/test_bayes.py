@@ -269,3 +269,159 @@ def test_prior_errors_name_the_field():
         prior_from_sigmas(model, demos, {"c": 0.1})
     with pytest.raises(ValueError, match=r"prior works with procedure='hsmm' only"):
         model.fit(demos, prior=prior, procedure="hmm-then-count")
+
+
+# ---------------------------------------------------------------------- §3 the Pyro model
+
+pyro = pytest.importorskip("pyro")
+import pyro.distributions as pdist  # noqa: E402
+
+from torchhsmm.bayes import BayesianHSMM, HSMMDistribution, relabel  # noqa: E402
+from torchhsmm.duration import gaussian_log_durations  # noqa: E402
+
+
+def tiny_fit(K=3, n=2, D=20, n_demos=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    true = ring_model(g, n_states=K, n_dims=n, max_duration=D)
+    demos = sample_set(true, n_demos, 30, 10, g)
+    model = HSMM(K, n, D)
+    prior = weak_prior(model, demos)
+    model.fit(demos, n_restarts=2, prior=prior, verbose=False)
+    return true, demos, model, prior
+
+
+def test_distribution_log_prob_equals_hsmm_log_prob_and_is_differentiable():
+    true, demos, model, prior = tiny_fit()
+    x = torch.nn.utils.rnn.pad_sequence(demos, batch_first=True)
+    lengths = torch.tensor([d.shape[0] for d in demos])
+    d = HSMMDistribution(model, lengths=lengths)
+    assert d.batch_shape == (3,)
+    torch.testing.assert_close(d.log_prob(x), model.log_prob(x, lengths), atol=1e-10, rtol=0)
+    means = model.means.clone().requires_grad_()
+    p = model.params()._replace(means=means)
+    HSMMDistribution(p, model.max_duration).log_prob(demos[0]).backward()
+    assert torch.isfinite(means.grad).all() and means.grad.abs().sum() > 0
+    with pytest.raises(TypeError, match=r"HSMMDistribution takes an HSMM or Params; got str"):
+        HSMMDistribution("model")
+    with pytest.raises(ValueError, match=r"max_duration is required"):
+        HSMMDistribution(model.params())
+    with pytest.raises(ValueError, match=r"value has shape \(5, 3\); expected \(\.\.\., T, 2\)"):
+        HSMMDistribution(model, validate_args=True).log_prob(torch.zeros(5, 3, dtype=F64))
+
+
+def test_distribution_equals_an_expanded_state_discrete_hmm():
+    # (state, residual time) expansion plus a start state: a plain HMM with the same marginal
+    g = torch.Generator().manual_seed(3)
+    K, D, T = 2, 4, 7
+    model = HSMM(K, 1, D)
+    model.means.copy_(torch.tensor([[0.0], [1.5]], dtype=F64))
+    model.scale_tril.copy_(torch.tensor([0.7, 0.9], dtype=F64).view(2, 1, 1))
+    model.dur_mean.copy_(torch.tensor([2.0, 3.0], dtype=F64))
+    model.dur_std.copy_(torch.tensor([1.0, 1.5], dtype=F64))
+    model.log_init.copy_(torch.tensor([0.3, 0.7], dtype=F64).log())
+    log_dur = model.log_duration()
+    S = 1 + K * D
+    ninf = float("-inf")
+    A = torch.full((S, S), ninf, dtype=F64)
+    state = lambda k, r: 1 + k * D + (r - 1)  # noqa: E731
+    for k in range(K):
+        for r in range(1, D + 1):
+            A[0, state(k, r)] = model.log_init[k] + log_dur[k, r - 1]
+            if r > 1:
+                A[state(k, r), state(k, r - 1)] = 0.0
+            else:
+                for j in range(K):
+                    if j != k:
+                        for r2 in range(1, D + 1):
+                            A[state(k, 1), state(j, r2)] = model.log_trans[k, j] + log_dur[j, r2 - 1]
+    A[0, 0] = ninf
+    init = torch.full((S,), ninf, dtype=F64)
+    init[0] = 0.0
+    loc = torch.cat([torch.zeros(1, 1, dtype=F64), model.means.repeat_interleave(D, 0)])
+    scale = torch.cat([torch.ones(1, 1, 1, dtype=F64), model.scale_tril.repeat_interleave(D, 0)])
+    hmm = pdist.DiscreteHMM(init, A, pdist.MultivariateNormal(loc, scale_tril=scale))
+    x = model.sample(T, generator=g)[1]
+    torch.testing.assert_close(HSMMDistribution(model).log_prob(x), hmm.log_prob(x), atol=1e-10, rtol=0)
+
+
+def test_relabel_undoes_a_known_permutation():
+    _, _, model, _ = tiny_fit()
+    ref = model.params()
+    S = 4
+    g = torch.Generator().manual_seed(0)
+    samples = Params(*(t.expand(S, *t.shape).clone() for t in ref))
+    samples = samples._replace(means=samples.means + 0.05 * torch.randn(samples.means.shape, generator=g, dtype=F64))
+    perm = torch.tensor([2, 0, 1])
+    shuffled = Params(samples.log_init[:, perm], samples.log_trans[:, perm][:, :, perm], samples.dur_mean[:, perm],
+                      samples.dur_std[:, perm], samples.means[:, perm], samples.scale_tril[:, perm])
+    back = relabel(shuffled, ref)
+    for a, b in zip(back, samples):
+        assert torch.equal(a, b)
+
+
+def test_sites_round_trip_the_parameters():
+    _, demos, model, prior = tiny_fit()
+    bh = BayesianHSMM(model, prior)
+    again = bh.params_from_sites(bh.sites_from_params(model.params()))
+    for a, b in zip(again, model.params()):
+        torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match=r"latent must be a subset of"):
+        BayesianHSMM(model, prior, latent=("weights",))
+
+
+def test_svi_posterior_median_is_near_the_map():
+    # means and switches latent: there the Pyro priors are the NIW conditional and the Dirichlets of
+    # MAP-EM, so the MAP-EM fit is the Pyro model's conditional mode (the LKJ-based covariance prior
+    # and the moment-matched duration update are not exactly MAP-EM's; see the module docstring)
+    pyro.set_rng_seed(0)
+    _, demos, model, prior = tiny_fit()
+    bh = BayesianHSMM(model, prior, latent=("init", "trans", "means"))
+    guide, losses = bh.svi(demos, num_steps=200, lr=0.03)
+    assert sum(losses[-20:]) < sum(losses[:20])
+    samples = bh.guide_samples(guide, 200, demos)
+    median = bh.params_from_sites(guide.median(*bh._pad(demos)))
+    sd = samples.means.std(0)
+    gap = (median.means - model.means).abs() / sd
+    assert (gap < 0.5).all(), gap
+    # posterior samples run through the message passing in the batch layout (leading S)
+    dist = HSMMDistribution(samples, model.max_duration)
+    assert dist.batch_shape == (200,)
+    assert torch.isfinite(dist.log_prob(demos[0])).all()
+
+
+def test_nuts_matches_an_exact_grid_posterior():
+    # K = 2, 1-D, only the means latent: the exact posterior on a grid is cheap
+    pyro.set_rng_seed(1)
+    g = torch.Generator().manual_seed(5)
+    K, D = 2, 10
+    true = HSMM(K, 1, D)
+    true.means.copy_(torch.tensor([[-1.5], [1.5]], dtype=F64))
+    true.scale_tril.copy_(torch.full((2, 1, 1), 0.6, dtype=F64))
+    true.dur_mean.copy_(torch.tensor([4.0, 6.0], dtype=F64))
+    true.dur_std.copy_(torch.tensor([1.0, 1.5], dtype=F64))
+    demos = [true.sample(30, generator=g)[1] for _ in range(2)]
+    model = HSMM(K, 1, D)
+    model.load_state_dict(true.state_dict())
+    prior = weak_prior(model, demos)
+    bh = BayesianHSMM(model, prior, latent=("means",))
+    samples, mcmc = bh.nuts(demos, num_samples=150, warmup_steps=80, max_tree_depth=3)
+    mu = samples.means[:, :, 0]  # (S, 2)
+    # exact: grid over (μ0, μ1) of likelihood × prior (Normal(m₀, Σ/κ₀) with Σ fixed)
+    # the posterior is unimodal here (the states differ in their fixed durations); a grid of ±1 around
+    # the truth holds all of its mass
+    grid = torch.linspace(-1.0, 1.0, 101, dtype=F64)
+    m0, m1 = torch.meshgrid(grid - 1.5, grid + 1.5, indexing="ij")
+    means = torch.stack([m0, m1], -1).reshape(-1, 2, 1)
+    p = Params(*(t.expand(means.shape[0], *t.shape) for t in model.params()))._replace(means=means)
+    loglik = sum(HSMMDistribution(p, D).log_prob(x) for x in demos)
+    loc, kappa = prior.niw["all"].loc, prior.niw["all"].kappa
+    sd = model.scale_tril[:, 0, 0] / kappa.sqrt()
+    logprior = pdist.Normal(loc[0], sd).log_prob(means[..., 0]).sum(-1)
+    w = torch.softmax(loglik + logprior, 0)
+    exact = (w[:, None] * means[..., 0]).sum(0)
+    edge = (m0.reshape(-1) == m0.min()) | (m0.reshape(-1) == m0.max()) | (m1.reshape(-1) == m1.min()) | \
+        (m1.reshape(-1) == m1.max())
+    assert w[edge].sum() < 1e-6
+    ess = pyro.ops.stats.effective_sample_size(mu.unsqueeze(0))
+    mcse = mu.std(0) / ess.sqrt()
+    assert ((mu.mean(0) - exact).abs() < 3 * mcse).all(), (mu.mean(0), exact, mcse)

@@ -2,9 +2,14 @@
 
 * :mod:`torchhsmm.bayes.prior`: conjugate priors and MAP-EM (``HSMM.fit(demos, prior=...)``),
   torch only.
+* :mod:`torchhsmm.bayes.pyro_model`: ``HSMMDistribution`` (a Pyro distribution whose log_prob is
+  the differentiable marginal likelihood) and ``BayesianHSMM`` (priors as Pyro sites, SVI from
+  the MAP-EM fit, NUTS for small models, relabelled posterior samples).
 """
 
 from .prior import NIW, HSMMPrior, inverse_wishart_log_prob, model_blocks, prior_from_sigmas, tikhonov_prior, weak_prior
+from .pyro_model import LATENT, BayesianHSMM, HSMMDistribution, relabel
 
-__all__ = ["NIW", "HSMMPrior", "model_blocks", "weak_prior", "prior_from_sigmas", "tikhonov_prior",
+__all__ = ["HSMMDistribution", "BayesianHSMM", "relabel", "LATENT",
+           "NIW", "HSMMPrior", "model_blocks", "weak_prior", "prior_from_sigmas", "tikhonov_prior",
            "inverse_wishart_log_prob"]
