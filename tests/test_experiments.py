@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing"]
+EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing", "priors"]
 
 
 def test_every_script_is_listed():
@@ -15,7 +15,10 @@ def test_every_script_is_listed():
     assert scripts == sorted(EXPERIMENTS), "add new experiment scripts to EXPERIMENTS"
 
 
-@pytest.mark.parametrize("name", EXPERIMENTS)
+VALUE_TESTED = {"priors"}  # its own quick test below checks the files and the values in one run
+
+
+@pytest.mark.parametrize("name", [e for e in EXPERIMENTS if e not in VALUE_TESTED])
 def test_quick_run(name, tmp_path):
     module = importlib.import_module(f"experiments.{name}")
     metrics = module.main(["--quick", "--out", str(tmp_path), "--seed", "0"])
@@ -24,3 +27,20 @@ def test_quick_run(name, tmp_path):
     assert saved["seed"] == 0 and "git_commit" in saved
     assert (tmp_path / "results.md").exists()
     assert list(tmp_path.glob("*.png")), "each experiment writes at least one figure"
+
+
+def test_priors_quick_values(tmp_path):
+    import math
+
+    module = importlib.import_module("experiments.priors")
+    m = module.main(["--quick", "--out", str(tmp_path), "--seed", "0"])
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["seed"] == 0 and "git_commit" in saved and (tmp_path / "results.md").exists()
+    ring = m["ring"]
+    values = [ring[k]["heldout_nats_per_point"] for k in ("true model", "eq. 19", "weak_prior", "Pyro posterior (SVI)")]
+    assert all(math.isfinite(v) for v in values)
+    # the claim's direction: the prior recovers held-out likelihood that eq. 19's zero switches lose
+    assert ring["weak_prior"]["heldout_nats_per_point"] > ring["eq. 19"]["heldout_nats_per_point"]
+    assert ring["eq. 19"]["zero_switches"] > 0 and ring["weak_prior"]["zero_switches"] == 0
+    assert all(math.isfinite(m["dressing"][k]["loo_nats_per_point"]) for k in ("eq. 19", "weak_prior"))
+    assert (tmp_path / "duration_spread.png").exists() and (tmp_path / "heldout.png").exists()

@@ -1,0 +1,112 @@
+"""Benchmark: MAP-EM with conjugate priors against eq. 19's Tikhonov EM, SVI and NUTS, in one run.
+
+Workload: the ring HSMM of ``experiments.priors`` (K = 4, 3-D, Dmax = 40), 8 training demos of
+100-160 steps. EM: 20 restarts, a fixed 30 iterations (tol below rounding) for both variants so
+that they do the same number of E-steps; repeats interleave the two. SVI: one step (full latent
+set, low-rank guide from the MAP fit) on the same demos. NUTS: the tiny model of the test suite
+(K = 2, 1-D, means latent, two demos of 30 steps), 100 warmup and 100 samples.
+
+Prints a markdown table and writes ``benchmarks/results/bayes.json`` (seconds unless named).
+One thread. Run: ``python benchmarks/bayes.py [--repeats N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from _report import report  # benchmarks/ is on sys.path when a script runs
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments._priors_task import ring_model, sample_set  # noqa: E402
+from torchhsmm.bayes import BayesianHSMM, weak_prior  # noqa: E402
+from torchhsmm.hsmm import HSMM  # noqa: E402
+
+F64 = torch.float64
+
+
+def em_seconds(demos, prior, reg):
+    model = HSMM(4, 3, 40)
+    kw = dict(n_restarts=20, max_iter=30, tol=1e-300, generator=torch.Generator().manual_seed(0), verbose=False)
+    t0 = time.perf_counter()
+    if prior is not None:
+        model.fit(demos, prior=prior, **kw)
+    else:
+        model.fit(demos, reg=reg, **kw)
+    return time.perf_counter() - t0, model
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    import pyro
+
+    g = torch.Generator().manual_seed(0)
+    true = ring_model(g)
+    demos = sample_set(true, 8, 100, 61, g)
+    prior = weak_prior(HSMM(4, 3, 40), demos)
+    tik, mp = [], []
+    for _ in range(args.repeats):
+        tik.append(em_seconds(demos, None, 1e-3)[0])
+        t, model = em_seconds(demos, prior, None)
+        mp.append(t)
+    t_tik, t_map = statistics.median(tik), statistics.median(mp)
+
+    # SVI: time steps after a short warm-up (the first builds the guide)
+    pyro.set_rng_seed(0)
+    bh = BayesianHSMM(model, prior)
+    from pyro.infer import SVI, Trace_ELBO
+    from pyro.infer.autoguide import AutoLowRankMultivariateNormal, init_to_value
+
+    x, lengths = bh._pad(demos)
+    pyro.clear_param_store()
+    guide = AutoLowRankMultivariateNormal(bh.model, init_loc_fn=init_to_value(values=bh.sites_from_params(model.params())),
+                                          init_scale=0.05)
+    svi = SVI(bh.model, guide, pyro.optim.Adam({"lr": 0.01}), Trace_ELBO())
+    for _ in range(3):
+        svi.step(x, lengths)
+    n_steps = 20
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        svi.step(x, lengths)
+    svi_ms = 1000 * (time.perf_counter() - t0) / n_steps
+
+    # NUTS on the tiny model
+    gt = torch.Generator().manual_seed(5)
+    tiny = HSMM(2, 1, 10)
+    tiny.means.copy_(torch.tensor([[-1.5], [1.5]], dtype=F64))
+    tiny.scale_tril.copy_(torch.full((2, 1, 1), 0.6, dtype=F64))
+    tiny.dur_mean.copy_(torch.tensor([4.0, 6.0], dtype=F64))
+    tiny.dur_std.copy_(torch.tensor([1.0, 1.5], dtype=F64))
+    tdemos = [tiny.sample(30, generator=gt)[1] for _ in range(2)]
+    pyro.set_rng_seed(1)
+    t0 = time.perf_counter()
+    BayesianHSMM(tiny, weak_prior(tiny, tdemos), latent=("means",)).nuts(tdemos, num_samples=100, warmup_steps=100,
+                                                                         max_tree_depth=3)
+    nuts_s = time.perf_counter() - t0
+
+    ratio = t_map / t_tik
+    results = {"map_em_20_restarts_s": t_map, "tikhonov_em_20_restarts_s": t_tik, "map_over_tikhonov": ratio,
+               "map_em_runs_s": mp, "tikhonov_em_runs_s": tik, "em_iterations": 30,
+               "svi_step_ms": svi_ms, "nuts_tiny_s": nuts_s, "nuts_tiny_samples": 100, "nuts_tiny_warmup": 100,
+               "workload": "ring HSMM K=4, 3-D, Dmax=40, 8 demos of 100-160 steps",
+               "torch": torch.__version__, "pyro": pyro.__version__, "python": platform.python_version(),
+               "threads": torch.get_num_threads()}
+    rows = [["map_em_20_restarts_s", f"{t_map:.2f}", f"median of {args.repeats}, 30 iterations, weak_prior"],
+            ["tikhonov_em_20_restarts_s", f"{t_tik:.2f}", "peer: eq. 19, same data and iterations"],
+            ["MAP / Tikhonov", f"{ratio:.2f}×", "target ≤ 1.2×"],
+            ["svi_step_ms", f"{svi_ms:.1f}", "one ELBO step, low-rank MVN guide, 8 demos"],
+            ["nuts_tiny_s", f"{nuts_s:.1f}", "K=2, 1-D, means latent; 100 warmup + 100 samples"]]
+    report(rows, results, Path(__file__).resolve().parent / "results" / "bayes.json")
+
+
+if __name__ == "__main__":
+    main()
