@@ -276,7 +276,9 @@ def test_prior_errors_name_the_field():
 pyro = pytest.importorskip("pyro")
 import pyro.distributions as pdist  # noqa: E402
 
-from torchhsmm.bayes import BayesianHSMM, HSMMDistribution, relabel  # noqa: E402
+from torchhsmm.bayes import (BayesianHSMM, HSMMDistribution, as_models, posterior_predictive,  # noqa: E402
+                             posterior_state_marginals, relabel)
+from torchhsmm.online import Filter  # noqa: E402
 from torchhsmm.duration import gaussian_log_durations  # noqa: E402
 
 
@@ -387,6 +389,16 @@ def test_svi_posterior_median_is_near_the_map():
     dist = HSMMDistribution(samples, model.max_duration)
     assert dist.batch_shape == (200,)
     assert torch.isfinite(dist.log_prob(demos[0])).all()
+    few = samples.index(slice(0, 5))
+    gamma = posterior_state_marginals(few, model.max_duration, demos[0])
+    torch.testing.assert_close(gamma.sum(-1), torch.ones(demos[0].shape[0], dtype=F64))
+    models = as_models(model, few)
+    mean = torch.stack([m.posterior(demos[0]).state_marginals for m in models]).mean(0)
+    torch.testing.assert_close(gamma, mean)
+    f = Filter(models[0])
+    probs, _ = f.step(demos[0][0])
+    assert torch.isfinite(probs).all()
+    assert posterior_predictive(few, model.max_duration, 12).shape == (5, 12, 2)
 
 
 def test_nuts_matches_an_exact_grid_posterior():

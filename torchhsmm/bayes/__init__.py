@@ -8,8 +8,10 @@
 """
 
 from .prior import NIW, HSMMPrior, inverse_wishart_log_prob, model_blocks, prior_from_sigmas, tikhonov_prior, weak_prior
-from .pyro_model import LATENT, BayesianHSMM, HSMMDistribution, relabel
+from .pyro_model import (LATENT, BayesianHSMM, HSMMDistribution, as_models, posterior_predictive,
+                         posterior_state_marginals, relabel)
 
-__all__ = ["HSMMDistribution", "BayesianHSMM", "relabel", "LATENT",
+__all__ = ["HSMMDistribution", "BayesianHSMM", "relabel", "LATENT", "as_models", "posterior_state_marginals",
+           "posterior_predictive",
            "NIW", "HSMMPrior", "model_blocks", "weak_prior", "prior_from_sigmas", "tikhonov_prior",
            "inverse_wishart_log_prob"]

@@ -43,7 +43,8 @@ from ..em import Params
 from ..gaussian import mvn_log_prob
 from .prior import HSMMPrior
 
-__all__ = ["HSMMDistribution", "BayesianHSMM", "relabel", "LATENT"]
+__all__ = ["HSMMDistribution", "BayesianHSMM", "relabel", "LATENT", "as_models", "posterior_state_marginals",
+           "posterior_predictive"]
 
 LATENT = ("init", "trans", "durations", "covariances", "means")
 
@@ -374,3 +375,29 @@ def relabel(samples: Params, reference: Params) -> Params:
     ar = torch.arange(S)[:, None]
     return Params(samples.log_init[ar, P], samples.log_trans[ar[:, :, None], P[:, :, None], P[:, None, :]],
                   samples.dur_mean[ar, P], samples.dur_std[ar, P], samples.means[ar, P], samples.scale_tril[ar, P])
+
+
+def as_models(model, samples: Params) -> list:
+    """One copy of ``model`` (HSMM or SensorimotorHSMM) per posterior sample, for the single-model
+    consumers (the online :class:`~torchhsmm.online.Filter`, the policy)."""
+    import copy
+
+    out = []
+    for s in range(samples.means.shape[0]):
+        m = copy.deepcopy(model)
+        getattr(m, "hsmm", m).set_params(samples.index(s))
+        out.append(m)
+    return out
+
+
+def posterior_state_marginals(samples: Params, max_duration: int, x: Tensor, censored: bool = True) -> Tensor:
+    """p(z_t = k | x) averaged over posterior samples: x (T, n) → (T, K); one batched forward-backward."""
+    d = HSMMDistribution(samples, max_duration, censored=censored)
+    post = messages.forward_backward(samples.log_init, samples.log_trans, d.log_duration(), d.log_emissions(x),
+                                     censored=censored)
+    return post.state_marginals.mean(0)
+
+
+def posterior_predictive(samples: Params, max_duration: int, T: int) -> Tensor:
+    """One sequence of T steps per posterior sample: (S, T, n) draws of the posterior predictive."""
+    return HSMMDistribution(samples, max_duration, duration=T).sample()
