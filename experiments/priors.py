@@ -74,7 +74,11 @@ def posterior_samples(model: HSMM, prior, train, steps, n_samples, seed):
     return samples, losses
 
 
-def ring_study(quick: bool, seed: int) -> dict:
+VARIANTS = ("eq. 19", "prior from σ's", "weak_prior")
+
+
+def ring_draw(quick: bool, seed: int):
+    """One data draw of the ring problem: every variant's held-out score, restarts and zero switches."""
     g = torch.Generator().manual_seed(seed)
     true = ring_model(g)
     train = sample_set(true, 4 if quick else 8, 100, 61, g)
@@ -87,13 +91,45 @@ def ring_study(quick: bool, seed: int) -> dict:
                      "degenerate_restarts": degenerate_restarts(model, train, fit), "restarts": restarts,
                      "zero_switches": int((model.log_trans.exp() < 1e-30).sum()) - 4, "notes": notes}
     model = fits["weak_prior"][0]
-    samples, losses = posterior_samples(model, weak_prior(model, train), train, 30 if quick else 300,
-                                        20 if quick else 200, seed)
+    samples, losses = posterior_samples(model, weak_prior(model, train), train, 30 if quick else 200,
+                                        20 if quick else 100, seed)
     res["Pyro posterior (SVI)"] = {"heldout_nats_per_point": posterior_predictive_per_point(samples, 40, test),
                                    "svi_loss_first_last": [losses[0], losses[-1]]}
-    plain, bayes = res["eq. 19"]["heldout_nats_per_point"], res["weak_prior"]["heldout_nats_per_point"]
-    res["gap_closed_by_weak_prior"] = (bayes - plain) / (res["true model"]["heldout_nats_per_point"] - plain)
-    return res, samples, 1.0
+    return res, samples
+
+
+def ring_study(quick: bool, seed: int, n_draws: int = 5):
+    """``n_draws`` independent draws (training and held-out demos); means over draws and pooled gap."""
+    draws = []
+    samples = None
+    for i in range(1 if quick else n_draws):
+        res, s = ring_draw(quick, seed + 1000 * i)
+        draws.append(res)
+        samples = s if samples is None else samples
+    names = ["true model", *VARIANTS, "Pyro posterior (SVI)"]
+    out = {}
+    for name in names:
+        v = [d[name]["heldout_nats_per_point"] for d in draws]
+        out[name] = {"heldout_nats_per_point": sum(v) / len(v), "per_draw": v}
+        if name in VARIANTS:
+            out[name]["degenerate_restarts"] = sum(d[name]["degenerate_restarts"] for d in draws)
+            out[name]["restarts"] = sum(d[name]["restarts"] for d in draws)
+            out[name]["zero_switches"] = sum(d[name]["zero_switches"] for d in draws)
+            out[name]["zero_switches_per_draw"] = [d[name]["zero_switches"] for d in draws]
+
+    def closed(idx):
+        t = sum(draws[i]["true model"]["heldout_nats_per_point"] for i in idx)
+        p = sum(draws[i]["eq. 19"]["heldout_nats_per_point"] for i in idx)
+        b = sum(draws[i]["weak_prior"]["heldout_nats_per_point"] for i in idx)
+        return (b - p) / (t - p) if idx else None
+
+    with_zeros = [i for i, d in enumerate(draws) if d["eq. 19"]["zero_switches"] > 0]
+    out["gap_closed_by_weak_prior"] = closed(list(range(len(draws))))
+    out["gap_closed_by_weak_prior_where_eq19_has_zero_switches"] = closed(with_zeros)
+    out["draws_where_eq19_has_zero_switches"] = len(with_zeros)
+    out["n_draws"] = len(draws)
+    out["draws"] = draws
+    return out, samples, 1.0
 
 
 def dressing_study(quick: bool, seed: int, step: int = 5) -> dict:
@@ -193,8 +229,12 @@ def main(argv=None) -> dict:
                             "dressing: LOO [nats/pt]", "dressing: degenerate restarts"], rows)
     spread = {f"state {k}": [float((dress_samples.dur_mean[:, k] * dt).quantile(q)) for q in (0.05, 0.5, 0.95)]
               for k in range(dress_samples.dur_mean.shape[-1])}
-    table += (f"\n\nweak_prior closes {ring['gap_closed_by_weak_prior']:.1%} of the ring's held-out gap between "
-              "eq. 19 and the true model.\n\nPosterior duration of each dressing state, 5 / 50 / 95 % [s]:\n\n")
+    zc = ring["gap_closed_by_weak_prior_where_eq19_has_zero_switches"]
+    table += (f"\n\nRing: {ring['n_draws']} data draws; weak_prior closes {ring['gap_closed_by_weak_prior']:.1%} of the "
+              "held-out gap between eq. 19 and the true model over all draws, "
+              + ("–" if zc is None else f"{zc:.1%}") + f" over the {ring['draws_where_eq19_has_zero_switches']} draws "
+              "where eq. 19 learned a zero-probability switch.\n\n"
+              "Posterior duration of each dressing state, 5 / 50 / 95 % [s]:\n\n")
     table += markdown_table(["state", "5 %", "median", "95 %"],
                             [[k, *(f"{v:.2f}" for v in q)] for k, q in spread.items()])
     print(table)
