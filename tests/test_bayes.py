@@ -223,6 +223,19 @@ def test_weak_prior_closes_most_of_the_heldout_gap():
     assert closed > 0.6, (a, b, c)
 
 
+def test_float32_map_em_fits():
+    demos = [d.float() for d in sample_demos(left_to_right_model(K=3), n=3, T=60)]
+    model = HSMM(3, 2, 60, dtype=torch.float32)
+    prior = weak_prior(model, demos)
+    assert prior.dtype == torch.float32
+    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=15, verbose=False)
+    assert model.means.dtype == torch.float32 and torch.isfinite(res.log_likelihood + res.log_prior).all()
+    ref = HSMM(3, 2, 60)
+    ref.fit([d.double() for d in demos], n_restarts=2, prior=weak_prior(ref, [d.double() for d in demos]), max_iter=15,
+            verbose=False)
+    torch.testing.assert_close(model.means.double(), ref.means, atol=1e-3, rtol=0)
+
+
 def test_prior_from_sigmas_is_close_to_eq19_and_proper():
     demos = grouped_case()
     model = HSMM(3, 4, 30, groups={"a": [0, 1], "b": [2, 3]})

@@ -1,8 +1,11 @@
 """EM for the explicit-duration HSMM, with restarts as a batch dimension.
 
-Split as "summarise" (E-step: expected sufficient statistics from :func:`forward_backward`) and
-"from summaries" (M-step). Emission covariances get the Tikhonov term of paper eq. (19),
-``Σ ← Σ + σ_g² I`` per dimension group, at every M-step (σ is a standard deviation).
+Split as :func:`e_step` (expected sufficient statistics :class:`Stats` from
+:func:`forward_backward`; pomegranate's "summarize") and :func:`m_step` ("from summaries",
+dynamax's ``m_step``). The M-step takes either the Tikhonov term of paper eq. (19),
+``Σ ← Σ + σ_g² I`` per dimension group (σ is a standard deviation), or a conjugate prior
+(:class:`torchhsmm.bayes.HSMMPrior`, MAP-EM; eq. 19 is the MAP update of an improper,
+N_k-dependent prior, see :mod:`torchhsmm.bayes.prior`).
 
 Two procedures:
 
