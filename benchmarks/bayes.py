@@ -1,8 +1,9 @@
 """Benchmark: MAP-EM with conjugate priors against eq. 19's Tikhonov EM, SVI and NUTS, in one run.
 
 Workload: the ring HSMM of ``experiments.priors`` (K = 4, 3-D, Dmax = 40), 8 training demos of
-100-160 steps. EM: 20 restarts, a fixed 30 iterations (tol below rounding) for both variants so
-that they do the same number of E-steps; repeats interleave the two. SVI: one step (full latent
+100-160 steps. EM: ``fit`` with 20 restarts at the default tolerance (1e-4 relative), eq. 19
+(σ = 1e-3) against ``weak_prior``; repeats interleave the two. The variants converge in different
+numbers of iterations, so the cost per restart-iteration (time / Σ n_iter) is reported as well. SVI: one step (full latent
 set, low-rank guide from the MAP fit) on the same demos. NUTS: the tiny model of the test suite
 (K = 2, 1-D, means latent, two demos of 30 steps), 100 warmup and 100 samples.
 
@@ -33,13 +34,13 @@ F64 = torch.float64
 
 def em_seconds(demos, prior, reg):
     model = HSMM(4, 3, 40)
-    kw = dict(n_restarts=20, max_iter=30, tol=1e-300, generator=torch.Generator().manual_seed(0), verbose=False)
+    kw = dict(n_restarts=20, generator=torch.Generator().manual_seed(0), verbose=False)
     t0 = time.perf_counter()
     if prior is not None:
-        model.fit(demos, prior=prior, **kw)
+        res = model.fit(demos, prior=prior, **kw)
     else:
-        model.fit(demos, reg=reg, **kw)
-    return time.perf_counter() - t0, model
+        res = model.fit(demos, reg=reg, **kw)
+    return time.perf_counter() - t0, model, int(res.n_iter.sum())
 
 
 def main(argv=None):
@@ -55,10 +56,12 @@ def main(argv=None):
     prior = weak_prior(HSMM(4, 3, 40), demos)
     tik, mp = [], []
     for _ in range(args.repeats):
-        tik.append(em_seconds(demos, None, 1e-3)[0])
-        t, model = em_seconds(demos, prior, None)
+        t, _, it_tik = em_seconds(demos, None, 1e-3)
+        tik.append(t)
+        t, model, it_map = em_seconds(demos, prior, None)
         mp.append(t)
     t_tik, t_map = statistics.median(tik), statistics.median(mp)
+    per_tik, per_map = 1000 * t_tik / it_tik, 1000 * t_map / it_map
 
     # SVI: time steps after a short warm-up (the first builds the guide)
     pyro.set_rng_seed(0)
@@ -95,14 +98,18 @@ def main(argv=None):
 
     ratio = t_map / t_tik
     results = {"map_em_20_restarts_s": t_map, "tikhonov_em_20_restarts_s": t_tik, "map_over_tikhonov": ratio,
-               "map_em_runs_s": mp, "tikhonov_em_runs_s": tik, "em_iterations": 30,
+               "map_em_runs_s": mp, "tikhonov_em_runs_s": tik, "map_em_restart_iterations": it_map,
+               "tikhonov_em_restart_iterations": it_tik, "map_em_ms_per_restart_iteration": per_map,
+               "tikhonov_em_ms_per_restart_iteration": per_tik,
                "svi_step_ms": svi_ms, "nuts_tiny_s": nuts_s, "nuts_tiny_samples": 100, "nuts_tiny_warmup": 100,
                "workload": "ring HSMM K=4, 3-D, Dmax=40, 8 demos of 100-160 steps",
                "torch": torch.__version__, "pyro": pyro.__version__, "python": platform.python_version(),
                "threads": torch.get_num_threads()}
-    rows = [["map_em_20_restarts_s", f"{t_map:.2f}", f"median of {args.repeats}, 30 iterations, weak_prior"],
-            ["tikhonov_em_20_restarts_s", f"{t_tik:.2f}", "peer: eq. 19, same data and iterations"],
+    rows = [["map_em_20_restarts_s", f"{t_map:.2f}", f"median of {args.repeats}; weak_prior; {it_map} restart-iterations"],
+            ["tikhonov_em_20_restarts_s", f"{t_tik:.2f}", f"peer: eq. 19, same data; {it_tik} restart-iterations"],
             ["MAP / Tikhonov", f"{ratio:.2f}×", "target ≤ 1.2×"],
+            ["ms per restart-iteration, MAP / Tikhonov", f"{per_map:.1f} / {per_tik:.1f}",
+             f"{per_map / per_tik:.2f}×"],
             ["svi_step_ms", f"{svi_ms:.1f}", "one ELBO step, low-rank MVN guide, 8 demos"],
             ["nuts_tiny_s", f"{nuts_s:.1f}", "K=2, 1-D, means latent; 100 warmup + 100 samples"]]
     report(rows, results, Path(__file__).resolve().parent / "results" / "bayes.json")
