@@ -252,6 +252,23 @@ def test_prior_from_sigmas_is_close_to_eq19_and_proper():
     assert (diag >= reg_var * (n_bar + 8) / (stats.weight[..., None] + 8) * 0.999).all()
 
 
+def test_priors_of_a_sensorimotor_model_from_its_demos():
+    from torchhsmm.datasets import synthetic_dressing
+    from torchhsmm.sensorimotor import SensorimotorHSMM
+
+    data = synthetic_dressing(2, 1, generator=torch.Generator().manual_seed(0))
+    sm = SensorimotorHSMM(3, 2, 2, 2, 80)
+    ys = sm.demo_observations(data.demos)
+    a, b = weak_prior(sm, data.demos), weak_prior(sm, ys)
+    assert list(a.blocks) == ["frame1", "frame2", "sensory"]
+    torch.testing.assert_close(a.niw["sensory"].scale, b.niw["sensory"].scale)
+    p = prior_from_sigmas(sm, ys, sm.regularisation(motor=0.01, sensory=0.3))
+    n_bar = sum(y.shape[0] for y in ys) / 3
+    torch.testing.assert_close(p.niw["sensory"].scale, 0.09 * (n_bar + 8) * torch.eye(2, dtype=F64))
+    with pytest.raises(TypeError, match=r"demos is a Demos; pass a SensorimotorHSMM"):
+        weak_prior(sm.hsmm, data.demos)
+
+
 def test_prior_errors_name_the_field():
     demos = grouped_case()
     model = HSMM(3, 4, 30, groups={"a": [0, 1], "b": [2, 3]})

@@ -336,6 +336,15 @@ class HSMMPrior:
 # ---------------------------------------------------------------------- constructors
 
 
+def _observations(model, demos):
+    """A list of observation tensors; a ``Demos`` goes through ``model.demo_observations``."""
+    if hasattr(demos, "n_demos"):
+        if not hasattr(model, "demo_observations"):
+            raise TypeError("demos is a Demos; pass a SensorimotorHSMM (or a list of observation tensors)")
+        return model.demo_observations(demos)
+    return demos
+
+
 def _shared_priors(hsmm, demos_lengths: Tensor, init_mask, trans_mask, dtype) -> dict:
     K = hsmm.n_states
     m0 = float(demos_lengths.to(dtype).mean()) / K
@@ -366,8 +375,7 @@ def weak_prior(model, demos, init_mask: Optional[Tensor] = None, trans_mask: Opt
       soft floor for visited ones.
     """
     hsmm = getattr(model, "hsmm", model)
-    ys = demos if isinstance(demos, (list, tuple, Tensor)) else model.demo_observations(demos)
-    ys = hsmm._check_demos(ys)
+    ys = hsmm._check_demos(_observations(model, demos))
     X = torch.cat(ys, 0)
     dtype, K = hsmm.means.dtype, hsmm.n_states
     lengths = torch.tensor([y.shape[0] for y in ys])
@@ -398,8 +406,7 @@ def prior_from_sigmas(model, demos, sigmas, init_mask: Optional[Tensor] = None,
     Dirichlet and duration priors as :func:`weak_prior`.
     """
     hsmm = getattr(model, "hsmm", model)
-    ys = demos if isinstance(demos, (list, tuple, Tensor)) else model.demo_observations(demos)
-    ys = hsmm._check_demos(ys)
+    ys = hsmm._check_demos(_observations(model, demos))
     X = torch.cat(ys, 0)
     dtype, K = hsmm.means.dtype, hsmm.n_states
     var = hsmm._reg_variance(sigmas)  # checks the groups and values, σ² per dimension
