@@ -363,10 +363,12 @@ def weak_prior(model, demos, init_mask: Optional[Tensor] = None, trans_mask: Opt
     (list of (T_n, n) tensors, or a ``Demos`` for a SensorimotorHSMM). With K states and the pooled
     per-dimension data variances v (block g of dimension d):
 
-    * NIW: m₀ = data mean, κ₀ = 0.01, ν₀ = d + 2, Ψ₀ = diag(v) / K^{2/d}: the default of Fraley &
-      Raftery (2007, "Bayesian regularization for normal mixture estimation", mclust's
-      ``priorControl``), the variance of one K-th of the data's volume as a scale. A state with N
-      points gets ``Σ = (S + Ψ₀)/(N + 2d + 4)``; an empty one the mode ``Ψ₀/(2d + 4)``.
+    * NIW: m₀ = data mean, κ₀ = 0.01, ν₀ = d + 2, Ψ₀ = (ν₀ + d + 2) · diag(v) / K^{2/d}, so a state
+      without data gets the covariance of one K-th of the data's volume (diag(v) / K^{2/d}) as its
+      mode, and a state with N points is pulled towards it with the weight of ν₀ + d + 2 = 2d + 4
+      points: ``Σ = (S + Ψ₀)/(N + 2d + 4)``. (Fraley & Raftery's mclust default, Ψ₀ = diag(v) / K^{2/d},
+      is 2d + 4 times weaker; on the dressing demos it let the sensory block over-fit, the
+      failure of the paper's Fig. 10, see ``experiments.priors``.)
     * Dirichlet: α = 1 + 1/K on the initial distribution and 1 + 1/(K−1) on every allowed
       off-diagonal transition: one pseudo-count per row spread over the row, so a switch the demos
       never show keeps a small probability instead of an exact zero.
@@ -387,7 +389,7 @@ def weak_prior(model, demos, init_mask: Optional[Tensor] = None, trans_mask: Opt
         v = x.var(0, unbiased=False).clamp_min(torch.finfo(dtype).eps * (1.0 + x.abs().max().item()) ** 2)
         df = float(d + 2)
         niw[name] = NIW(x.mean(0), torch.tensor(0.01, dtype=dtype), torch.tensor(df, dtype=dtype),
-                        torch.diag(v) / K ** (2.0 / d))
+                        torch.diag(v) * (df + d + 2) / K ** (2.0 / d))
     return HSMMPrior(K, hsmm.n_dims, blocks, niw, dtype=dtype, **_shared_priors(hsmm, lengths, init_mask, trans_mask, dtype))
 
 
