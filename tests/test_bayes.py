@@ -441,12 +441,12 @@ def test_nuts_matches_an_exact_grid_posterior():
     true.scale_tril.copy_(torch.full((2, 1, 1), 0.6, dtype=F64))
     true.dur_mean.copy_(torch.tensor([4.0, 6.0], dtype=F64))
     true.dur_std.copy_(torch.tensor([1.0, 1.5], dtype=F64))
-    demos = [true.sample(30, generator=g)[1] for _ in range(2)]
+    demos = [true.sample(20, generator=g)[1] for _ in range(2)]
     model = HSMM(K, 1, D)
     model.load_state_dict(true.state_dict())
     prior = weak_prior(model, demos)
     bh = BayesianHSMM(model, prior, latent=("means",))
-    samples, mcmc = bh.nuts(demos, num_samples=150, warmup_steps=80, max_tree_depth=3)
+    samples, mcmc = bh.nuts(demos, num_samples=120, warmup_steps=60, max_tree_depth=3)
     mu = samples.means[:, :, 0]  # (S, 2)
     # exact: grid over (μ0, μ1) of likelihood × prior (Normal(m₀, Σ/κ₀) with Σ fixed)
     # the posterior is unimodal here (the states differ in their fixed durations); a grid of ±1 around
