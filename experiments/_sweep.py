@@ -78,6 +78,14 @@ def _call(module: str, name: str, settings: dict, path: Sequence[str] = ()):
     return result, time.perf_counter() - start
 
 
+def _importable(fn):
+    """A function of a module run as ``python -m pkg.mod`` is ``__main__.f``; workers import ``pkg.mod.f``."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if callable(fn) and fn.__module__ == "__main__" and spec is not None and "<locals>" not in fn.__qualname__:
+        return getattr(importlib.import_module(spec.name), fn.__qualname__)
+    return fn
+
+
 def _check(fn, cells, backend, workers):
     if not callable(fn):
         raise TypeError(f"fn must be a callable settings -> dict; got {type(fn).__name__}")
@@ -115,6 +123,7 @@ def run_sweep(fn: Callable[[dict], dict], cells: Sequence[dict], cache_dir, back
     """
     from tqdm.auto import tqdm
 
+    fn = _importable(fn)
     _check(fn, cells, backend, workers)
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
