@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing"]
+EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing", "structure"]
 
 
 def test_every_script_is_listed():
@@ -24,3 +24,20 @@ def test_quick_run(name, tmp_path):
     assert saved["seed"] == 0 and "git_commit" in saved
     assert (tmp_path / "results.md").exists()
     assert list(tmp_path.glob("*.png")), "each experiment writes at least one figure"
+    CHECKS.get(name, lambda m, p: None)(saved, tmp_path)
+
+
+def _check_structure(metrics, out):
+    props = metrics["proportions"]
+    assert [(p["n_demos"], p["sigma_s"], p["n_inits"]) for p in props] == [(5, 0.225, 3), (5, 0.025, 3)]
+    for p in props:
+        assert abs(p["a"] + p["b"] + p["c"] - 1) < 1e-12
+    assert props[0]["a"] > 0, "with the paper's largest sensory regularisation some restart finds the desired structure"
+    assert metrics["a_exits_match_truth"] == 1.0  # the classifier's (a) exits are the generator's hand-over demos
+    assert set(metrics["claims"]) >= {"less_reg_more_b_then_c", "more_demos_more_a"}
+    assert all(isinstance(metrics["claims"][k], bool) for k in ("less_reg_more_b_then_c", "more_demos_more_a"))
+    assert (out / "proportions.png").exists() and (out / "graph_a.png").exists() and (out / "demos_states.png").exists()
+    assert metrics["sweep"]["computed"] == 2 and len(list((out / "cells").glob("*.json"))) == 2
+
+
+CHECKS = {"structure": _check_structure}

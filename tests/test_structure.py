@@ -80,8 +80,9 @@ def test_analyse_recovers_graph_sequences_and_routes():
     assert s.sequences[0] == LOOP * 4
     assert s.sequences[2] == LOOP * 2 + [4, 5]
     assert all(L == [RUN] * len(q) for L, q in zip(s.run_lengths, s.sequences))
-    # model graph: every transition of A_EDGES with p ≥ 0.05
-    assert {(i, j) for i, j, _ in s.edges} == {(i, j) for i, row in A_EDGES.items() for j in row}
+    # model graph: every transition of A_EDGES with p ≥ 0.05, except out of state 5, which the
+    # demos never leave (its row is not learned from them)
+    assert {(i, j) for i, j, _ in s.edges} == {(i, j) for i, row in A_EDGES.items() for j in row if i != 5}
     assert s.loops == [(0, 1, 2, 3)]  # the demos never go 5 → 4, so (4, 5) is no loop of theirs
     assert dict((r, d) for r, d in s.routes) == {(("loop", (0, 1, 2, 3)),): [0, 1],
                                                  (("loop", (0, 1, 2, 3)), 4, 5): [2, 3, 4]}

@@ -137,7 +137,8 @@ class Structure:
     """What :func:`analyse` finds; every index is a state (node) or a demo number.
 
     n_states: K. edges: model transitions ``(from, to, p)`` with p ≥ threshold between visited
-    states. used_transitions: (K, K) number of switches ``k → j`` in the demos' Viterbi paths.
+    states, from states the demos leave at least once (the row of a state never left is not
+    learned). used_transitions: (K, K) number of switches ``k → j`` in the demos' Viterbi paths.
     sequences: per demo, the run sequence of states; run_lengths: their lengths in steps.
     visits: per state, the demos whose Viterbi path visits it. branches: per demo, the states
     only that demo visits (empty lists when there is one demo). broad: states whose σ_D/μ_D
@@ -240,7 +241,7 @@ class Structure:
                     width = max(width, 2 * r + 1.0)
                 else:
                     pos[n] = (x, y)
-            x += width + 0.5
+            x += width + 1.0
         return pos
 
     def _walk_order(self, loop: Tuple[int, ...]) -> List[int]:
@@ -307,7 +308,9 @@ def analyse(model, demos: Sequence[Tensor], threshold: float = 0.05, spread: flo
             visits[k].append(n)
     trans = model.log_trans.exp()
     visited = [k for k in range(K) if visits[k]]
-    edges = [(i, j, float(trans[i, j])) for i in visited for j in visited if i != j and trans[i, j] >= threshold]
+    # a state the demos never leave has an unidentified transition row (EM keeps its old values)
+    left = [k for k in visited if used[k].sum() > 0]
+    edges = [(i, j, float(trans[i, j])) for i in left for j in visited if i != j and trans[i, j] >= threshold]
     branches = {n: [] for n in range(len(demos))}
     if len(demos) > 1:
         for k, who in visits.items():
