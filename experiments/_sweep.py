@@ -3,7 +3,7 @@
 A sweep is a list of *cells*, each a dict of JSON settings; ``fn(settings) -> dict`` computes one
 cell and must depend on nothing else (seeds are settings). Every finished cell is written at once
 to ``cache_dir/<key>.json``, with ``key`` a hash of the function's name, its settings and the
-code's version (the sources of ``torchhsmm`` and of the function's module), so a rerun skips
+code's version (the sources of ``torchhsmm`` and of the folder of the function's module), so a rerun skips
 finished cells and a run killed half way loses only the cells that were running. Changing the
 code invalidates the cache by construction.
 
@@ -31,16 +31,12 @@ BACKENDS = ("serial", "process", "ray")
 
 
 def code_version(fn: Callable) -> str:
-    """Hash of the sources of ``torchhsmm`` and of ``fn``'s module (and its package's tasks)."""
+    """Hash of the sources of ``torchhsmm`` and of the package folder holding ``fn``'s module."""
     import torchhsmm
 
     h = hashlib.sha256()
-    files = sorted(Path(torchhsmm.__file__).parent.rglob("*.py"))
-    module_file = Path(inspect.getsourcefile(fn))
-    files.append(module_file)
-    tasks = module_file.parent / "tasks"
-    if tasks.is_dir():
-        files += sorted(tasks.glob("*.py"))
+    module_dir = Path(inspect.getsourcefile(fn)).parent
+    files = sorted(Path(torchhsmm.__file__).parent.rglob("*.py")) + sorted(module_dir.rglob("*.py"))
     for f in files:
         h.update(f.name.encode())
         h.update(f.read_bytes())
