@@ -6,8 +6,12 @@ person brings the hand close and the robot completes the loop, then hands over. 
 is fitted from 20 random initialisations (one batched ``HSMM.fit``); every converged restart is
 classified by :func:`torchhsmm.structure.classify_loop_and_exit` into the classes of Fig. 16:
 (a) one periodic loop and one hand-over path shared by all demos that leave it, (b) the hand-over
-split into two or more paths, (c) anything else. The generator's labels (which demos hand over)
-are used only to check the classifier (``a_exits_match_truth``).
+split into two or more paths, (c) anything else (the issue's definition, in ``proportions``).
+A restart whose loop is walked along two or more paths (per-demo copies of an arc) while the rest
+of the skeleton holds is (c) there; ``proportions_any_part_split`` counts it as (b), after the
+paper's caption of Fig. 16(b) ("a part of the skill was divided in two paths"), with its own
+``claims_any_part_split``. The generator's labels (which demos hand over) are used only to check
+the classifier (``a_exits_match_truth``).
 
 Fig. 17: σ_P = 0.01 m, σ_v = 0.05 m/s (eq. 19), the sensory σ from 0.025 m to 0.225 m (9
 levels), 20 initialisations each, with 5 demos (the paper's) and with 8 and 10. The paper's
@@ -18,7 +22,9 @@ above that of (c)), and more demos give more (a) (``more_demos_more_a``: the mea
 
 K = 6: the circle needs at least four states (a Gaussian per quarter keeps the velocity direction
 within ±45° and a loop needs ≥ 2 states anyway), the hand-over one or two (a single straight
-reach); more states leave spare ones that EM spends on per-demo copies. Dmax = 60 steps (3 s,
+reach); more states leave spare ones that EM spends on per-demo copies of loop arcs (measured
+with K = 8, 10 restarts at σ_s = 0.225 and 0.025 m: no (a), every restart's loop walked along
+two or more paths). Dmax = 60 steps (3 s,
 1.5 loops): loop segments last ~10 steps, the hand-over ~20-40.
 
 Each (variant, level) cell is a pure function of its settings run by :mod:`experiments._sweep`
@@ -79,15 +85,16 @@ def structure_cell(s: dict) -> dict:
         model.set_params(result.params.index(r))
         st = analyse(model, ys)
         c = classify_loop_and_exit(st)
-        restarts.append({"class": c.label, "reason": c.reason, "log_likelihood": float(result.log_likelihood[r]),
+        restarts.append({"class": c.label, "class_any_part": c.label_any_part, "loop_split": c.loop_split,
+                         "reason": c.reason, "log_likelihood": float(result.log_likelihood[r]),
                          "converged": bool(result.converged[r]), "n_iter": int(result.n_iter[r]),
                          "exiting_demos": c.exiting_demos, "exits_match_truth": c.exiting_demos == truth,
                          "routes": [[format_route(route), demos_] for route, demos_ in st.routes],
                          "branches": sum(len(v) for v in st.branches.values()), "bimodal": st.bimodal,
                          "broad": st.broad})
     best = {}
-    for label in "abc":
-        idx = [r for r, x in enumerate(restarts) if x["class"] == label]
+    for label, key in (("a", "class"), ("b", "class"), ("c", "class"), ("b_loop", "loop_split")):
+        idx = [r for r, x in enumerate(restarts) if (x[key] if label == "b_loop" else x[key] == label)]
         if idx:
             r = max(idx, key=lambda r: restarts[r]["log_likelihood"])
             best[label] = {"restart": r, "params": _params_to_json(result.params.index(r))}
@@ -102,10 +109,10 @@ def sweep_cells(cfg: dict, seed: int) -> List[dict]:
             for n in cfg["variants"] for i, sigma in enumerate(cfg["levels"])]
 
 
-def proportions(cells: List[dict], results: List[dict]) -> List[dict]:
+def proportions(cells: List[dict], results: List[dict], key: str = "class") -> List[dict]:
     out = []
     for s, res in zip(cells, results):
-        labels = [x["class"] for x in res["restarts"]]
+        labels = [x[key] for x in res["restarts"]]
         out.append({"sigma_s": s["sigma_s"], "n_demos": s["n_demos"], "n_inits": len(labels),
                     **{c: labels.count(c) / len(labels) for c in "abc"}})
     return out
@@ -140,11 +147,14 @@ def main(argv=None) -> dict:
     wall = time.perf_counter() - t0
     props = proportions(cells, results)
     cl = claims(props)
+    props_any = proportions(cells, results, "class_any_part")
+    cl_any = claims(props_any)
     restarts = [x for res in results for x in res["restarts"]]
     a_runs = [x for x in restarts if x["class"] == "a"]
     metrics = {
         "seed": args.seed, "quick": args.quick, "n_states": N_STATES, "max_duration": MAX_DURATION,
         "sigma_p": SIGMA_P, "sigma_v": SIGMA_V, "proportions": props, "claims": cl,
+        "proportions_any_part_split": props_any, "claims_any_part_split": cl_any,
         "a_exits_match_truth": (sum(x["exits_match_truth"] for x in a_runs) / len(a_runs)) if a_runs else None,
         "converged_share": sum(x["converged"] for x in restarts) / len(restarts),
         "fit_seconds_per_cell": [res["fit_seconds"] for res in results],
@@ -152,13 +162,18 @@ def main(argv=None) -> dict:
         "sweep": {"cells": len(cells), "cached": stats["cached"], "computed": stats["computed"],
                   "wall_seconds": wall, "backend": args.backend, "workers": args.workers},
     }
-    rows = [[p_["n_demos"], f"{p_['sigma_s']:.3f}", p_["n_inits"], f"{p_['a']:.2f}", f"{p_['b']:.2f}", f"{p_['c']:.2f}"]
-            for p_ in props]
-    table = markdown_table(["demos", "σ_s (m)", "inits", "(a)", "(b)", "(c)"], rows)
+    rows = [[p_["n_demos"], f"{p_['sigma_s']:.3f}", p_["n_inits"], f"{p_['a']:.2f}", f"{p_['b']:.2f}", f"{p_['c']:.2f}",
+             f"{q['b']:.2f}", f"{q['c']:.2f}"] for p_, q in zip(props, props_any)]
+    table = markdown_table(["demos", "σ_s (m)", "inits", "(a)", "(b) hand-over split", "(c)",
+                            "(b) any part split", "(c) then"], rows)
     table += (f"\n\nClaims: less sensory regularisation → more (b), then more (c): **{cl['less_reg_more_b_then_c']}** "
               f"(σ-centroids, 5 demos: {_fmt(cl['sigma_centroid_5_demos'])}); more demos → more (a): "
               f"**{cl['more_demos_more_a']}** (mean share of (a): {_fmt(cl['mean_a_by_n_demos'])}).\n"
-              f"(a) models whose exit demos are exactly the hand-over demos: {metrics['a_exits_match_truth']}.")
+              f"(a) models whose exit demos are exactly the hand-over demos: {metrics['a_exits_match_truth']}.\n"
+              f"Counting a loop walked along two paths as (b) too (Fig. 16's caption: \"a part of the skill was "
+              f"divided in two paths\"): less reg → more (b) then (c): **{cl_any['less_reg_more_b_then_c']}** "
+              f"(σ-centroids: {_fmt(cl_any['sigma_centroid_5_demos'])}); more demos → more (a): "
+              f"**{cl_any['more_demos_more_a']}**.")
     print(table)
     write_outputs(args.out, metrics, table, "Skill structure over initialisations (Figs 14-17)")
     _figures(cells, results, props, args.out)
@@ -172,7 +187,7 @@ def _fmt(d: dict) -> str:
 
 def _pick(cells, results, label: str):
     """The 5-demo cell with the most restarts of ``label`` (ties: larger σ), and its best restart."""
-    cand = [(sum(x["class"] == label for x in res["restarts"]), s["sigma_s"], i)
+    cand = [(sum((x["loop_split"] if label == "b_loop" else x["class"] == label) for x in res["restarts"]), s["sigma_s"], i)
             for i, (s, res) in enumerate(zip(cells, results)) if s["n_demos"] == min(c["n_demos"] for c in cells)
             and label in res["best"]]
     if not cand:
@@ -216,6 +231,9 @@ def _figures(cells, results, props, out: Path) -> None:
     for label, title in (("a", "best (a): the desired structure"), ("b", "(b): hand-over split"),
                          ("c", "(c): other structure")):
         pick = _pick(cells, results, label)
+        if pick is None and label == "b":
+            pick = _pick(cells, results, "b_loop")
+            title = "(b) any part split: the loop walked along two paths (no hand-over split found)"
         fig, ax = plt.subplots(figsize=(6, 3.5))
         if pick is None:
             ax.text(0.5, 0.5, f"no restart of class ({label}) in the sweep", ha="center", transform=ax.transAxes)

@@ -18,7 +18,7 @@ def test_every_script_is_listed():
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_quick_run(name, tmp_path):
     module = importlib.import_module(f"experiments.{name}")
-    metrics = module.main(["--quick", "--out", str(tmp_path), "--seed", "0"])
+    metrics = module.main(["--quick", "--out", str(tmp_path), "--seed", "0", *EXTRA_ARGS.get(name, [])])
     assert isinstance(metrics, dict)
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["seed"] == 0 and "git_commit" in saved
@@ -41,3 +41,4 @@ def _check_structure(metrics, out):
 
 
 CHECKS = {"structure": _check_structure}
+EXTRA_ARGS = {"structure": ["--backend", "serial"]}  # the process backend is tested in test_sweep.py

@@ -100,7 +100,8 @@ def test_per_demo_branches_are_found():
     s = analyse(m, demos)
     assert s.branches == {0: [], 1: [6], 2: []}
     assert "demo 1: states [6]" in s.describe()
-    assert classify_loop_and_exit(s).label == "c"  # the loop has an inner branch (and no exit)
+    c = classify_loop_and_exit(s)
+    assert c.label == "c" and not c.loop_split  # no demo leaves the loop
 
 
 def test_broad_and_bimodal_durations():
@@ -146,13 +147,15 @@ def test_classifier_tolerates_a_rare_skip_inside_the_loop():
              demo(m, LOOP * 3 + [4, 5], seed=3)]
     assert classify_loop_and_exit(analyse(m, demos)).label == "a"
     m.log_trans[1].copy_(torch.tensor([0.0, 0.0, 0.7, 0.3, 0.0, 0.0], dtype=torch.float64).log())
-    assert classify_loop_and_exit(analyse(m, demos)).label == "c"
+    c = classify_loop_and_exit(analyse(m, demos))
+    assert c.label == "c" and c.loop_split
 
 
 def test_classifier_class_b():
     c = classify_loop_and_exit(analyse(*class_b()))
     assert c.label == "b", c.reason
     assert sorted(tuple(d) for _, d in c.exits) == [(2, 3), (4,)]
+    assert c.label_any_part == "b" and not c.loop_split
 
 
 @pytest.mark.parametrize("case", ["two_loops", "no_loop", "no_exit", "inner_branch", "loop_missed"])
@@ -178,6 +181,8 @@ def test_classifier_class_c(case):
         demos = [demo(m, [0, 1, 3] * 4, seed=1), demo(m, [0, 2, 3] * 3 + [4, 5], seed=2),
                  demo(m, [0, 2, 3] * 2 + [4, 5], seed=3)]
         reason = "not a simple cycle"
+        c = classify_loop_and_exit(analyse(m, demos))
+        assert c.loop_split and c.label_any_part == "b" and c.exiting_demos == [1, 2]
     else:  # one demo never walks the loop
         m = hand_built(6, A_EDGES, start=4)
         demos = [demo(m, [4, 5], seed=1)]
@@ -186,6 +191,7 @@ def test_classifier_class_c(case):
         reason = "never walk the loop"
     c = classify_loop_and_exit(analyse(m, demos))
     assert c.label == "c" and reason in c.reason, c.reason
+    assert c.label_any_part == ("b" if case == "inner_branch" else "c")
 
 
 def test_bad_input():

@@ -332,21 +332,31 @@ def analyse(model, demos: Sequence[Tensor], threshold: float = 0.05, spread: flo
 class StructureClass:
     """Class of a learned structure in the sense of Fig. 16.
 
-    label: "a" (one periodic loop every demo walks, and one exit path shared by all demos that
-    leave it), "b" (the loop, but the exit split into two or more paths), "c" (anything else).
-    reason: one sentence saying why. loop: the periodic loop's states, or None. exits: the
-    distinct exit paths (states after the loop) with the demos taking each; demos not listed
-    end in the loop.
+    label: "a" (one periodic loop every demo walks, a simple cycle, and one exit path shared by all
+    demos that leave it), "b" (that skeleton, but the exit split into two or more paths), "c"
+    (anything else). reason: one sentence saying why. loop: the periodic loop's states, or None.
+    exits: the distinct exit paths (states after the loop) with the demos taking each; demos not
+    listed end in the loop. loop_split: the skeleton holds (one loop walked by every demo, one way
+    into it, some demo leaves it) but the loop is walked along two or more paths (per-demo copies
+    of a part of the loop); such a structure is "c" by ``label``.
+    :attr:`label_any_part` counts it as "b", after the paper's caption of Fig. 16(b), "a part of
+    the skill was divided in two paths".
     """
 
     label: str
     reason: str
     loop: Optional[Tuple[int, ...]] = None
     exits: List[Tuple[Tuple[Token, ...], List[int]]] = field(default_factory=list)
+    loop_split: bool = False
 
     @property
     def exiting_demos(self) -> List[int]:
         return sorted(n for _, demos in self.exits for n in demos)
+
+    @property
+    def label_any_part(self) -> str:
+        """"b" for a split of any part of the skill (exit or loop), else :attr:`label`."""
+        return "b" if self.loop_split else self.label
 
 
 def _is_simple_cycle(loop: Tuple[int, ...], used: Tensor, trans: Tensor, min_p: float) -> bool:
@@ -362,12 +372,13 @@ def classify_loop_and_exit(structure: Structure, min_p: float = 0.1) -> Structur
     :attr:`Structure.loops`; a demo that leaves it has an exit path, the part of its route after
     the loop. The rules, in order:
 
-    * (c) unless the demos walk exactly one loop, every demo walks it, it is a simple cycle
-      (each of its states has one successor and one predecessor inside it among the transitions
-      the demos take with model probability ≥ ``min_p``: a Viterbi path that skips a loop state
-      once in twenty rounds does not make a second path), every route is
+    * (c) unless the demos walk exactly one loop, every demo walks it, every route is
       ``[prefix, loop, exit]`` with one common prefix (usually empty), and some demo leaves the
-      loop;
+      loop (the skeleton);
+    * (c) with ``loop_split`` when the loop is not a simple cycle (each of its states has one
+      successor and one predecessor inside it among the transitions the demos take with model
+      probability ≥ ``min_p``: a Viterbi path that skips a loop state once in twenty rounds does
+      not make a second path);
     * (a) when all exit paths are the same path;
     * (b) when they are two or more distinct paths (the exit behaviour split by demo).
     """
@@ -384,8 +395,6 @@ def classify_loop_and_exit(structure: Structure, min_p: float = 0.1) -> Structur
     missing = [n for n, r in enumerate(routes) if token not in r]
     if missing:
         return StructureClass("c", f"demo(s) {missing} never walk the loop {loop}", loop)
-    if not _is_simple_cycle(loop, structure.used_transitions, structure.transitions, min_p):
-        return StructureClass("c", f"the loop {loop} has branches inside it (not a simple cycle)", loop)
     prefixes = {r[:r.index(token)] for r in routes}
     if len(prefixes) > 1:
         return StructureClass("c", f"the demos reach the loop by {len(prefixes)} different paths", loop)
@@ -397,6 +406,9 @@ def classify_loop_and_exit(structure: Structure, min_p: float = 0.1) -> Structur
     exit_list = list(exits.items())
     if not exit_list:
         return StructureClass("c", "no demo leaves the loop", loop)
+    if not _is_simple_cycle(loop, structure.used_transitions, structure.transitions, min_p):
+        return StructureClass("c", f"the loop {loop} is walked along two or more paths (not a simple cycle)", loop,
+                              exit_list, loop_split=True)
     if len(exit_list) == 1:
         return StructureClass("a", f"one loop {loop} and one exit path shared by demos {exit_list[0][1]}", loop, exit_list)
     return StructureClass("b", f"one loop {loop}, the exit split into {len(exit_list)} paths", loop, exit_list)
