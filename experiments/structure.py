@@ -93,13 +93,24 @@ def structure_cell(s: dict) -> dict:
                          "branches": sum(len(v) for v in st.branches.values()), "bimodal": st.bimodal,
                          "broad": st.broad})
     best = {}
-    for label, key in (("a", "class"), ("b", "class"), ("c", "class"), ("b_loop", "loop_split")):
-        idx = [r for r, x in enumerate(restarts) if (x[key] if label == "b_loop" else x[key] == label)]
+    for label in BEST_KINDS:
+        idx = [r for r, x in enumerate(restarts) if _is_kind(x, label)]
         if idx:
             r = max(idx, key=lambda r: restarts[r]["log_likelihood"])
             best[label] = {"restart": r, "params": _params_to_json(result.params.index(r))}
     return {"restarts": restarts, "best": best, "notes": sorted(set(notes)), "fit_seconds": fit_s,
             "handover_demos": truth}
+
+
+BEST_KINDS = ("a", "b", "c", "b_loop", "c_strict")  # b_loop: loop walked two ways; c_strict: (c) in both countings
+
+
+def _is_kind(x: dict, kind: str) -> bool:
+    if kind == "b_loop":
+        return x["loop_split"]
+    if kind == "c_strict":
+        return x["class_any_part"] == "c"
+    return x["class"] == kind
 
 
 def sweep_cells(cfg: dict, seed: int) -> List[dict]:
@@ -176,7 +187,7 @@ def main(argv=None) -> dict:
               f"**{cl_any['more_demos_more_a']}**.")
     print(table)
     write_outputs(args.out, metrics, table, "Skill structure over initialisations (Figs 14-17)")
-    _figures(cells, results, props, args.out)
+    _figures(cells, results, props, args.out, props_any)
     print(f"results in {args.out}/")
     return metrics
 
@@ -187,7 +198,7 @@ def _fmt(d: dict) -> str:
 
 def _pick(cells, results, label: str):
     """The 5-demo cell with the most restarts of ``label`` (ties: larger σ), and its best restart."""
-    cand = [(sum((x["loop_split"] if label == "b_loop" else x["class"] == label) for x in res["restarts"]), s["sigma_s"], i)
+    cand = [(sum(_is_kind(x, label) for x in res["restarts"]), s["sigma_s"], i)
             for i, (s, res) in enumerate(zip(cells, results)) if s["n_demos"] == min(c["n_demos"] for c in cells)
             and label in res["best"]]
     if not cand:
@@ -204,13 +215,26 @@ def _rebuild(s: dict, best: dict):
     return demos, ys, model
 
 
-def _figures(cells, results, props, out: Path) -> None:
+def _figures(cells, results, props, out: Path, props_any=None) -> None:
     from ._plots import agg, ellipse, structure_graph
 
     plt = agg()
     variants = sorted({p["n_demos"] for p in props})
-    fig, axes = plt.subplots(1, len(variants), figsize=(4.2 * len(variants), 3.4), squeeze=False)
-    for ax, n in zip(axes[0], variants):
+    panels = [(props, "(b): hand-over split")] + ([(props_any, "(b): any part split")] if props_any else [])
+    fig, axes = plt.subplots(len(panels), len(variants), figsize=(4.2 * len(variants), 3.4 * len(panels)),
+                             squeeze=False)
+    for (table, rule), ax_row in zip(panels, axes):
+        _bars(ax_row, table, variants, rule)
+    axes[0][0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("Fig. 17: classes of structure over random initialisations")
+    fig.tight_layout()
+    fig.savefig(out / "proportions.png", dpi=120)
+    plt.close(fig)
+    _graphs_and_states(cells, results, out, plt, structure_graph, ellipse)
+
+
+def _bars(ax_row, props, variants, rule):
+    for ax, n in zip(ax_row, variants):
         rows = sorted((p for p in props if p["n_demos"] == n), key=lambda p: p["sigma_s"])
         x = list(range(len(rows)))
         bottom = [0.0] * len(rows)
@@ -219,18 +243,19 @@ def _figures(cells, results, props, out: Path) -> None:
             ax.bar(x, h, bottom=bottom, color=color, label=f"({label})")
             bottom = [b + v for b, v in zip(bottom, h)]
         ax.set_xticks(x, [f"{r['sigma_s']:.3f}" for r in rows], rotation=60, fontsize=7)
-        ax.set(xlabel="sensory σ (m)", ylabel="proportion", ylim=(0, 1), title=f"{n} demos")
-    axes[0][0].legend(fontsize=7, loc="lower right")
-    fig.suptitle("Fig. 17: classes of structure over random initialisations")
-    fig.tight_layout()
-    fig.savefig(out / "proportions.png", dpi=120)
-    plt.close(fig)
+        ax.set(xlabel="sensory σ (m)", ylabel="proportion", ylim=(0, 1), title=f"{n} demos; {rule}")
 
+
+def _graphs_and_states(cells, results, out, plt, structure_graph, ellipse):
     colors = [f"C{k}" for k in range(10)]
     best_a = None
     for label, title in (("a", "best (a): the desired structure"), ("b", "(b): hand-over split"),
                          ("c", "(c): other structure")):
-        pick = _pick(cells, results, label)
+        pick = _pick(cells, results, "c_strict" if label == "c" else label)
+        if pick is None and label == "c":
+            pick = _pick(cells, results, "c")
+        elif label == "c":
+            title = "(c): other structure (also (c) when loop splits count as (b))"
         if pick is None and label == "b":
             pick = _pick(cells, results, "b_loop")
             title = "(b) any part split: the loop walked along two paths (no hand-over split found)"

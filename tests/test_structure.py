@@ -119,6 +119,11 @@ def test_broad_and_bimodal_durations():
     gauss = torch.exp(-0.5 * ((d - 20) / 4) ** 2)[None] * 5
     bumps = (torch.exp(-0.5 * ((d - 8) / 1) ** 2) + torch.exp(-0.5 * ((d - 30) / 1) ** 2))[None] * 3
     assert duration_modes(torch.cat([gauss, bumps])).tolist() == [False, True]
+    # two short visits among twenty full segments: outliers, not a second mode
+    outliers = torch.zeros(1, 40, dtype=torch.float64)
+    outliers[0, 9], outliers[0, 2] = 20.0, 2.0
+    assert duration_modes(outliers).tolist() == [False]
+    assert duration_modes(outliers, min_share=0.05).tolist() == [True]
 
 
 def test_layout_places_every_visited_state():

@@ -106,13 +106,14 @@ def routes_of(sequences: Sequence[Sequence[int]], loops: Sequence[Tuple[int, ...
     return routes
 
 
-def duration_modes(counts: Tensor, min_mass: float = 2.0, separation: float = 0.85) -> Tensor:
+def duration_modes(counts: Tensor, min_mass: float = 2.0, separation: float = 0.85, min_share: float = 0.2) -> Tensor:
     """Whether each state's duration histogram splits into two groups (a bimodal duration).
 
     The best two-group split of the histogram (Otsu's criterion) explains a share
     ``η = between-group variance / total variance`` of the spread: 2/π ≈ 0.64 for a Gaussian,
     0.75 for a uniform, near 1 for two well separated bumps. A state is bimodal when
-    ``η ≥ separation`` and each group holds at least ``min_mass`` segments.
+    ``η ≥ separation`` and each group holds at least ``min_mass`` segments and ``min_share`` of
+    them (two short visits among twenty full rounds of a loop are outliers, not a second mode).
 
     Shapes: counts (K, Dmax) expected number of segments lasting d (column d-1) → (K,) bool.
     """
@@ -127,7 +128,8 @@ def duration_modes(counts: Tensor, min_mass: float = 2.0, separation: float = 0.
     mu0 = m0 / w0.clamp_min(torch.finfo(counts.dtype).tiny)
     mu1 = (mean_all * total - m0) / w1.clamp_min(torch.finfo(counts.dtype).tiny)
     between = w0 * w1 / total.clamp_min(torch.finfo(counts.dtype).tiny) * (mu0 - mu1) ** 2
-    ok = (w0 >= min_mass) & (w1 >= min_mass)
+    floor = torch.maximum(torch.full_like(total, min_mass), min_share * total)
+    ok = (w0 >= floor) & (w1 >= floor)
     eta = torch.where(ok, between, torch.zeros_like(between)).amax(-1) / var_all.clamp_min(torch.finfo(counts.dtype).tiny)
     return (eta >= separation) & (var_all > 0)
 
