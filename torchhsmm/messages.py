@@ -30,6 +30,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from . import kernels
+from .kernels import emit_step, propagate  # noqa: F401  (public here since the first release)
+
 __all__ = [
     "FilterResult",
     "Posterior",
@@ -164,93 +167,6 @@ def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
     return batch, lengths, init, trans, dur, log_emit
 
 
-def emit_step(pred, log_emit_t, out=None):
-    """Condition a predicted (K, D) table on one emission and renormalise (paper eq. 14).
-
-    Shift by the best *reachable* emission, ``max_k [log_emit_t(k) + log mass(k)]``, so that the
-    table cannot collapse to zero; clamp so that an unreachable state (zero mass) emitting far above
-    the shift stays an exact zero.
-
-    The per-state mass is summed from the table at every step: carried along instead, its
-    rounding error would grow geometrically under the renormalisation.
-
-    Shapes: pred (..., K, D); log_emit_t (..., K); out: optional (..., K, D) buffer for the table.
-    Returns the table (..., K, D), its per-state mass (..., K) and ``log p(y_t | y_<t)`` (...,).
-    """
-    mass = pred.sum(-1)
-    shift = (log_emit_t + mass.log()).amax(-1, keepdim=True)
-    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-    factor = (log_emit_t - shift).clamp(max=700.0).exp()
-    amass = mass * factor
-    norm = amass.sum(-1, keepdim=True)
-    safe = torch.where(norm > 0, norm, torch.ones_like(norm))
-    if out is None:
-        table = pred * (factor / safe).unsqueeze(-1)
-    else:
-        table = torch.mul(pred, (factor / safe).unsqueeze(-1), out=out)
-    return table, amass / safe, (shift + norm.log()).squeeze(-1)
-
-
-def propagate(table, trans, dur):
-    """One step of the residual-time shift register: (k, r) → (k, r-1); (k, 1) → (j, d).
-
-    Shapes: table (..., K, D); trans (..., K, K) probabilities (from, to); dur (..., K, D)
-    probabilities. Returns the predicted table (..., K, D) and the entry mass (..., K).
-    """
-    ending = table[..., 0]
-    entry = (ending.unsqueeze(-2) @ trans).squeeze(-2)
-    pred = torch.cat([table[..., 1:], torch.zeros_like(table[..., :1])], -1).addcmul_(entry.unsqueeze(-1), dur)
-    return pred, entry
-
-
-def _forward(init, trans, dur, log_emit, lengths):
-    """Scaled forward pass over the (K, D) residual-time table.
-
-    Returns the normalised tables ``alpha (..., T, K, D)``, the entry mass ``entry (..., T, K)``
-    (probability of starting a new segment of each state at t, given y_<t; init at t = 0), the
-    log normalisers ``log_c (..., T)`` with ``Σ_t log_c = log p(y)`` (zero at padding) and each
-    sequence's last live table ``(..., K, D)``. Tables at padded steps are not meaningful.
-
-    Three passes over the (K, D) table per step (sum, scale, shift-and-add). Without autograd the
-    tables are written straight into one buffer; with it they are stacked at the end.
-    """
-    T = log_emit.shape[-2]
-    batch = log_emit.shape[:-2]
-    K, D = dur.shape[-2:]
-    grad = torch.is_grad_enabled() and any(x.requires_grad for x in (init, trans, dur, log_emit))
-    if grad:
-        tables, entries, log_cs = [], [init], []
-    else:
-        # time-major storage: the table written at each step is one contiguous block
-        alpha_tm = log_emit.new_empty(T, *batch, K, D)
-        alpha = alpha_tm.movedim(0, -3)
-        entry = log_emit.new_empty(*batch, T, K)
-        log_c = log_emit.new_empty(*batch, T)
-        entry[..., 0, :] = init
-    pred = init.unsqueeze(-1) * dur
-    for t in range(T):
-        a, _, lc = emit_step(pred, log_emit[..., t, :], out=None if grad else alpha_tm[t])
-        if grad:
-            tables.append(a)
-            log_cs.append(lc)
-        else:
-            log_c[..., t] = lc
-        if t + 1 < T:
-            pred, s = propagate(a, trans, dur)
-            if grad:
-                entries.append(s)
-            else:
-                entry[..., t + 1, :] = s
-    if grad:
-        alpha, entry, log_c = torch.stack(tables, -3), torch.stack(entries, -2), torch.stack(log_cs, -1)
-    if lengths is None:
-        return alpha, entry, log_c, alpha[..., -1, :, :]
-    live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)
-    log_c = torch.where(live, log_c, torch.zeros_like(log_c))
-    idx = (lengths - 1)[..., None, None, None].expand(*batch, 1, K, D)
-    return alpha, entry, log_c, alpha.gather(-3, idx).squeeze(-3)
-
-
 def _end_weights(alpha_last, censored):
     """End condition on the last live table: all residual times (censored) or r = 1 only."""
     if censored:
@@ -273,11 +189,12 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     at the last step; the filtered probabilities (which only look at the past) do not depend on it.
     """
     batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
-    alpha, _, log_c, last = _forward(init, trans, dur, log_emit, lengths)
+    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
+    log_c, last = fw.log_c, fw.last
     ll = log_c.sum(-1)
     if not censored:
         ll = ll + last[..., 0].sum(-1).log()
-    filtered = alpha.sum(-1)
+    filtered = fw.probs
     if lengths is not None:
         live = torch.arange(log_emit.shape[-2], device=log_emit.device) < lengths.unsqueeze(-1)
         filtered = filtered * live.unsqueeze(-1)
@@ -309,23 +226,31 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
 
 def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
     batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
-    T, K = log_emit.shape[-2:]
-    alpha, entry, log_c, last = _forward(init, trans, dur, log_emit, lengths)
+    return _posterior(init, trans, dur, log_emit, lengths, censored)
 
+
+def _posterior(init, trans, dur, log_emit, lengths, censored):
+    """forward_backward on prepared probabilities (full batch shape), any (K, K) transitions."""
+    T, K = log_emit.shape[-2:]
+    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
+    last = fw.last
     end = _end_weights(last, censored)
     z_end = (last * end).sum((-2, -1))
     ok = z_end > 0
     beta_end = end / torch.where(ok, z_end, torch.ones_like(z_end))[..., None, None]
-    ll = log_c.sum(-1) + z_end.log()
+    ll = fw.log_c.sum(-1) + z_end.log()
 
     # fast pass first; if an unreachable entry's backward weight overflowed into the statistics,
     # redo it with those entries masked at every step (exact, two more passes per step)
-    gamma, exit_next, dur_acc = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, False)
+    gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, False)
     if not (torch.isfinite(gamma).all() and torch.isfinite(exit_next).all() and torch.isfinite(dur_acc).all()):
-        gamma, exit_next, dur_acc = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, True)
+        kernels.counters["masked_backward"] += 1
+        if fw.alpha is None:
+            fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=True)
+        gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, True)
 
     expected_durations = dur_acc * dur
-    expected_transitions = trans * (alpha[..., :-1, :, 0].transpose(-1, -2) @ exit_next[..., 1:, :])
+    expected_transitions = trans * (fw.alpha0[..., :-1, :].transpose(-1, -2) @ exit_next[..., 1:, :])
     if lengths is not None:
         live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)
         gamma = gamma * live.unsqueeze(-1)
@@ -336,58 +261,6 @@ def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored,
         expected_transitions * okf[..., None, None],
         expected_durations * okf[..., None, None],
     )
-
-
-def _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, masked):
-    """Backward pass on the scaled residual-time table; returns gamma, u and the duration sums.
-
-    ``u_t(j) = scale_t(j) Σ_d p_j(d) β_t(j, d)`` is the weight of entering j at t. Unmasked, the
-    state marginals come from segment starts and ends, ``γ_t = Σ_{s≤t} start_s − Σ_{s<t} end_s``,
-    so a step costs three passes over the table. Masked, every backward entry facing a zero
-    forward entry is zeroed (they may overflow) and γ is summed from the table itself.
-    """
-    T, K = log_emit.shape[-2:]
-    batch = log_emit.shape[:-2]
-    exit_next = log_emit.new_zeros(*batch, T, K)
-    ends = log_emit.new_zeros(*batch, T, K)
-    gamma = log_emit.new_zeros(*batch, T, K) if masked else None
-    dur_acc = torch.zeros_like(dur)
-    beta = beta_end
-    if masked:
-        beta = torch.where(alpha[..., T - 1, :, :] > 0, beta_end, torch.zeros_like(beta_end))
-        gamma[..., T - 1, :] = (alpha[..., T - 1, :, :] * beta).sum(-1)
-    ends[..., T - 1, :] = alpha[..., T - 1, :, 0] * beta[..., 0]
-    first_end = int(lengths.min()) - 1 if lengths is not None else T - 1
-    for t in range(T - 2, -1, -1):
-        # w(j, r) = beta(j, r) * scale(j): weight of being at (j, r) at t+1, with its emission and
-        # the forward scale; never formed as a table, only through its uses below
-        scale = (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
-        if lengths is not None:
-            scale = scale * (t + 1 < lengths).unsqueeze(-1)
-        u = scale * (beta * dur).sum(-1)
-        exit_next[..., t + 1, :] = u
-        dur_acc.addcmul_((entry[..., t + 1, :] * scale).unsqueeze(-1), beta)
-        new_beta = torch.empty_like(beta)
-        new_beta[..., 0] = (trans @ u.unsqueeze(-1)).squeeze(-1)
-        torch.mul(beta[..., :-1], scale.unsqueeze(-1), out=new_beta[..., 1:])
-        beta = new_beta
-        if t >= first_end:  # some sequence ends at or before t: it restarts from its end condition
-            beta = torch.where((t >= lengths - 1)[..., None, None], beta_end, beta)
-        a_t = alpha[..., t, :, :]
-        if masked:
-            # unreachable entries may carry huge backward weights; they must not meet a zero alpha
-            beta.masked_fill_(a_t == 0, 0.0)
-            gamma[..., t, :] = (a_t * beta).sum(-1)
-        ends[..., t, :] = a_t[..., 0] * beta[..., 0]
-    scale0 = (log_emit[..., 0, :] - log_c[..., 0, None]).clamp(max=700.0).exp()
-    w0 = beta * scale0.unsqueeze(-1)
-    dur_acc = dur_acc + init.unsqueeze(-1) * w0
-    if not masked:
-        starts = entry * exit_next
-        starts[..., 0, :] = init * (w0 * dur).sum(-1)
-        # rounding can leave a marginal a hair below zero
-        gamma = (starts.cumsum(-2) - (ends.cumsum(-2) - ends)).clamp_(min=0.0)
-    return gamma, exit_next, dur_acc
 
 
 def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
@@ -416,20 +289,8 @@ def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True,
     log_exit = torch.where(finite_s, log_dur - log_surv, neg_inf)
     log_cont = torch.where(finite_s[..., 1:], log_surv[..., 1:] - log_surv[..., :-1], neg_inf)
 
-    delta = torch.full((*batch, K, D), float("-inf"), dtype=log_emit.dtype, device=device)
-    delta[..., 0] = log_init.expand(*batch, K) + log_surv[..., 0] + log_emit[..., 0, :]
-    prev_k = torch.zeros(*batch, T, K, dtype=torch.long, device=device)
-    prev_e = torch.zeros(*batch, T, K, dtype=torch.long, device=device)
-    for t in range(1, T):
-        exit_e_score, exit_e = (delta + log_exit).max(-1)  # best elapsed time to leave each state
-        enter, arg_k = (exit_e_score.unsqueeze(-1) + log_trans).max(-2)  # over "from"
-        new_delta = torch.cat([enter.unsqueeze(-1), delta[..., :-1] + log_cont], -1)
-        new_delta = new_delta + log_emit[..., t, :].unsqueeze(-1)
-        if lengths is not None:
-            new_delta = torch.where((t < lengths)[..., None, None], new_delta, delta)
-        delta = new_delta
-        prev_k[..., t, :] = arg_k
-        prev_e[..., t, :] = exit_e.gather(-1, arg_k)
+    log_start = log_init.expand(*batch, K) + log_surv[..., 0]
+    delta, prev_k, prev_e = kernels.viterbi_pass(log_start, log_trans, log_exit, log_cont, log_emit, lengths)
 
     final = delta if censored else delta + log_exit
     log_prob, idx = final.flatten(-2).max(-1)

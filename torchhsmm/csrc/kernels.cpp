@@ -1,0 +1,324 @@
+// Compiled per-step kernels of torchhsmm.kernels (the "cpp" backend).
+//
+// Plain C++ on raw, contiguous buffers (no torch headers: the build takes seconds). Each function
+// is the fused loop over time of a recursion whose plain reference is the pure-torch code in
+// torchhsmm/kernels.py; tests/test_kernels.py holds the two together. Every function exists for
+// double (suffix _f64) and float (_f32). Batches are flattened to B independent sequences.
+//
+// Shapes (row-major): init (B,K); trans (B,K,K) from,to; dur (B,K,D); log_emit (B,T,K);
+// lengths (B,) int64 in 1..T. The bound `cap` on exponents is kernels.exp_bound(dtype).
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+namespace {
+
+// Condition a predicted (K, D) table on one emission and renormalise (kernels.emit_step).
+// mass (K) holds the per-state sums of pred on entry; writes table, probs (K); returns log p(y_t|y_<t).
+template <typename S>
+S emit(const S* pred, const S* mass, const S* le, S cap, int64_t K, int64_t D, S* table, S* probs, S* factor) {
+  const S ninf = -std::numeric_limits<S>::infinity();
+  S shift = ninf;
+  for (int64_t k = 0; k < K; ++k) {
+    S v = le[k] + std::log(mass[k]);
+    if (v > shift) shift = v;
+  }
+  if (!std::isfinite(shift)) shift = 0;
+  S norm = 0;
+  for (int64_t k = 0; k < K; ++k) {
+    S e = le[k] - shift;
+    factor[k] = std::exp(e < cap ? e : cap);
+    probs[k] = mass[k] * factor[k];
+    norm += probs[k];
+  }
+  S safe = norm > 0 ? norm : S(1);
+  for (int64_t k = 0; k < K; ++k) {
+    S f = factor[k] / safe;
+    probs[k] /= safe;
+    const S* p = pred + k * D;
+    S* a = table + k * D;
+    for (int64_t d = 0; d < D; ++d) a[d] = p[d] * f;
+  }
+  return shift + std::log(norm);
+}
+
+// One step of the residual-time shift register (kernels.propagate), fused with the per-state sums.
+template <typename S>
+void propagate(const S* table, const S* trans, const S* dur, int64_t K, int64_t D, S* pred, S* entry, S* mass) {
+  for (int64_t j = 0; j < K; ++j) entry[j] = 0;
+  for (int64_t k = 0; k < K; ++k) {
+    S e = table[k * D];
+    if (e != 0)
+      for (int64_t j = 0; j < K; ++j) entry[j] += e * trans[k * K + j];
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    const S* a = table + k * D;
+    const S* p = dur + k * D;
+    S* out = pred + k * D;
+    S en = entry[k], m = 0;
+    for (int64_t d = 0; d + 1 < D; ++d) {
+      out[d] = a[d + 1] + en * p[d];
+      m += out[d];
+    }
+    out[D - 1] = en * p[D - 1];
+    mass[k] = m + out[D - 1];
+  }
+}
+
+template <typename S>
+void start_table(const S* init, const S* dur, int64_t K, int64_t D, S* pred, S* mass) {
+  for (int64_t k = 0; k < K; ++k) {
+    S m = 0;
+    for (int64_t d = 0; d < D; ++d) {
+      pred[k * D + d] = init[k] * dur[k * D + d];
+      m += pred[k * D + d];
+    }
+    mass[k] = m;
+  }
+}
+
+// Scaled forward pass (kernels.forward_pass). Outputs: alpha0 (B,T,K) column r = 1 of each table,
+// probs (B,T,K) filtered state probabilities, entry (B,T,K), log_c (B,T), last (B,K,D), and the
+// whole tables alpha (B,T,K,D) when alpha != nullptr. Steps t >= length are zero.
+template <typename S>
+void forward(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S* trans, const S* dur, const S* log_emit,
+             const int64_t* lengths, S cap, S* alpha, S* alpha0, S* probs, S* entry, S* log_c, S* last) {
+  std::vector<S> pred(K * D), table(K * D), mass(K), factor(K);
+  std::memset(alpha0, 0, sizeof(S) * B * T * K);
+  std::memset(probs, 0, sizeof(S) * B * T * K);
+  std::memset(entry, 0, sizeof(S) * B * T * K);
+  std::memset(log_c, 0, sizeof(S) * B * T);
+  if (alpha) std::memset(alpha, 0, sizeof(S) * B * T * K * D);
+  for (int64_t b = 0; b < B; ++b) {
+    const S* tr = trans + b * K * K;
+    const S* du = dur + b * K * D;
+    const S* le = log_emit + b * T * K;
+    const int64_t L = lengths[b];
+    start_table(init + b * K, du, K, D, pred.data(), mass.data());
+    std::memcpy(entry + b * T * K, init + b * K, sizeof(S) * K);
+    for (int64_t t = 0; t < L; ++t) {
+      S* tab = alpha ? alpha + ((b * T + t) * K) * D : table.data();
+      log_c[b * T + t] = emit(pred.data(), mass.data(), le + t * K, cap, K, D, tab, probs + (b * T + t) * K, factor.data());
+      for (int64_t k = 0; k < K; ++k) alpha0[(b * T + t) * K + k] = tab[k * D];
+      if (t + 1 < L)
+        propagate(tab, tr, du, K, D, pred.data(), entry + (b * T + t + 1) * K, mass.data());
+      else
+        std::memcpy(last + b * K * D, tab, sizeof(S) * K * D);
+    }
+  }
+}
+
+// Backward pass on the scaled tables (kernels.backward_pass). Without alpha (the fast pass) the
+// state marginals come from segment starts and ends, gamma_t = sum_{s<=t} start_s - sum_{s<t} end_s;
+// with alpha (the exact masked fallback) every backward entry facing a zero forward entry is zeroed
+// and gamma is summed from the tables. D = 1 (a plain HMM) always uses the direct form.
+// Outputs gamma (B,T,K), exit_next (B,T,K), dur_acc (B,K,D). Returns 1 if any output is not finite.
+template <typename S>
+int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S* alpha0, const S* entry, const S* log_c,
+             const S* log_emit, const S* init, const S* trans, const S* dur, const S* beta_end, const int64_t* lengths,
+             S cap, S* gamma, S* exit_next, S* dur_acc) {
+  std::vector<S> beta(K * D), nb(K * D), scale(K), starts(T * K), ends(T * K);
+  const bool direct = alpha != nullptr || D == 1;
+  std::memset(gamma, 0, sizeof(S) * B * T * K);
+  std::memset(exit_next, 0, sizeof(S) * B * T * K);
+  std::memset(dur_acc, 0, sizeof(S) * B * K * D);
+  int bad = 0;
+  for (int64_t b = 0; b < B; ++b) {
+    const S* tr = trans + b * K * K;
+    const S* du = dur + b * K * D;
+    const S* le = log_emit + b * T * K;
+    const S* lc = log_c + b * T;
+    const S* en = entry + b * T * K;
+    const S* a0 = alpha0 + b * T * K;
+    S* g = gamma + b * T * K;
+    S* ex = exit_next + b * T * K;
+    S* acc = dur_acc + b * K * D;
+    const int64_t L = lengths[b];
+    std::memcpy(beta.data(), beta_end + b * K * D, sizeof(S) * K * D);
+    std::memset(ends.data(), 0, sizeof(S) * T * K);
+    std::memset(starts.data(), 0, sizeof(S) * T * K);
+    for (int64_t t = L - 1; t >= 0; --t) {
+      if (t < L - 1) {
+        // w(j, r) = beta(j, r) scale(j) at t+1: the weight of (j, r) with its emission and the forward scale
+        for (int64_t j = 0; j < K; ++j) {
+          S e = le[(t + 1) * K + j] - lc[t + 1];
+          scale[j] = std::exp(e < cap ? e : cap);
+          S s = 0;
+          const S* bj = beta.data() + j * D;
+          const S* pj = du + j * D;
+          for (int64_t d = 0; d < D; ++d) s += bj[d] * pj[d];
+          ex[(t + 1) * K + j] = scale[j] * s;
+          S w = en[(t + 1) * K + j] * scale[j];
+          S* aj = acc + j * D;
+          for (int64_t d = 0; d < D; ++d) aj[d] += w * bj[d];
+        }
+        for (int64_t k = 0; k < K; ++k) {
+          S s = 0;
+          for (int64_t j = 0; j < K; ++j) s += tr[k * K + j] * ex[(t + 1) * K + j];
+          S* nk = nb.data() + k * D;
+          const S* bk = beta.data() + k * D;
+          nk[0] = s;
+          S sc = scale[k];
+          for (int64_t d = 1; d < D; ++d) nk[d] = bk[d - 1] * sc;
+        }
+        beta.swap(nb);
+      }
+      if (alpha) {
+        const S* at = alpha + ((b * T + t) * K) * D;
+        for (int64_t k = 0; k < K; ++k) {
+          S s = 0;
+          for (int64_t d = 0; d < D; ++d) {
+            S& v = beta[k * D + d];
+            if (at[k * D + d] == 0) v = 0;
+            s += at[k * D + d] * v;
+          }
+          g[t * K + k] = s;
+        }
+      } else if (D == 1) {
+        for (int64_t k = 0; k < K; ++k) {
+          if (a0[t * K + k] == 0) beta[k] = 0;
+          g[t * K + k] = a0[t * K + k] * beta[k];
+        }
+      }
+      for (int64_t k = 0; k < K; ++k) ends[t * K + k] = a0[t * K + k] * beta[k * D];
+    }
+    // t = 0: the initial segment starts, weighted by the first emission
+    for (int64_t k = 0; k < K; ++k) {
+      S e = le[k] - lc[0];
+      S sc = std::exp(e < cap ? e : cap);
+      S s = 0;
+      for (int64_t d = 0; d < D; ++d) {
+        S w = beta[k * D + d] * sc;
+        acc[k * D + d] += init[b * K + k] * w;
+        s += w * du[k * D + d];
+      }
+      starts[k] = init[b * K + k] * s;
+    }
+    if (!direct) {
+      for (int64_t t = 1; t < L; ++t)
+        for (int64_t k = 0; k < K; ++k) starts[t * K + k] = en[t * K + k] * ex[t * K + k];
+      for (int64_t k = 0; k < K; ++k) {
+        S run = 0;
+        for (int64_t t = 0; t < L; ++t) {
+          run += starts[t * K + k];
+          S v = run;
+          g[t * K + k] = v > 0 ? v : S(0);  // rounding can leave a marginal a hair below zero
+          if (!std::isfinite(v)) g[t * K + k] = v;
+          run -= ends[t * K + k];
+        }
+      }
+    }
+    for (int64_t i = 0; i < L * K && !bad; ++i)
+      if (!std::isfinite(g[i]) || !std::isfinite(ex[i])) bad = 1;
+    for (int64_t i = 0; i < K * D && !bad; ++i)
+      if (!std::isfinite(acc[i])) bad = 1;
+  }
+  return bad;
+}
+
+// Viterbi forward pass over the elapsed-time table (kernels.viterbi_step, T steps); writes the
+// back-pointers prev_k, prev_e (B,T,K) and the final table delta (B,K,D).
+template <typename S>
+void viterbi(int64_t B, int64_t T, int64_t K, int64_t D, const S* log_init_surv, const S* log_trans, const S* log_exit,
+             const S* log_cont, const S* log_emit, const int64_t* lengths, S* delta_out, int64_t* prev_k, int64_t* prev_e) {
+  const S ninf = -std::numeric_limits<S>::infinity();
+  std::vector<S> delta(K * D), nd(K * D), best(K);
+  std::vector<int64_t> arg(K);
+  std::memset(prev_k, 0, sizeof(int64_t) * B * T * K);
+  std::memset(prev_e, 0, sizeof(int64_t) * B * T * K);
+  for (int64_t b = 0; b < B; ++b) {
+    const S* lt = log_trans + b * K * K;
+    const S* lx = log_exit + b * K * D;
+    const S* lco = log_cont + b * K * (D > 1 ? D - 1 : 1);
+    const S* le = log_emit + b * T * K;
+    for (int64_t i = 0; i < K * D; ++i) delta[i] = ninf;
+    for (int64_t k = 0; k < K; ++k) delta[k * D] = log_init_surv[b * K + k] + le[k];
+    for (int64_t t = 1; t < lengths[b]; ++t) {
+      for (int64_t k = 0; k < K; ++k) {  // best elapsed time to leave each state
+        S m = delta[k * D] + lx[k * D];
+        int64_t am = 0;
+        for (int64_t e = 1; e < D; ++e) {
+          S v = delta[k * D + e] + lx[k * D + e];
+          if (v > m) { m = v; am = e; }
+        }
+        best[k] = m;
+        arg[k] = am;
+      }
+      for (int64_t j = 0; j < K; ++j) {
+        S m = best[0] + lt[j];
+        int64_t am = 0;
+        for (int64_t k = 1; k < K; ++k) {
+          S v = best[k] + lt[k * K + j];
+          if (v > m) { m = v; am = k; }
+        }
+        S y = le[t * K + j];
+        nd[j * D] = m + y;
+        for (int64_t e = 1; e < D; ++e) nd[j * D + e] = delta[j * D + e - 1] + lco[j * (D - 1) + e - 1] + y;
+        prev_k[(b * T + t) * K + j] = am;
+        prev_e[(b * T + t) * K + j] = arg[am];
+      }
+      delta.swap(nd);
+    }
+    std::memcpy(delta_out + b * K * D, delta.data(), sizeof(S) * K * D);
+  }
+}
+
+// One online filter step on a single (K, D) table in place (Filter.step): propagate (unless
+// first), then the emission step. Writes probs (K); returns log p(y_t | y_<t).
+template <typename S>
+S filter_step(S* table, const S* init, const S* trans, const S* dur, const S* le, int64_t K, int64_t D, int first, S cap,
+              S* probs) {
+  std::vector<S> pred(K * D), mass(K), entry(K), factor(K);
+  if (first)
+    start_table(init, dur, K, D, pred.data(), mass.data());
+  else
+    propagate(table, trans, dur, K, D, pred.data(), entry.data(), mass.data());
+  return emit(pred.data(), mass.data(), le, cap, K, D, table, probs, factor.data());
+}
+
+// H predicted steps from one filtered (K, W) table with constant per-state log-factors (K),
+// by the exact recursion (kernels.predict_steps); dur (K, W) as prepared there. Writes out (H, K).
+template <typename S>
+void predict(const S* table, const S* trans, const S* dur, const S* log_factor, int64_t K, int64_t W, int64_t H, S cap,
+             S* out) {
+  std::vector<S> tab(table, table + K * W), pred(K * W), mass(K), entry(K), factor(K);
+  for (int64_t h = 0; h < H; ++h) {
+    propagate(tab.data(), trans, dur, K, W, pred.data(), entry.data(), mass.data());
+    emit(pred.data(), mass.data(), log_factor, cap, K, W, tab.data(), out + h * K, factor.data());
+  }
+}
+
+}  // namespace
+
+#define TORCHHSMM_EXPORT(S, SUFFIX)                                                                                     \
+  extern "C" void forward_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S* trans,         \
+                                   const S* dur, const S* log_emit, const int64_t* lengths, double cap, S* alpha,      \
+                                   S* alpha0, S* probs, S* entry, S* log_c, S* last) {                                 \
+    forward<S>(B, T, K, D, init, trans, dur, log_emit, lengths, S(cap), alpha, alpha0, probs, entry, log_c, last);    \
+  }                                                                                                                    \
+  extern "C" int backward_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S* alpha0,       \
+                                   const S* entry, const S* log_c, const S* log_emit, const S* init, const S* trans,   \
+                                   const S* dur, const S* beta_end, const int64_t* lengths, double cap, S* gamma,      \
+                                   S* exit_next, S* dur_acc) {                                                         \
+    return backward<S>(B, T, K, D, alpha, alpha0, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, S(cap), \
+                       gamma, exit_next, dur_acc);                                                                     \
+  }                                                                                                                    \
+  extern "C" void viterbi_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* log_init_surv,                \
+                                   const S* log_trans, const S* log_exit, const S* log_cont, const S* log_emit,        \
+                                   const int64_t* lengths, S* delta, int64_t* prev_k, int64_t* prev_e) {               \
+    viterbi<S>(B, T, K, D, log_init_surv, log_trans, log_exit, log_cont, log_emit, lengths, delta, prev_k, prev_e);   \
+  }                                                                                                                    \
+  extern "C" double filter_step_##SUFFIX(S* table, const S* init, const S* trans, const S* dur, const S* le,           \
+                                         int64_t K, int64_t D, int first, double cap, S* probs) {                      \
+    return double(filter_step<S>(table, init, trans, dur, le, K, D, first, S(cap), probs));                           \
+  }                                                                                                                    \
+  extern "C" void predict_##SUFFIX(const S* table, const S* trans, const S* dur, const S* log_factor, int64_t K,      \
+                                   int64_t W, int64_t H, double cap, S* out) {                                         \
+    predict<S>(table, trans, dur, log_factor, K, W, H, S(cap), out);                                                   \
+  }
+
+TORCHHSMM_EXPORT(double, f64)
+TORCHHSMM_EXPORT(float, f32)

@@ -1,0 +1,533 @@
+"""The per-step recursions of the HSMM, each written once, with a compiled fast path.
+
+Every message-passing routine of the library (``messages``, ``online.Filter``, ``policy`` and
+the HMM baseline) is built from the functions here:
+
+* :func:`emit_step` — condition a predicted residual-time table on one emission (paper eq. 14);
+* :func:`propagate` — one step of the residual-time shift register (eq. 10-11);
+* :func:`backward_step` — one step of the matching scaled backward pass;
+* :func:`viterbi_step` — one max-product step over the elapsed-time table;
+* :func:`predict_steps` — the renewal prediction over a horizon (eq. 12-13).
+
+The loops over time (:func:`forward_pass`, :func:`backward_pass`, :func:`viterbi_pass`,
+:func:`filter_step`, :func:`predict_steps`) have two backends. ``"torch"`` is the plain
+reference: the per-step functions above in a Python loop, differentiable, any dtype and
+device. ``"cpp"`` runs the same loops fused in compiled C++ (``csrc/kernels.cpp``), for float32
+and float64 CPU tensors without autograd; it is built at first use with
+``torch.utils.cpp_extension`` into the torch extensions cache and reused afterwards. Where no
+compiler is available, one warning is issued and the torch backend is used. Choose with
+:func:`set_backend` or the environment variable ``TORCHHSMM_KERNELS`` (``auto``, ``torch`` or
+``cpp``); tests run every brute-force check under both.
+
+Numerics. All dtype-dependent bounds come from :func:`exp_bound`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import shutil
+import threading
+import warnings
+from pathlib import Path
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "BACKENDS",
+    "exp_bound",
+    "set_backend",
+    "get_backend",
+    "uses_cpp",
+    "emit_step",
+    "propagate",
+    "backward_step",
+    "viterbi_step",
+    "ForwardPass",
+    "forward_pass",
+    "backward_pass",
+    "viterbi_pass",
+    "filter_step",
+    "prediction_tables",
+    "predict_steps",
+    "counters",
+]
+
+BACKENDS = ("auto", "torch", "cpp")
+_ENV = "TORCHHSMM_KERNELS"
+
+# how often each exact fallback ran (tests assert that they are reached)
+counters = {"masked_backward": 0}
+
+
+def exp_bound(dtype: torch.dtype) -> float:
+    """Largest exponent the scaled recursions exponentiate: ``-log(finfo(dtype).tiny)``.
+
+    ≈ 708.4 in float64, 87.3 in float32. ``exp(bound) = 1 / tiny`` is finite, and a weight
+    ``exp(bound)`` times a probability ``≤ 1`` cannot overflow, so an unreachable state (zero
+    mass) emitting far above the reachable ones stays an exact zero instead of ``0 · inf = NaN``;
+    a reachable state needs ``e - shift ≤ -log(mass) ≤ bound`` and is never clipped.
+    """
+    return -math.log(torch.finfo(dtype).tiny)
+
+
+# ------------------------------------------------------------------------------------ backend
+
+
+_state = {"backend": os.environ.get(_ENV, "auto"), "lib": None, "failed": False}
+_lock = threading.Lock()
+
+
+def set_backend(name: str) -> None:
+    """Select the kernels: "auto" (compiled when it builds, else torch), "torch" or "cpp".
+
+    "cpp" builds the extension now and raises RuntimeError if that fails.
+    """
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}; got {name!r}")
+    _state["backend"] = name
+    if name == "cpp" and _library() is None:
+        raise RuntimeError("the compiled kernels could not be built (see the warning above); use 'torch' or 'auto'")
+
+
+def get_backend() -> str:
+    """The backend in use: "cpp" or "torch" (what "auto" resolved to)."""
+    if _state["backend"] == "torch":
+        return "torch"
+    return "cpp" if _library() is not None else "torch"
+
+
+def _library():
+    if _state["lib"] is not None or _state["failed"]:
+        return _state["lib"]
+    with _lock:
+        if _state["lib"] is None and not _state["failed"]:
+            try:
+                _state["lib"] = _build()
+            except Exception as err:  # no compiler, no ninja, a read-only cache, ...
+                _state["failed"] = True
+                warnings.warn(f"torchhsmm: the compiled kernels could not be built ({type(err).__name__}: "
+                              f"{str(err).strip().splitlines()[-1] if str(err).strip() else err}); "
+                              "using the pure-torch kernels (same results, slower)", RuntimeWarning, stacklevel=3)
+    return _state["lib"]
+
+
+def _build():
+    from torch.utils import cpp_extension
+
+    if shutil.which("ninja") is None:  # the pip package of ninja puts it next to the interpreter
+        try:
+            import ninja
+
+            os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+        except ImportError:
+            pass
+    source = Path(__file__).with_name("csrc") / "kernels.cpp"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # cpp_extension's notes on compiler versions
+        path = cpp_extension.load("torchhsmm_kernels", [str(source)], extra_cflags=["-O3"], is_python_module=False,
+                                  verbose=False)
+    lib = ctypes.CDLL(path)
+    i64, dbl, ptr, i32 = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p, ctypes.c_int
+    for suffix in ("f64", "f32"):
+        getattr(lib, f"forward_{suffix}").argtypes = [i64] * 4 + [ptr] * 5 + [dbl] + [ptr] * 6
+        getattr(lib, f"forward_{suffix}").restype = None
+        getattr(lib, f"backward_{suffix}").argtypes = [i64] * 4 + [ptr] * 10 + [dbl] + [ptr] * 3
+        getattr(lib, f"backward_{suffix}").restype = i32
+        getattr(lib, f"viterbi_{suffix}").argtypes = [i64] * 4 + [ptr] * 9
+        getattr(lib, f"viterbi_{suffix}").restype = None
+        getattr(lib, f"filter_step_{suffix}").argtypes = [ptr] * 5 + [i64, i64, i32, dbl, ptr]
+        getattr(lib, f"filter_step_{suffix}").restype = dbl
+        getattr(lib, f"predict_{suffix}").argtypes = [ptr] * 4 + [i64, i64, i64, dbl, ptr]
+        getattr(lib, f"predict_{suffix}").restype = None
+    return lib
+
+
+_SUFFIX = {torch.float64: "f64", torch.float32: "f32"}
+
+
+def uses_cpp(*tensors: Tensor) -> bool:
+    """Whether the compiled kernels take these tensors: backend not "torch", CPU float32/float64,
+    one dtype, no autograd graph wanted."""
+    if _state["backend"] == "torch":
+        return False
+    dtype = tensors[0].dtype
+    if dtype not in _SUFFIX:
+        return False
+    for x in tensors:
+        if x.dtype != dtype or x.device.type != "cpu":
+            return False
+        if x.requires_grad and torch.is_grad_enabled():
+            return False
+    return _library() is not None
+
+
+def _fn(name: str, dtype: torch.dtype):
+    return getattr(_state["lib"], f"{name}_{_SUFFIX[dtype]}")
+
+
+def _ptr(x: Optional[Tensor]):
+    return None if x is None else x.data_ptr()
+
+
+def _flat(x: Tensor, shape) -> Tensor:
+    """x broadcast to ``shape`` as one contiguous buffer (a copy only if needed)."""
+    return x.expand(shape).contiguous()
+
+
+# ------------------------------------------------------------------------------ per-step kernels
+
+
+def emit_step(pred: Tensor, log_emit_t: Tensor, out: Optional[Tensor] = None):
+    """Condition a predicted (K, D) table on one emission and renormalise (paper eq. 14).
+
+    Shift by the best *reachable* emission, ``max_k [log_emit_t(k) + log mass(k)]``, so that the
+    table cannot collapse to zero; clamp at :func:`exp_bound` so that an unreachable state (zero
+    mass) emitting far above the shift stays an exact zero.
+
+    The per-state mass is summed from the table at every step: carried along instead, its
+    rounding error would grow geometrically under the renormalisation.
+
+    Shapes: pred (..., K, D); log_emit_t (..., K); out: optional (..., K, D) buffer for the table.
+    Returns the table (..., K, D), its per-state mass (..., K) and ``log p(y_t | y_<t)`` (...,).
+    """
+    mass = pred.sum(-1)
+    shift = (log_emit_t + mass.log()).amax(-1, keepdim=True)
+    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    factor = (log_emit_t - shift).clamp(max=exp_bound(pred.dtype)).exp()
+    amass = mass * factor
+    norm = amass.sum(-1, keepdim=True)
+    safe = torch.where(norm > 0, norm, torch.ones_like(norm))
+    if out is None:
+        table = pred * (factor / safe).unsqueeze(-1)
+    else:
+        table = torch.mul(pred, (factor / safe).unsqueeze(-1), out=out)
+    return table, amass / safe, (shift + norm.log()).squeeze(-1)
+
+
+def propagate(table: Tensor, trans: Tensor, dur: Tensor):
+    """One step of the residual-time shift register: (k, r) → (k, r-1); (k, 1) → (j, d).
+
+    Shapes: table (..., K, D); trans (..., K, K) probabilities (from, to); dur (..., K, D)
+    probabilities. Returns the predicted table (..., K, D) and the entry mass (..., K).
+    """
+    ending = table[..., 0]
+    entry = (ending.unsqueeze(-2) @ trans).squeeze(-2)
+    pred = torch.cat([table[..., 1:], torch.zeros_like(table[..., :1])], -1).addcmul_(entry.unsqueeze(-1), dur)
+    return pred, entry
+
+
+def backward_step(beta: Tensor, scale: Tensor, entry_next: Tensor, trans: Tensor, dur: Tensor, dur_acc: Tensor):
+    """One step of the scaled backward pass, t+1 → t, on the residual-time table.
+
+    ``w(j, r) = β_{t+1}(j, r) · scale(j)`` with ``scale = exp(log_emit_{t+1} - log c_{t+1})`` is
+    the weight of (j, r) at t+1 (its emission over the forward normaliser); it is never formed,
+    only used: ``u(j) = Σ_r p_j(r) w(j, r)``, the weight of entering j at t+1, gives
+    ``β_t(k, 1) = Σ_j trans[k, j] u(j)``, and ``β_t(k, r) = w(k, r-1)`` for r ≥ 2. Adds
+    ``entry_{t+1}(j) w(j, r)`` to the duration sums ``dur_acc`` in place.
+
+    Shapes: beta, dur, dur_acc (..., K, D); scale, entry_next (..., K); trans (..., K, K).
+    Returns the new beta (..., K, D) and u (..., K).
+    """
+    u = scale * (beta * dur).sum(-1)
+    dur_acc.addcmul_((entry_next * scale).unsqueeze(-1), beta)
+    new_beta = torch.empty_like(beta)
+    new_beta[..., 0] = (trans @ u.unsqueeze(-1)).squeeze(-1)
+    torch.mul(beta[..., :-1], scale.unsqueeze(-1), out=new_beta[..., 1:])
+    return new_beta, u
+
+
+def viterbi_step(delta: Tensor, log_exit: Tensor, log_cont: Tensor, log_trans: Tensor, log_emit_t: Tensor):
+    """One max-product step over the elapsed-time table ``(k, e)`` (log space).
+
+    Shapes: delta, log_exit (..., K, D); log_cont (..., K, D-1); log_trans (..., K, K);
+    log_emit_t (..., K). Returns the new delta (..., K, D), the best "from" state of each entry
+    (..., K) and that state's best elapsed time (..., K), both int64.
+    """
+    exit_score, exit_e = (delta + log_exit).max(-1)  # best elapsed time to leave each state
+    enter, arg_k = (exit_score.unsqueeze(-1) + log_trans).max(-2)  # over "from"
+    new_delta = torch.cat([enter.unsqueeze(-1), delta[..., :-1] + log_cont], -1) + log_emit_t.unsqueeze(-1)
+    return new_delta, arg_k, exit_e.gather(-1, arg_k)
+
+
+# ------------------------------------------------------------------------------ loops over time
+
+
+class ForwardPass(NamedTuple):
+    """Output of :func:`forward_pass` (batch dims ``...`` flattened or not, as given).
+
+    alpha (..., T, K, D) normalised tables, or None when not asked for (compiled path);
+    alpha0 (..., T, K) their column r = 1; probs (..., T, K) filtered state probabilities;
+    entry (..., T, K) entry mass given y_<t (init at t = 0); log_c (..., T) log normalisers,
+    zero at padding; last (..., K, D) each sequence's last live table. Values at padded steps are
+    not meaningful (the compiled path leaves them zero).
+    """
+
+    alpha: Optional[Tensor]
+    alpha0: Tensor
+    probs: Tensor
+    entry: Tensor
+    log_c: Tensor
+    last: Tensor
+
+
+def forward_pass(init: Tensor, trans: Tensor, dur: Tensor, log_emit: Tensor, lengths: Optional[Tensor],
+                 tables: bool = True) -> ForwardPass:
+    """Scaled forward pass over the (K, D) residual-time table (:func:`emit_step` then
+    :func:`propagate` per step).
+
+    Shapes: init (..., K), trans (..., K, K), dur (..., K, D) probabilities and log_emit (..., T, K),
+    all with the full batch shape; lengths (...,) or None. ``tables=False`` lets the compiled path
+    skip the (..., T, K, D) tables (the torch path always returns them).
+    """
+    if uses_cpp(init, trans, dur, log_emit):
+        return _forward_cpp(init, trans, dur, log_emit, lengths, tables)
+    return _forward_torch(init, trans, dur, log_emit, lengths)
+
+
+def _forward_torch(init, trans, dur, log_emit, lengths):
+    T = log_emit.shape[-2]
+    batch = log_emit.shape[:-2]
+    K, D = dur.shape[-2:]
+    grad = torch.is_grad_enabled() and any(x.requires_grad for x in (init, trans, dur, log_emit))
+    if grad:
+        tables, entries, log_cs, masses = [], [init], [], []
+    else:
+        # time-major storage: the table written at each step is one contiguous block
+        alpha_tm = log_emit.new_empty(T, *batch, K, D)
+        alpha = alpha_tm.movedim(0, -3)
+        entry = log_emit.new_empty(*batch, T, K)
+        probs = log_emit.new_empty(*batch, T, K)
+        log_c = log_emit.new_empty(*batch, T)
+        entry[..., 0, :] = init
+    pred = init.unsqueeze(-1) * dur
+    for t in range(T):
+        a, m, lc = emit_step(pred, log_emit[..., t, :], out=None if grad else alpha_tm[t])
+        if grad:
+            tables.append(a)
+            log_cs.append(lc)
+            masses.append(m)
+        else:
+            log_c[..., t] = lc
+            probs[..., t, :] = m
+        if t + 1 < T:
+            pred, s = propagate(a, trans, dur)
+            if grad:
+                entries.append(s)
+            else:
+                entry[..., t + 1, :] = s
+    if grad:
+        alpha, entry, log_c = torch.stack(tables, -3), torch.stack(entries, -2), torch.stack(log_cs, -1)
+        probs = torch.stack(masses, -2)
+    if lengths is None:
+        return ForwardPass(alpha, alpha[..., 0], probs, entry, log_c, alpha[..., -1, :, :])
+    live = torch.arange(T, device=log_emit.device) < lengths.unsqueeze(-1)
+    log_c = torch.where(live, log_c, torch.zeros_like(log_c))
+    idx = (lengths - 1)[..., None, None, None].expand(*batch, 1, K, D)
+    return ForwardPass(alpha, alpha[..., 0], probs, entry, log_c, alpha.gather(-3, idx).squeeze(-3))
+
+
+def _lengths_flat(lengths, batch, T, device):
+    if lengths is None:
+        return torch.full((max(1, math.prod(batch)),), T, dtype=torch.long, device=device)
+    return lengths.reshape(-1).to(torch.long).contiguous()
+
+
+def _forward_cpp(init, trans, dur, log_emit, lengths, tables):
+    T, K = log_emit.shape[-2:]
+    D = dur.shape[-1]
+    batch = log_emit.shape[:-2]
+    B = math.prod(batch)
+    init_f = _flat(init, (*batch, K)).reshape(B, K)
+    trans_f = _flat(trans, (*batch, K, K)).reshape(B, K, K)
+    dur_f = _flat(dur, (*batch, K, D)).reshape(B, K, D)
+    emit_f = _flat(log_emit, (*batch, T, K)).reshape(B, T, K)
+    lens = _lengths_flat(lengths, batch, T, log_emit.device)
+    new = log_emit.new_empty
+    alpha = new(B, T, K, D) if tables else None
+    alpha0, probs, entry, log_c, last = new(B, T, K), new(B, T, K), new(B, T, K), new(B, T), new(B, K, D)
+    _fn("forward", log_emit.dtype)(B, T, K, D, _ptr(init_f), _ptr(trans_f), _ptr(dur_f), _ptr(emit_f), _ptr(lens),
+                                   exp_bound(log_emit.dtype), _ptr(alpha), _ptr(alpha0), _ptr(probs), _ptr(entry),
+                                   _ptr(log_c), _ptr(last))
+    shape = lambda x, *tail: x.view(*batch, *tail)  # noqa: E731
+    return ForwardPass(None if alpha is None else shape(alpha, T, K, D), shape(alpha0, T, K), shape(probs, T, K),
+                       shape(entry, T, K), shape(log_c, T), shape(last, K, D))
+
+
+def backward_pass(fw: ForwardPass, log_emit: Tensor, init: Tensor, trans: Tensor, dur: Tensor, beta_end: Tensor,
+                  lengths: Optional[Tensor], masked: bool):
+    """Backward pass matching :func:`forward_pass` (:func:`backward_step` per step).
+
+    Returns ``gamma`` (..., T, K) state marginals (not yet masked at padding), ``exit_next``
+    (..., T, K) the weight u_t of entering each state at t, and ``dur_acc`` (..., K, D) the
+    duration sums (times ``dur`` they are the expected durations).
+
+    Unmasked (the fast pass), the marginals come from segment starts and ends,
+    ``γ_t = Σ_{s≤t} start_s − Σ_{s<t} end_s``, and only the tables' first column is read. Masked
+    (the exact fallback, needs ``fw.alpha``), every backward entry facing a zero forward entry is
+    zeroed (unreachable entries may carry backward weights that overflow) and γ is summed from the
+    tables.
+    """
+    if masked and fw.alpha is None:
+        raise ValueError("the masked backward pass needs the forward tables (forward_pass(..., tables=True))")
+    if uses_cpp(log_emit, init, trans, dur, beta_end):
+        return _backward_cpp(fw, log_emit, init, trans, dur, beta_end, lengths, masked)
+    return _backward_torch(fw, log_emit, init, trans, dur, beta_end, lengths, masked)
+
+
+def _backward_torch(fw, log_emit, init, trans, dur, beta_end, lengths, masked):
+    alpha, entry, log_c = fw.alpha, fw.entry, fw.log_c
+    T, K = log_emit.shape[-2:]
+    batch = log_emit.shape[:-2]
+    bound = exp_bound(log_emit.dtype)
+    exit_next = log_emit.new_zeros(*batch, T, K)
+    ends = log_emit.new_zeros(*batch, T, K)
+    gamma = log_emit.new_zeros(*batch, T, K) if masked else None
+    dur_acc = torch.zeros_like(dur.expand(*batch, *dur.shape[-2:]))
+    beta = beta_end
+    alpha0 = fw.alpha0
+    if masked:
+        beta = torch.where(alpha[..., T - 1, :, :] > 0, beta_end, torch.zeros_like(beta_end))
+        gamma[..., T - 1, :] = (alpha[..., T - 1, :, :] * beta).sum(-1)
+    ends[..., T - 1, :] = alpha0[..., T - 1, :] * beta[..., 0]
+    first_end = int(lengths.min()) - 1 if lengths is not None else T - 1
+    for t in range(T - 2, -1, -1):
+        scale = (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=bound).exp()
+        if lengths is not None:
+            scale = scale * (t + 1 < lengths).unsqueeze(-1)
+        beta, u = backward_step(beta, scale, entry[..., t + 1, :], trans, dur, dur_acc)
+        exit_next[..., t + 1, :] = u
+        if t >= first_end:  # some sequence ends at or before t: it restarts from its end condition
+            beta = torch.where((t >= lengths - 1)[..., None, None], beta_end, beta)
+        if masked:
+            a_t = alpha[..., t, :, :]
+            beta.masked_fill_(a_t == 0, 0.0)
+            gamma[..., t, :] = (a_t * beta).sum(-1)
+        ends[..., t, :] = alpha0[..., t, :] * beta[..., 0]
+    scale0 = (log_emit[..., 0, :] - log_c[..., 0, None]).clamp(max=bound).exp()
+    w0 = beta * scale0.unsqueeze(-1)
+    dur_acc = dur_acc + init.unsqueeze(-1) * w0
+    if not masked:
+        starts = entry * exit_next
+        starts[..., 0, :] = init * (w0 * dur).sum(-1)
+        # rounding can leave a marginal a hair below zero
+        gamma = (starts.cumsum(-2) - (ends.cumsum(-2) - ends)).clamp_(min=0.0)
+    return gamma, exit_next, dur_acc
+
+
+def _backward_cpp(fw, log_emit, init, trans, dur, beta_end, lengths, masked):
+    T, K = log_emit.shape[-2:]
+    D = dur.shape[-1]
+    batch = log_emit.shape[:-2]
+    B = math.prod(batch)
+    flat = lambda x, *tail: _flat(x, (*batch, *tail)).reshape(B, *tail)  # noqa: E731
+    alpha = flat(fw.alpha, T, K, D) if masked else None
+    lens = _lengths_flat(lengths, batch, T, log_emit.device)
+    new = log_emit.new_empty
+    gamma, exit_next, dur_acc = new(B, T, K), new(B, T, K), new(B, K, D)
+    keep = [alpha, flat(fw.alpha0, T, K), flat(fw.entry, T, K), flat(fw.log_c, T), flat(log_emit, T, K), flat(init, K),
+            flat(trans, K, K), flat(dur, K, D), flat(beta_end, K, D), lens]  # alive until the call returns
+    _fn("backward", log_emit.dtype)(B, T, K, D, *map(_ptr, keep), exp_bound(log_emit.dtype), _ptr(gamma),
+                                    _ptr(exit_next), _ptr(dur_acc))
+    return gamma.view(*batch, T, K), exit_next.view(*batch, T, K), dur_acc.view(*batch, K, D)
+
+
+def viterbi_pass(log_init_surv: Tensor, log_trans: Tensor, log_exit: Tensor, log_cont: Tensor, log_emit: Tensor,
+                 lengths: Optional[Tensor]):
+    """Max-product forward pass (:func:`viterbi_step` per step) with back-pointers.
+
+    Shapes: log_init_surv (..., K) = log init + log S(1) ; log_trans (..., K, K); log_exit
+    (..., K, D); log_cont (..., K, D-1); log_emit (..., T, K), all with the full batch shape.
+    Returns the last live delta (..., K, D) and the back-pointers prev_k, prev_e (..., T, K).
+    """
+    T, K = log_emit.shape[-2:]
+    D = log_exit.shape[-1]
+    batch = log_emit.shape[:-2]
+    if uses_cpp(log_init_surv, log_trans, log_exit, log_cont, log_emit):
+        B = math.prod(batch)
+        flat = lambda x, *tail: _flat(x, (*batch, *tail)).reshape(B, *tail)  # noqa: E731
+        delta = log_emit.new_empty(B, K, D)
+        prev_k = torch.empty(B, T, K, dtype=torch.long)
+        prev_e = torch.empty(B, T, K, dtype=torch.long)
+        keep = [flat(log_init_surv, K), flat(log_trans, K, K), flat(log_exit, K, D), flat(log_cont, K, D - 1),
+                flat(log_emit, T, K), _lengths_flat(lengths, batch, T, None)]  # alive until the call returns
+        _fn("viterbi", log_emit.dtype)(B, T, K, D, *map(_ptr, keep), _ptr(delta), _ptr(prev_k), _ptr(prev_e))
+        return delta.view(*batch, K, D), prev_k.view(*batch, T, K), prev_e.view(*batch, T, K)
+    delta = torch.full((*batch, K, D), float("-inf"), dtype=log_emit.dtype, device=log_emit.device)
+    delta[..., 0] = log_init_surv + log_emit[..., 0, :]
+    prev_k = torch.zeros(*batch, T, K, dtype=torch.long, device=log_emit.device)
+    prev_e = torch.zeros(*batch, T, K, dtype=torch.long, device=log_emit.device)
+    for t in range(1, T):
+        new_delta, arg_k, arg_e = viterbi_step(delta, log_exit, log_cont, log_trans, log_emit[..., t, :])
+        if lengths is not None:
+            new_delta = torch.where((t < lengths)[..., None, None], new_delta, delta)
+        delta = new_delta
+        prev_k[..., t, :] = arg_k
+        prev_e[..., t, :] = arg_e
+    return delta, prev_k, prev_e
+
+
+# ------------------------------------------------------------------------------ online
+
+
+def filter_step(table: Optional[Tensor], init: Tensor, trans: Tensor, dur: Tensor, log_emit_t: Tensor):
+    """One online filter step for one stream: :func:`propagate` (or the initial table when
+    ``table`` is None) then :func:`emit_step`.
+
+    Shapes: table (K, D) or None; init (K,), trans (K, K), dur (K, D) probabilities;
+    log_emit_t (K,). Returns the new table (K, D) (a new tensor), probs (K,) and the
+    log-increment (a Python float).
+    """
+    if uses_cpp(trans, dur, log_emit_t) and trans.is_contiguous() and dur.is_contiguous():
+        K, D = dur.shape
+        new = torch.empty_like(dur) if table is None else table.clone()
+        probs = torch.empty_like(log_emit_t)
+        le, init = log_emit_t.contiguous(), init.contiguous()
+        inc = _fn("filter_step", dur.dtype)(_ptr(new), _ptr(init), _ptr(trans), _ptr(dur), _ptr(le), K, D,
+                                            int(table is None), exp_bound(dur.dtype), _ptr(probs))
+        return new, probs, inc
+    pred = init.unsqueeze(-1) * dur if table is None else propagate(table, trans, dur)[0]
+    new, probs, inc = emit_step(pred, log_emit_t)
+    return new, probs, float(inc)
+
+
+def prediction_tables(table: Tensor, dur: Tensor, surv: Tensor, horizon: int):
+    """The filtered table and duration table cut to what a ``horizon``-step prediction can see.
+
+    Residual times and durations longer than the horizon end after it, so they are lumped into
+    one last column (``W = horizon + 1`` when ``Dmax > horizon``): the state marginals of every
+    predicted step stay exact. Shapes: table, dur, surv (K, D) with surv(d) = P(duration ≥ d);
+    returns table (K, W), dur (K, W), both contiguous.
+    """
+    D = dur.shape[-1]
+    if D <= horizon + 1:
+        return table.contiguous(), dur.contiguous()
+    W = horizon + 1
+    table = torch.cat([table[:, :W - 1], table[:, W - 1:].sum(-1, keepdim=True)], -1)
+    dur = torch.cat([dur[:, :W - 1], surv[:, W - 1:W]], -1)
+    return table.contiguous(), dur.contiguous()
+
+
+def predict_steps(table: Tensor, trans: Tensor, dur: Tensor, log_factor: Tensor, horizon: int) -> Tensor:
+    """Renewal prediction by the exact recursion: ``horizon`` steps of :func:`propagate` and
+    :func:`emit_step` with constant per-state log-factors (paper eq. 12-13).
+
+    Shapes: table (K, W) filtered, trans (K, K), dur (K, W) (e.g. from :func:`prediction_tables`),
+    log_factor (K,). Returns (horizon, K): row h-1 = p(z_{t+h} | y_0..y_t, constant factors).
+    The table is not changed.
+    """
+    if uses_cpp(table, trans, dur, log_factor):
+        K, W = table.shape
+        out = table.new_empty(horizon, K)
+        keep = [table.contiguous(), trans.contiguous(), dur.contiguous(), log_factor.contiguous()]
+        _fn("predict", table.dtype)(*map(_ptr, keep), K, W, horizon, exp_bound(table.dtype), _ptr(out))
+        return out
+    out = []
+    for _ in range(horizon):
+        pred, _ = propagate(table, trans, dur)
+        table, mass, _ = emit_step(pred, log_factor)
+        out.append(mass)
+    return torch.stack(out)
