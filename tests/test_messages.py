@@ -4,9 +4,17 @@ import math
 import pytest
 import torch
 
+from torchhsmm import kernels
 from torchhsmm.messages import filter_messages, forward_backward, log_likelihood, viterbi
 
 F64 = torch.float64
+
+
+@pytest.fixture(params=["torch", "cpp"], autouse=True)
+def kernel_backend(request):
+    """Every test of this file runs on both kernel backends."""
+    with kernels.use_backend(request.param):
+        yield request.param
 
 
 def random_params(K, D, T, batch=(), seed=0, dtype=F64):
@@ -296,16 +304,16 @@ def test_hmm_fast_path_falls_back_when_the_reachable_state_emits_far_below_the_b
 @pytest.mark.parametrize("censored", [True, False])
 def test_fast_and_masked_backward_agree(censored):
     """The start/end form of the marginals (fast pass) equals the table form (masked pass)."""
-    from torchhsmm.messages import _backward, _end_weights, _forward, _prepare
+    from torchhsmm.messages import _end_weights, _prepare
 
     params = random_params(3, 6, 40, batch=(4,), seed=21)
     lengths = torch.tensor([40, 33, 7, 21])
     batch, lengths, init, trans, dur, log_emit = _prepare(*params, lengths, False)
-    alpha, entry, log_c, last = _forward(init, trans, dur, log_emit, lengths)
-    end = _end_weights(last, censored)
-    beta_end = end / (last * end).sum((-2, -1))[..., None, None]
-    fast = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, False)
-    masked = _backward(alpha, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, True)
+    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=True)
+    end = _end_weights(fw.last, censored)
+    beta_end = end / (fw.last * end).sum((-2, -1))[..., None, None]
+    fast = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, False)
+    masked = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, True)
     live = (torch.arange(40) < lengths[:, None]).unsqueeze(-1)
     torch.testing.assert_close(fast[0] * live, masked[0] * live, rtol=0, atol=1e-12)
     torch.testing.assert_close(fast[1], masked[1], rtol=0, atol=1e-12)

@@ -1,11 +1,19 @@
 import pytest
 import torch
 
+from torchhsmm import kernels
 from torchhsmm.hsmm import HSMM
 from torchhsmm.messages import filter_messages
 from torchhsmm.online import Filter
 
 F64 = torch.float64
+
+
+@pytest.fixture(params=["torch", "cpp"], autouse=True)
+def kernel_backend(request):
+    """Every test of this file runs on both kernel backends."""
+    with kernels.use_backend(request.param):
+        yield request.param
 
 
 def random_model(K=4, n=3, D=12, seed=0, groups=None):

@@ -24,6 +24,7 @@ Numerics. All dtype-dependent bounds come from :func:`exp_bound`.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import math
 import os
@@ -41,6 +42,7 @@ __all__ = [
     "exp_bound",
     "set_backend",
     "get_backend",
+    "use_backend",
     "uses_cpp",
     "emit_step",
     "propagate",
@@ -91,6 +93,17 @@ def set_backend(name: str) -> None:
     _state["backend"] = name
     if name == "cpp" and _library() is None:
         raise RuntimeError("the compiled kernels could not be built (see the warning above); use 'torch' or 'auto'")
+
+
+@contextlib.contextmanager
+def use_backend(name: str):
+    """Context manager: :func:`set_backend` inside, the previous choice restored after."""
+    previous = _state["backend"]
+    set_backend(name)
+    try:
+        yield
+    finally:
+        _state["backend"] = previous
 
 
 def get_backend() -> str:

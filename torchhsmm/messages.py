@@ -409,6 +409,14 @@ def hmm_forward_backward(log_init, log_trans, log_emit, lengths=None):
     """
     batch, lengths = _check_hmm(log_init, log_trans, log_emit, lengths)
     with torch.no_grad():
+        if kernels.uses_cpp(log_init, log_trans, log_emit):
+            # an HMM is an HSMM whose segments all last one step, self-transitions allowed: the same
+            # compiled kernels with Dmax = 1 (their D = 1 backward reads the marginals off the tables)
+            T, K = log_emit.shape[-2:]
+            init = log_init.exp().expand(*batch, K)
+            trans = log_trans.exp().expand(*batch, K, K)
+            post = _posterior(init, trans, log_emit.new_ones(*batch, K, 1), log_emit.expand(*batch, T, K), lengths, True)
+            return HMMPosterior(post.log_likelihood, post.state_marginals, post.expected_transitions)
         out = _hmm_fast(batch, lengths, log_init, log_trans, log_emit)
         if out is None:
             out = _hmm_safe(batch, lengths, log_init, log_trans, log_emit)
@@ -484,8 +492,9 @@ def _hmm_safe(batch, lengths, log_init, log_trans, log_emit):
     beta = torch.ones_like(alpha[..., 0, :])
     betas = [beta]
     weights = [None] * T
+    bound = kernels.exp_bound(log_emit.dtype)
     for t in range(T - 2, -1, -1):
-        w = beta * (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=700.0).exp()
+        w = beta * (log_emit[..., t + 1, :] - log_c[..., t + 1, None]).clamp(max=bound).exp()
         if lengths is not None:
             w = w * (t + 1 < lengths).unsqueeze(-1)
         weights[t + 1] = w

@@ -16,7 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .messages import emit_step, propagate
+from . import kernels
+from .kernels import emit_step
 
 __all__ = ["Filter", "FilterStep", "PREDICT_MODES"]
 
@@ -72,8 +73,9 @@ class Filter:
             self.max_duration = model.max_duration
             self.dtype = model.means.dtype
             self._log_init = model.log_init.detach().clone()
-            self._trans = model.log_trans.detach().exp()
-            self._dur = model.log_duration().detach().exp()
+            self._init = self._log_init.exp()
+            self._trans = model.log_trans.detach().exp().contiguous()
+            self._dur = model.log_duration().detach().exp().contiguous()
             # survival S(j) = Σ_{d ≥ j} p(d), j = 1..D, for the state marginals of a prediction
             self._surv = self._dur.flip(-1).cumsum(-1).flip(-1)
             self._trans_t = self._trans.T.contiguous()
@@ -82,6 +84,7 @@ class Filter:
             tiny = torch.finfo(self.dtype).tiny
             self._band = (tiny ** (1 / 3), tiny ** (-1 / 3))  # 1e±102 in float64, 1e±12 in float32
             self._blocks: Dict[int, _RenewalBlocks] = {}
+            self._cut_durations: Dict[int, Tensor] = {}
             self._hankels: Dict[Tuple[int, int], Tensor] = {}
             self._gather_indices: Dict[Tuple[str, int, int], Tensor] = {}
             self._constants: "OrderedDict[Tuple[int, ...], Tuple[Tensor, ...]]" = OrderedDict()  # _block_constants
@@ -145,23 +148,8 @@ class Filter:
             le = self._zeros
         else:
             le = self.log_emission(y, self.dims)
-        if self.table is None:
-            pred = self._log_init.exp().unsqueeze(-1) * self._dur
-        else:  # messages.propagate
-            entry = (self.table[:, 0].unsqueeze(-2) @ self._trans).squeeze(-2)
-            pred = torch.cat([self.table[:, 1:], self._zero_column], -1).addcmul_(entry.unsqueeze(-1), self._dur)
-        # messages.emit_step for one stream, with the scalars as Python floats (fewer tensor ops)
-        mass = pred.sum(-1)
-        shift = float((le + mass.log()).amax())
-        if not math.isfinite(shift):
-            shift = 0.0
-        factor = (le - shift).clamp_(max=700.0).exp_()
-        weighted = mass * factor
-        norm = float(weighted.sum())
-        safe = norm if norm > 0 else 1.0
-        self.table = pred * (factor / safe).unsqueeze(-1)
-        self._mass = weighted / safe
-        log_inc = torch.tensor(shift + (math.log(norm) if norm > 0 else -math.inf), dtype=self.dtype)
+        self.table, self._mass, inc = kernels.filter_step(self.table, self._init, self._trans, self._dur, le)
+        log_inc = torch.tensor(inc, dtype=self.dtype)
         self.t += 1
         if y is not None:
             self.last_y = y
@@ -200,8 +188,23 @@ class Filter:
         return self._predict(log_factor, horizon)
 
     def _predict(self, log_factor: Tensor, horizon: int) -> Tensor:
-        """(horizon, K) predicted state probabilities with constant per-state log-factors (K,)."""
+        """(horizon, K) predicted state probabilities with constant per-state log-factors (K,).
+
+        With the compiled kernels: the exact recursion (:func:`~torchhsmm.kernels.predict_steps`,
+        about 100 µs for K = 8, H = 100); in pure torch: the blocked renewal solve, whose few large
+        operations beat H small steps of Python.
+        """
+        if kernels.uses_cpp(self.table, log_factor):
+            table, dur = self._prediction_tables(horizon)
+            return kernels.predict_steps(table, self._trans, dur, log_factor, horizon)
         return self._predict_blocked(log_factor, horizon)
+
+    def _prediction_tables(self, horizon: int):
+        """The current table and the duration table cut to the horizon (the latter cached)."""
+        cut = self._cut_durations.get(horizon)
+        if cut is None:
+            cut = self._cut_durations[horizon] = kernels.prediction_tables(self._dur, self._dur, self._surv, horizon)[1]
+        return kernels.prediction_tables(self.table, self._dur, self._surv, horizon)[0], cut
 
     def _blocks_for(self, size: int) -> _RenewalBlocks:
         blocks = self._blocks.get(size)
@@ -361,17 +364,11 @@ class Filter:
         """One step of the filter recursion (eq. 14) on a (K, R + 1) table whose last column sums
         residual times > R: the range-safe fallback of :meth:`_predict_blocked`."""
         width = table.shape[-1] - 2  # exact residual times after the step
-        entry = table[:, 0] @ self._trans
-        pred = table[:, 1:] + entry.unsqueeze(-1) * self._durations_to(width)
+        # propagate with durations cut at the new width (a zero column makes the table one shorter)
+        pred = kernels.propagate(table, self._trans, F.pad(self._durations_to(width), (0, 1)))[0][:, :-1]
         new, mass, _ = emit_step(pred, log_factor)
         return mass.unsqueeze(-1), new
 
     def _predict_stepwise(self, factor: Tensor, H: int) -> Tensor:
-        le = factor.log()
-        table = self.table
-        out = []
-        for _ in range(H):
-            pred, _ = propagate(table, self._trans, self._dur)
-            table, mass, _ = emit_step(pred, le)
-            out.append(mass)
-        return torch.stack(out)
+        """The plain reference of the prediction: H steps of the filter recursion on the full table."""
+        return kernels.predict_steps(self.table, self._trans, self._dur, factor.log(), H)
