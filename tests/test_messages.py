@@ -62,6 +62,8 @@ def brute_force(log_init, log_trans, log_dur, log_emit, censored):
                 counts[k, length - 1] += 1
         if censored:
             surv = p_dur[k_last, l_last - 1:].sum()
+            if surv == 0:  # a structural zero: this path is impossible
+                continue
             score += math.log(surv.item())
             counts[k_last, l_last - 1:] += p_dur[k_last, l_last - 1:] / surv
         else:

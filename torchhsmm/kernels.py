@@ -40,6 +40,7 @@ from torch import Tensor
 __all__ = [
     "BACKENDS",
     "exp_bound",
+    "work_dtype",
     "set_backend",
     "get_backend",
     "use_backend",
@@ -74,6 +75,21 @@ def exp_bound(dtype: torch.dtype) -> float:
     a reachable state needs ``e - shift ≤ -log(mass) ≤ bound`` and is never clipped.
     """
     return -math.log(torch.finfo(dtype).tiny)
+
+
+def work_dtype(*dtypes: torch.dtype) -> torch.dtype:
+    """The dtype the message passing computes in: float64 for any lower-precision input.
+
+    The scaled recursions keep a hypothesis only while its weight relative to the best one stays
+    above ``finfo.tiny`` (e⁻⁸⁷ in float32, e⁻⁷⁰⁸ in float64); with emissions 90 nats apart, a
+    float32 table would drop hypotheses that a later emission makes the best one (a wrong
+    likelihood and marginals, NaN where nothing is left). Results are returned in the inputs'
+    dtype.
+    """
+    out = dtypes[0]
+    for d in dtypes[1:]:
+        out = torch.promote_types(out, d)
+    return out if out == torch.float64 else torch.float64
 
 
 # ------------------------------------------------------------------------------------ backend
@@ -141,7 +157,7 @@ def _build():
     source = Path(__file__).with_name("csrc") / "kernels.cpp"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # cpp_extension's notes on compiler versions
-        path = cpp_extension.load("torchhsmm_kernels", [str(source)], extra_cflags=["-O3"], is_python_module=False,
+        path = cpp_extension.load("torchhsmm_kernels", [str(source)], extra_cflags=["-O3", "-fopenmp-simd"], is_python_module=False,
                                   verbose=False)
     lib = ctypes.CDLL(path)
     i64, dbl, ptr, i32 = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p, ctypes.c_int

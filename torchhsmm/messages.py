@@ -156,8 +156,22 @@ def check_inputs(log_init, log_trans, log_dur, log_emit, lengths=None, validate=
     return batch, lengths
 
 
+def _out_dtype(*tensors):
+    out = tensors[0].dtype
+    for x in tensors[1:]:
+        out = torch.promote_types(out, x.dtype)
+    return out
+
+
+def _upcast(*tensors):
+    """The inputs in :func:`~torchhsmm.kernels.work_dtype` (float64 for lower precisions)."""
+    work = kernels.work_dtype(*(x.dtype for x in tensors))
+    return [x.to(work) for x in tensors]
+
+
 def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
     batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    log_init, log_trans, log_dur, log_emit = _upcast(log_init, log_trans, log_dur, log_emit)
     T, K = log_emit.shape[-2:]
     D = log_dur.shape[-1]
     init = log_init.exp().expand(*batch, K)
@@ -188,6 +202,7 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     With ``censored=False`` the log-likelihood includes the requirement that the last segment ends
     at the last step; the filtered probabilities (which only look at the past) do not depend on it.
     """
+    dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)
     batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
     fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
     log_c, last = fw.log_c, fw.last
@@ -198,7 +213,7 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     if lengths is not None:
         live = torch.arange(log_emit.shape[-2], device=log_emit.device) < lengths.unsqueeze(-1)
         filtered = filtered * live.unsqueeze(-1)
-    return FilterResult(ll, filtered, log_c)
+    return FilterResult(ll.to(dtype), filtered.to(dtype), log_c.to(dtype))
 
 
 def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
@@ -225,8 +240,9 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
 
 
 def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
+    dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)
     batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
-    return _posterior(init, trans, dur, log_emit, lengths, censored)
+    return Posterior(*(x.to(dtype) for x in _posterior(init, trans, dur, log_emit, lengths, censored)))
 
 
 def _posterior(init, trans, dur, log_emit, lengths, censored):
@@ -276,6 +292,8 @@ def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True,
         the last segment contributes its survival probability ``Σ_{d ≥ ℓ} p_k(d)``.
     """
     batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)
+    log_init, log_trans, log_dur, log_emit = _upcast(log_init, log_trans, log_dur, log_emit)
     T, K = log_emit.shape[-2:]
     D = log_dur.shape[-1]
     device = log_emit.device
@@ -309,7 +327,7 @@ def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True,
             torch.where(active & entered, back_k, cur_k),
             torch.where(active, torch.where(entered, back_e, cur_e - 1), cur_e),
         )
-    return ViterbiResult(path, log_prob)
+    return ViterbiResult(path, log_prob.to(dtype))
 
 
 def _sum_to(grad: Tensor, shape) -> Tensor:
@@ -328,6 +346,7 @@ class _LogLikelihood(torch.autograd.Function):
     def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
         post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate)
         ctx.shapes = (log_init.shape, log_trans.shape, log_dur.shape, log_emit.shape)
+        ctx.dtypes = (log_init.dtype, log_trans.dtype, log_dur.dtype, log_emit.dtype)
         ctx.save_for_backward(post.state_marginals, post.expected_transitions, post.expected_durations)
         return post.log_likelihood
 
@@ -343,6 +362,7 @@ class _LogLikelihood(torch.autograd.Function):
             _sum_to(g2 * dur, s_dur) if ctx.needs_input_grad[2] else None,
             _sum_to(g2 * gamma, s_emit) if ctx.needs_input_grad[3] else None,
         )
+        grads = [None if gr is None else gr.to(dt) for gr, dt in zip(grads, ctx.dtypes)]
         return (*grads, None, None, None)
 
 
@@ -408,18 +428,25 @@ def hmm_forward_backward(log_init, log_trans, log_emit, lengths=None):
         lengths (...,) or None. Returns :class:`HMMPosterior`.
     """
     batch, lengths = _check_hmm(log_init, log_trans, log_emit, lengths)
+    dtype = _out_dtype(log_init, log_trans, log_emit)
+    log_init, log_trans, log_emit = _upcast(log_init, log_trans, log_emit)
     with torch.no_grad():
-        if kernels.uses_cpp(log_init, log_trans, log_emit):
-            # an HMM is an HSMM whose segments all last one step, self-transitions allowed: the same
-            # compiled kernels with Dmax = 1 (their D = 1 backward reads the marginals off the tables)
-            T, K = log_emit.shape[-2:]
-            init = log_init.exp().expand(*batch, K)
-            trans = log_trans.exp().expand(*batch, K, K)
-            post = _posterior(init, trans, log_emit.new_ones(*batch, K, 1), log_emit.expand(*batch, T, K), lengths, True)
-            return HMMPosterior(post.log_likelihood, post.state_marginals, post.expected_transitions)
-        out = _hmm_fast(batch, lengths, log_init, log_trans, log_emit)
-        if out is None:
-            out = _hmm_safe(batch, lengths, log_init, log_trans, log_emit)
+        out = _hmm_posterior(batch, lengths, log_init, log_trans, log_emit)
+    return HMMPosterior(*(x.to(dtype) for x in out))
+
+
+def _hmm_posterior(batch, lengths, log_init, log_trans, log_emit):
+    if kernels.uses_cpp(log_init, log_trans, log_emit):
+        # an HMM is an HSMM whose segments all last one step, self-transitions allowed: the same
+        # compiled kernels with Dmax = 1 (their D = 1 backward reads the marginals off the tables)
+        T, K = log_emit.shape[-2:]
+        init = log_init.exp().expand(*batch, K)
+        trans = log_trans.exp().expand(*batch, K, K)
+        post = _posterior(init, trans, log_emit.new_ones(*batch, K, 1), log_emit.expand(*batch, T, K), lengths, True)
+        return HMMPosterior(post.log_likelihood, post.state_marginals, post.expected_transitions)
+    out = _hmm_fast(batch, lengths, log_init, log_trans, log_emit)
+    if out is None:
+        out = _hmm_safe(batch, lengths, log_init, log_trans, log_emit)
     return out
 
 
@@ -521,6 +548,8 @@ def hmm_viterbi(log_init, log_trans, log_emit, lengths=None):
     Shapes: as :func:`hmm_forward_backward`; returns :class:`ViterbiResult`.
     """
     batch, lengths = _check_hmm(log_init, log_trans, log_emit, lengths)
+    dtype = _out_dtype(log_init, log_trans, log_emit)
+    log_init, log_trans, log_emit = _upcast(log_init, log_trans, log_emit)
     T, K = log_emit.shape[-2:]
     log_trans = log_trans.expand(*batch, K, K)
     log_emit = log_emit.expand(*batch, T, K)
@@ -542,4 +571,4 @@ def hmm_viterbi(log_init, log_trans, log_emit, lengths=None):
         if t > 0:
             prev = back[..., t, :].gather(-1, cur.unsqueeze(-1)).squeeze(-1)
             cur = torch.where(active, prev, cur)
-    return ViterbiResult(path, log_prob)
+    return ViterbiResult(path, log_prob.to(dtype))

@@ -59,7 +59,8 @@ void propagate(const S* table, const S* trans, const S* dur, int64_t K, int64_t 
     const S* p = dur + k * D;
     S* out = pred + k * D;
     S en = entry[k], m = 0;
-    for (int64_t d = 0; d + 1 < D; ++d) {
+#pragma omp simd reduction(+ : m)
+    for (int64_t d = 0; d < D - 1; ++d) {
       out[d] = a[d + 1] + en * p[d];
       m += out[d];
     }
@@ -72,6 +73,7 @@ template <typename S>
 void start_table(const S* init, const S* dur, int64_t K, int64_t D, S* pred, S* mass) {
   for (int64_t k = 0; k < K; ++k) {
     S m = 0;
+#pragma omp simd reduction(+ : m)
     for (int64_t d = 0; d < D; ++d) {
       pred[k * D + d] = init[k] * dur[k * D + d];
       m += pred[k * D + d];
@@ -149,6 +151,7 @@ int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S
           S s = 0;
           const S* bj = beta.data() + j * D;
           const S* pj = du + j * D;
+#pragma omp simd reduction(+ : s)
           for (int64_t d = 0; d < D; ++d) s += bj[d] * pj[d];
           ex[(t + 1) * K + j] = scale[j] * s;
           S w = en[(t + 1) * K + j] * scale[j];
