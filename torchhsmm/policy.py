@@ -22,9 +22,9 @@ from typing import Callable, List, NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .frames import validate_frames
-from .gaussian import _cholesky, condition
-from .lqt import LQTSolver, double_integrator
+from .frames import frame_gaussians_to_world, validate_frames
+from .gaussian import condition
+from .lqt import LQTGains, LQTSolver, double_integrator, tracking_reference
 from .online import Filter
 from .phase import PhaseModel, _schedule
 
@@ -231,34 +231,21 @@ def _local_targets(model, phase: Optional[PhaseModel]):
 
 
 def _world_targets(intercept: Tensor, slope: Tensor, cov: Tensor, A: Tensor, b: Tensor):
-    """Eq. 5-8 for every state at once, as in :func:`~torchhsmm.frames.frame_gaussians_to_world`.
+    """Eq. 5-8 for every state at once: :func:`~torchhsmm.frames.frame_gaussians_to_world`.
 
-    The world precision of frame j is (A_j Σ_j A_jᵀ)⁻¹ from its Cholesky factor; the product's
-    mean is Λ⁻¹ Σ_j Λ_j μ_j, linear in the frame means, so intercept and slope are carried as two
-    right-hand sides. Returns m0, m1 (K, d), cov (K, d, d), precision (K, d, d).
+    The product's mean is Λ⁻¹ Σ_j Λ_j μ_j, linear in the frame means, which are affine in φ:
+    intercept and slope go through one call as a leading batch of two, the slope (a direction)
+    untranslated. Returns m0, m1 (K, d), cov (K, d, d) and precision (K, d, d).
     """
-    world_cov = A @ cov @ A.mT
-    world_cov = 0.5 * (world_cov + world_cov.mT)
-    loc0 = (A @ intercept.unsqueeze(-1)).squeeze(-1) + b
-    loc1 = (A @ slope.unsqueeze(-1)).squeeze(-1)  # directions: not translated
-    precisions = torch.cholesky_inverse(_cholesky(world_cov, "the world covariance of a frame target"))
-    info = (precisions @ torch.stack([loc0, loc1], -1)).sum(-3)  # (K, d, 2)
-    precision = precisions.sum(-3)
-    precision = 0.5 * (precision + precision.mT)
-    tril = _cholesky(precision, "the summed precision of a state's frames")
-    means = torch.cholesky_solve(info, tril)
-    return means[..., 0], means[..., 1], torch.cholesky_inverse(tril), precision
+    world = frame_gaussians_to_world(torch.stack([intercept, slope]), cov, A, torch.stack([b, torch.zeros_like(b)]).unsqueeze(1),
+                                     validate=False)
+    return world.loc[0], world.loc[1], world.cov[0], world.precision[0]
 
 
 def _first_reference(gains, target_position: Tensor) -> Tensor:
-    """:func:`~torchhsmm.lqt.tracking_reference` of the first step only: [x̂^P; (K^V)⁻¹ (k − K^P x̂^P)]."""
-    d = target_position.shape[-1]
-    K0 = gains.K[0]
-    rhs = gains.k[0] - (K0[:, :d] @ target_position.unsqueeze(-1)).squeeze(-1)
-    velocity, info = torch.linalg.solve_ex(K0[:, d:], rhs)
-    if int(info) != 0:
-        raise ValueError("gains.K_V is singular at the first step; use u = −K x + k (lqt_rollout) instead of eq. 16")
-    return torch.cat([target_position, velocity])
+    """:func:`~torchhsmm.lqt.tracking_reference` of the first step only."""
+    first = LQTGains(gains.K[:1], gains.k[:1])
+    return tracking_reference(first, target_position.unsqueeze(0))[0]
 
 
 class PointMass:
