@@ -3,10 +3,20 @@
 Workload (issue 2): 5 demos of lengths 180/190/196/202/212 (980 points), 15 dims, K = 10,
 Dmax = 100, full covariance, sampled from a fixed left-to-right HSMM with a fixed seed.
 
-Prints a markdown table and writes ``benchmarks/results/em.json`` (seconds unless named).
-Every timing runs on one thread, torch and BLAS alike (threadpoolctl): on a shared 2-core machine
-small torch ops slow down by 10× or more when their second thread waits for a busy core, and the
-peer (hmmlearn, C and numpy) gets the same single core.
+Peers in the same run: hmmlearn's GaussianHMM in its strongest honest configuration
+(``implementation="scaling"``, the same relative tolerance as ours converted to its absolute one,
+no iteration cap below convergence, the same covariance floor) and in its defaults (labelled);
+our own pure-torch kernels (``kernels.set_backend("torch")``) against the compiled ones; and, for
+the differentiable log-likelihood, the unrolled autograd of ``filter_messages``.
+
+Online rows: "all dims" filters the 15-D workload with every dimension as the prediction reading;
+"policy setting" is the filter of ``ReplanningPolicy(observe="sensory")`` on the fitted model of
+benchmarks/policy.py (K = 8, Dmax = 300, the 3-D sensory reading for filtering and prediction).
+
+Prints a markdown table and writes ``benchmarks/results/em.json`` (seconds unless named; repeated
+timings are medians). Every timing runs on one thread, torch and BLAS alike (threadpoolctl): on a
+shared 2-core machine small torch ops slow down by 10× or more when their second thread waits for
+a busy core, and the peer (hmmlearn, C and numpy) gets the same single core.
 Run: ``python benchmarks/em.py [--repeats N]``.
 """
 
@@ -14,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import statistics
 import time
@@ -23,9 +34,11 @@ import numpy as np
 import torch
 from _report import report  # benchmarks/ is on sys.path when a script runs
 
+from torchhsmm import kernels
 from torchhsmm.em import pack_demos, params_from_labels, run_em
 from torchhsmm.hsmm import HSMM
 from torchhsmm.init import initial_labels
+from torchhsmm.messages import filter_messages, log_likelihood
 from torchhsmm.online import Filter
 
 LENGTHS = (180, 190, 196, 202, 212)
@@ -52,13 +65,14 @@ def workload(seed=0):
 
 
 def timed(fn, repeats):
+    """Median seconds of ``repeats`` calls, and the last result."""
     times = []
     out = None
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)
-    return min(times), out
+    return statistics.median(times), out
 
 
 def em_iterations(demos, n_restarts, n_iter, procedure="hsmm"):
@@ -74,6 +88,44 @@ def em_iterations(demos, n_restarts, n_iter, procedure="hsmm"):
     return (time.perf_counter() - t0) / n_iter
 
 
+def percentile(values, q):
+    values = sorted(values)
+    return values[max(0, int(math.ceil(q * len(values))) - 1)]
+
+
+def online_latency(filt, stream, horizon=100, n=600, reset_every=200):
+    """Seconds of ``step`` + ``predict(horizon)`` per tick (first 50 dropped: warm-up)."""
+    filt.reset()
+    lat = []
+    for t in range(n):
+        t0 = time.perf_counter()
+        filt.step(stream[t % stream.shape[0]])
+        filt.predict(horizon)
+        lat.append(time.perf_counter() - t0)
+        if (t + 1) % reset_every == 0:
+            filt.reset()
+    return lat[50:]
+
+
+def policy_filter():
+    """The filter of the policy's setting and a stream of sensory readings (benchmarks/policy.py)."""
+    from policy import fitted_model
+
+    data, model, _ = fitted_model()
+    dims = model.sensory_dims
+    filt = Filter(model.hsmm, dims=dims, predict_dims=dims)
+    stream = torch.cat([y[:, dims] for y in model.demo_observations(data.demos)])
+    return filt, stream
+
+
+def loglik_and_grad(params, lengths, differentiable):
+    """Value and gradient of log p(y) summed over the demos, through ``differentiable``."""
+    leaves = [p.detach().clone().requires_grad_(True) for p in params]
+    value = differentiable(*leaves, lengths=lengths).sum()
+    value.backward()
+    return value.detach(), [x.grad for x in leaves]
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
@@ -87,30 +139,30 @@ def main(argv=None):
     torch.set_num_threads(1)
     threadpool_limits(1)
     logging.getLogger("hmmlearn").setLevel(logging.ERROR)  # its "not converging" notes on stderr
+    backend = kernels.get_backend()  # builds the compiled kernels before any clock starts
 
     demos = workload()
     X = torch.cat(demos).numpy()
     lengths = list(LENGTHS)
     R = args.repeats
 
-    # em_iterations returns seconds per iteration (initialisation excluded); keep the best of R runs
-    em_iter_1 = min(em_iterations(demos, 1, 10) for _ in range(R))
-    em_iter_20 = min(em_iterations(demos, 20, 5) for _ in range(R))
-    hmm_iter_1 = min(em_iterations(demos, 1, 10, procedure="hmm-then-count") for _ in range(R))
+    # em_iterations returns seconds per iteration (initialisation excluded)
+    em_iter_1 = statistics.median(em_iterations(demos, 1, 10) for _ in range(R))
+    em_iter_20 = statistics.median(em_iterations(demos, 20, 5) for _ in range(R))
+    hmm_iter_1 = statistics.median(em_iterations(demos, 1, 10, procedure="hmm-then-count") for _ in range(R))
+    with kernels.use_backend("torch"):
+        em_iter_20_torch = em_iterations(demos, 20, 3)
+        hmm_iter_1_torch = em_iterations(demos, 1, 10, procedure="hmm-then-count")
 
-    def fit20():
-        m = HSMM(K, N_DIMS, DMAX)
-        res = m.fit(demos, n_restarts=20, tol=TOL, generator=torch.Generator().manual_seed(0), verbose=False)
-        return res
-
-    em_20_s, res = timed(fit20, R)
-
-    def fit20_f32():
-        m = HSMM(K, N_DIMS, DMAX, dtype=torch.float32)
-        return m.fit([d.float() for d in demos], n_restarts=20, tol=TOL, generator=torch.Generator().manual_seed(0),
+    def fit20(dtype=torch.float64):
+        m = HSMM(K, N_DIMS, DMAX, dtype=dtype)
+        return m.fit([d.to(dtype) for d in demos], n_restarts=20, tol=TOL, generator=torch.Generator().manual_seed(0),
                      verbose=False)
 
-    em_20_f32_s, res32 = timed(fit20_f32, R)
+    em_20_s, res = timed(fit20, R)
+    em_20_f32_s, res32 = timed(lambda: fit20(torch.float32), R)
+    with kernels.use_backend("torch"):
+        em_20_torch_s, _ = timed(fit20, 1)
 
     def hmmlearn_fits(n, **kw):
         iters = []
@@ -120,73 +172,122 @@ def main(argv=None):
             iters.append(ref.monitor_.iter)
         return iters
 
+    # hmmlearn run to the same convergence criterion: its tol is absolute on the total log-likelihood;
+    # its covariance floor min_covar is a variance, ours (reg = 1e-3) a standard deviation
+    abs_tol = TOL * abs(float(res.log_likelihood[res.best]))
+    strong = dict(implementation="scaling", n_iter=100000, tol=abs_tol, min_covar=1e-6)
     hl_1_s, hl_iters = timed(lambda: hmmlearn_fits(1), R)
     hl_20_s, hl_iters20 = timed(lambda: hmmlearn_fits(20), 1)
-    # hmmlearn run to the same convergence criterion: its tol is absolute on the total log-likelihood
-    abs_tol = TOL * abs(float(res.log_likelihood[res.best]))
-    hl_conv_s, hl_conv_iters = timed(lambda: hmmlearn_fits(20, n_iter=1000, tol=abs_tol), 1)
-    # one hmmlearn iteration: (30-iteration fit - 10-iteration fit) / 20, which cancels its initialisation
-    hl_10, _ = timed(lambda: hmmlearn_fits(1, n_iter=10, tol=-np.inf), R)
-    hl_30, _ = timed(lambda: hmmlearn_fits(1, n_iter=30, tol=-np.inf), R)
-    hl_iter_s = (hl_30 - hl_10) / 20
+    hl_conv_s, hl_conv_iters = timed(lambda: hmmlearn_fits(20, **strong), 1)
+    hl_conv_log_s, _ = timed(lambda: hmmlearn_fits(20, **{**strong, "implementation": "log"}), 1)
 
-    # online latency: step + 100-step prediction on the fitted model
+    # one hmmlearn iteration: (30-iteration fit - 10-iteration fit) / 20, which cancels its initialisation
+    def hl_iteration(implementation):
+        kw = dict(implementation=implementation, tol=-np.inf, min_covar=1e-6)
+        hl_10, _ = timed(lambda: hmmlearn_fits(1, n_iter=10, **kw), R)
+        hl_30, _ = timed(lambda: hmmlearn_fits(1, n_iter=30, **kw), R)
+        return (hl_30 - hl_10) / 20
+
+    hl_iter_s = hl_iteration("scaling")
+    hl_iter_log_s = hl_iteration("log")
+
+    # online latency: step + 100-step prediction on the fitted model ("all dims")
     model = HSMM(K, N_DIMS, DMAX)
     model.set_params(res.params.index(res.best))
-    f = Filter(model)
     stream = torch.cat(demos)
-    lat = []
-    for t in range(600):
-        t0 = time.perf_counter()
-        f.step(stream[t % stream.shape[0]])
-        f.predict(100)
-        lat.append(time.perf_counter() - t0)
-        if (t + 1) % 200 == 0:
-            f.reset()
-    lat = sorted(lat[50:])
-    online_median = statistics.median(lat) * 1e6
-    online_p99 = lat[int(math.ceil(0.99 * len(lat))) - 1] * 1e6
+    lat = online_latency(Filter(model), stream)
+    with kernels.use_backend("torch"):
+        lat_torch = online_latency(Filter(model), stream)
+    pfilt, pstream = policy_filter()
+    lat_policy = online_latency(pfilt, pstream)
+    with kernels.use_backend("torch"):
+        lat_policy_torch = online_latency(policy_filter()[0], pstream)
 
+    # value and gradient of log p(y): one forward-backward against the unrolled filter
+    packed = pack_demos(demos)
+    log_emit = model.log_emissions(packed.X)  # (N, K) flat
+    padded = log_emit.new_zeros(len(LENGTHS), max(LENGTHS), K)
+    for n, (start, L) in enumerate(zip(np.cumsum((0,) + LENGTHS[:-1]), LENGTHS)):
+        padded[n, :L] = log_emit[start:start + L]
+    params = [model.log_init.detach(), model.log_trans.detach(), model.log_duration().detach(), padded.detach()]
+    lens = torch.tensor(LENGTHS)
+    grad_s, (v_fb, g_fb) = timed(lambda: loglik_and_grad(params, lens, log_likelihood), max(R, 5))
+    unrolled = lambda *p, lengths: filter_messages(*p, lengths=lengths).log_likelihood  # noqa: E731
+    with kernels.use_backend("torch"):
+        grad_unrolled_s, (v_ur, g_ur) = timed(lambda: loglik_and_grad(params, lens, unrolled), R)
+        grad_torch_s, _ = timed(lambda: loglik_and_grad(params, lens, log_likelihood), R)
+    grad_gap = max(float((a - b).abs().max()) for a, b in zip(g_fb, g_ur))
+
+    us = 1e6
     out = {
+        "kernels": backend,
         "em_iter_ms_1": em_iter_1 * 1e3,
         "em_iter_ms_20": em_iter_20 * 1e3,
+        "em_iter_ms_20_torch_kernels": em_iter_20_torch * 1e3,
         "em_20_restarts_s": em_20_s,
         "em_20_restarts_iterations": [int(n) for n in res.n_iter],
+        "em_20_restarts_torch_kernels_s": em_20_torch_s,
         "em_20_restarts_float32_s": em_20_f32_s,
         "em_20_restarts_float32_iterations": [int(n) for n in res32.n_iter],
         "hmmlearn_1_fit_s": hl_1_s,
         "hmmlearn_20_fits_s": hl_20_s,
         "hmmlearn_iterations_default": hl_iters20,
         "hmmlearn_20_fits_same_tol_s": hl_conv_s,
+        "hmmlearn_20_fits_same_tol_log_s": hl_conv_log_s,
         "hmmlearn_iterations_same_tol": hl_conv_iters,
         "ratio_20_vs_hmmlearn": em_20_s / hl_20_s,
         "ratio_20_vs_hmmlearn_same_tol": em_20_s / hl_conv_s,
         "hmm_mode_iter_ms": hmm_iter_1 * 1e3,
+        "hmm_mode_iter_torch_kernels_ms": hmm_iter_1_torch * 1e3,
         "hmmlearn_iter_ms": hl_iter_s * 1e3,
+        "hmmlearn_iter_log_ms": hl_iter_log_s * 1e3,
         "hmm_mode_iter_ratio_vs_hmmlearn": hmm_iter_1 / hl_iter_s,
-        "online_median_us": online_median,
-        "online_p99_us": online_p99,
+        "online_median_us": statistics.median(lat) * us,
+        "online_p99_us": percentile(lat, 0.99) * us,
+        "online_torch_kernels_median_us": statistics.median(lat_torch) * us,
+        "online_policy_median_us": statistics.median(lat_policy) * us,
+        "online_policy_p99_us": percentile(lat_policy, 0.99) * us,
+        "online_policy_torch_kernels_median_us": statistics.median(lat_policy_torch) * us,
+        "loglik_grad_ms": grad_s * 1e3,
+        "loglik_grad_torch_kernels_ms": grad_torch_s * 1e3,
+        "loglik_grad_unrolled_ms": grad_unrolled_s * 1e3,
+        "loglik_grad_max_abs_difference": grad_gap,
+        "load_average": os.getloadavg()[0],
         "python": platform.python_version(),
         "torch": torch.__version__,
     }
+    its = out["em_20_restarts_iterations"]
     rows = [
-        ("HSMM EM iteration, 1 restart", f"{out['em_iter_ms_1']:.1f} ms", ""),
-        ("HSMM EM iteration, 20 restarts batched", f"{out['em_iter_ms_20']:.1f} ms",
-         f"{out['em_iter_ms_20'] / out['em_iter_ms_1'] / 20:.2f}× of 20 × one restart"),
-        ("HSMM EM, 20 restarts to convergence", f"{em_20_s:.2f} s", f"iterations {min(out['em_20_restarts_iterations'])}-{max(out['em_20_restarts_iterations'])}"),
-        ("HSMM EM, 20 restarts to convergence, float32", f"{em_20_f32_s:.2f} s",
-         f"ratio {em_20_f32_s / hl_20_s:.2f} to hmmlearn 20 fits"),
-        ("hmmlearn GaussianHMM fit (defaults), 1 fit", f"{hl_1_s:.3f} s", f"{hl_iters[0]} iterations"),
-        ("hmmlearn GaussianHMM fit (defaults), 20 fits", f"{hl_20_s:.2f} s", ""),
-        ("ratio HSMM 20 restarts / hmmlearn 20 fits", f"{out['ratio_20_vs_hmmlearn']:.2f}", "target < 1.0"),
-        ("hmmlearn 20 fits, same relative tol", f"{hl_conv_s:.2f} s", f"ratio {out['ratio_20_vs_hmmlearn_same_tol']:.2f}"),
-        ("HMM-mode Baum-Welch iteration (ours)", f"{out['hmm_mode_iter_ms']:.2f} ms", ""),
-        ("hmmlearn iteration", f"{out['hmmlearn_iter_ms']:.2f} ms", ""),
-        ("ratio HMM-mode iteration / hmmlearn", f"{out['hmm_mode_iter_ratio_vs_hmmlearn']:.2f}", "target ≤ 0.5"),
-        ("online step + predict(100), median", f"{online_median:.0f} µs", "target ≤ 200 µs"),
-        ("online step + predict(100), p99", f"{online_p99:.0f} µs", "target ≤ 1000 µs"),
+        ("HSMM EM iteration, 1 restart", f"{out['em_iter_ms_1']:.1f} ms", "", ""),
+        ("HSMM EM iteration, 20 restarts batched", f"{out['em_iter_ms_20']:.1f} ms", "",
+         f"torch kernels {out['em_iter_ms_20_torch_kernels']:.1f} ms"),
+        ("20 EM restarts to convergence (980 × 15, K = 10, Dmax = 100)", f"{em_20_s:.2f} s", "≤ 1.5 s",
+         f"iterations {min(its)}-{max(its)}; torch kernels {em_20_torch_s:.2f} s"),
+        ("  the same in float32", f"{em_20_f32_s:.2f} s", "", ""),
+        ("hmmlearn 20 fits, scaling, same relative tol, same floor", f"{hl_conv_s:.2f} s", "",
+         f"iterations {min(hl_conv_iters)}-{max(hl_conv_iters)}; implementation='log' {hl_conv_log_s:.2f} s"),
+        ("ratio 20 restarts / hmmlearn 20 fits (scaling, same tol)", f"{out['ratio_20_vs_hmmlearn_same_tol']:.2f}",
+         "≤ 0.5", ""),
+        ("hmmlearn 20 fits, defaults (n_iter = 10, tol = 1e-2, log)", f"{hl_20_s:.2f} s", "",
+         f"ratio {out['ratio_20_vs_hmmlearn']:.2f} (not converged: {max(hl_iters20)} iterations)"),
+        ("HMM-mode Baum-Welch iteration (ours)", f"{out['hmm_mode_iter_ms']:.2f} ms", "",
+         f"torch kernels {out['hmm_mode_iter_torch_kernels_ms']:.2f} ms"),
+        ("hmmlearn iteration (scaling)", f"{out['hmmlearn_iter_ms']:.2f} ms", "", f"log {out['hmmlearn_iter_log_ms']:.2f} ms"),
+        ("ratio HMM-mode iteration / hmmlearn (scaling)", f"{out['hmm_mode_iter_ratio_vs_hmmlearn']:.2f}", "≤ 0.5", ""),
+        ("online step + predict(100), all dims, median", f"{out['online_median_us']:.0f} µs", "≤ 200 µs",
+         f"torch kernels {out['online_torch_kernels_median_us']:.0f} µs"),
+        ("online step + predict(100), all dims, p99", f"{out['online_p99_us']:.0f} µs", "≤ 1000 µs", ""),
+        ("online, policy setting (sensory reading, K = 8, Dmax = 300), median", f"{out['online_policy_median_us']:.0f} µs",
+         "≤ 200 µs", f"torch kernels {out['online_policy_torch_kernels_median_us']:.0f} µs"),
+        ("online, policy setting, p99", f"{out['online_policy_p99_us']:.0f} µs", "", ""),
+        ("log p(y) and gradient, 980 points, K = 10, Dmax = 100 (log_likelihood)", f"{out['loglik_grad_ms']:.1f} ms", "",
+         f"torch kernels {out['loglik_grad_torch_kernels_ms']:.1f} ms"),
+        ("peer: unrolled autograd of filter_messages", f"{out['loglik_grad_unrolled_ms']:.1f} ms", "",
+         f"{out['loglik_grad_unrolled_ms'] / out['loglik_grad_ms']:.1f}× log_likelihood; gradients differ by "
+         f"{grad_gap:.1e}"),
     ]
-    report(rows, out, args.out)
+    print(f"kernels: {backend}; load average {out['load_average']:.1f} on {os.cpu_count()} cores")
+    report(rows, out, args.out, header=("measure", "now", "target", "note"))
     return out
 
 

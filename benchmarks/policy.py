@@ -6,9 +6,10 @@ PhaseModel, and a ReplanningPolicy with horizon 100 in "sensory-constant" mode. 
 driven through a dressing situation; every replanning tick (filter step + 100-step prediction +
 φ + GMR + product of the 2 frames + LQT over 100 steps) is timed on its own.
 
-Peers in the same run: the same tick with the plain one-step Riccati recursion
+Peers in the same run: the same tick with the pure-torch kernels (``kernels.set_backend("torch")``:
+the blocked renewal prediction instead of the compiled exact recursion), the same tick with the plain one-step Riccati recursion
 (``LQTSolver(block_size=1)``) and with the naive step-by-step prediction
-(``Filter._predict_stepwise``: one filter step per horizon step), and the controller tick against
+(``Filter._predict_stepwise`` in pure torch: one filter step per horizon step), and the controller tick against
 ``lqt.feedback_control``. The first 10 ticks of each measurement are dropped (warm-up); the
 policy's caches (frame targets, prediction constants) are filled during the run, as in a rollout.
 
@@ -29,6 +30,7 @@ from pathlib import Path
 import torch
 from _report import report  # benchmarks/ is on sys.path when a script runs
 
+from torchhsmm import kernels
 from torchhsmm.datasets import synthetic_dressing
 from torchhsmm.lqt import LQTSolver, feedback_control
 from torchhsmm.phase import fit_phase
@@ -89,7 +91,10 @@ def main(argv=None):
     demo = data.demos.demo(0)  # a dressing situation: the hand is within reach
     policy = ReplanningPolicy(model, phase, dt=data.demos.dt, horizon=HORIZON, mode="sensory-constant")
 
+    backend = kernels.get_backend()  # builds the compiled kernels before any clock starts
     fast, plan = replan_times(policy, demo, args.ticks, validate=False)
+    with kernels.use_backend("torch"):
+        torch_kernels, _ = replan_times(policy, demo, args.ticks, validate=False)
     checked, _ = replan_times(policy, demo, args.ticks, validate=True)
 
     solver = policy.solver
@@ -107,7 +112,8 @@ def main(argv=None):
             le = filt.log_emission(filt.last_y[[filt.dims.index(d) for d in filt.predict_dims]], filt.predict_dims)
             return filt._predict_stepwise((le - le.max()).exp(), horizon)
         filt.predict = naive
-    stepwise_predict, _ = replan_times(policy, demo, args.ticks, validate=False)
+    with kernels.use_backend("torch"):  # the naive prediction in plain torch, as before the compiled kernels
+        stepwise_predict, _ = replan_times(policy, demo, args.ticks, validate=False)
     filt.__dict__.pop("_predict", None)
     filt.__dict__.pop("predict", None)
 
@@ -126,6 +132,8 @@ def main(argv=None):
         "ticks": len(fast),
         "replan_median_ms": statistics.median(fast) * ms,
         "replan_p99_ms": percentile(fast, 0.99) * ms,
+        "kernels": backend,
+        "replan_torch_kernels_median_ms": statistics.median(torch_kernels) * ms,
         "replan_validated_median_ms": statistics.median(checked) * ms,
         "replan_validated_p99_ms": percentile(checked, 0.99) * ms,
         "replan_one_step_lqt_median_ms": statistics.median(one_step_lqt) * ms,
@@ -135,6 +143,7 @@ def main(argv=None):
         "python": platform.python_version(),
         "torch": torch.__version__,
     }
+    out["ratio_torch_kernels"] = out["replan_torch_kernels_median_ms"] / out["replan_median_ms"]
     out["ratio_one_step_lqt"] = out["replan_one_step_lqt_median_ms"] / out["replan_median_ms"]
     out["ratio_stepwise_predict"] = out["replan_stepwise_predict_median_ms"] / out["replan_median_ms"]
     out["ratio_validated"] = out["replan_validated_median_ms"] / out["replan_median_ms"]
@@ -142,7 +151,9 @@ def main(argv=None):
     rows = [
         (f"replanning tick (K={K}, Dmax={DMAX}, H={HORIZON}, P=2, 3-D), median", f"{out['replan_median_ms']:.3f} ms",
          "target ≤ 1 ms"),
-        ("replanning tick, p99", f"{out['replan_p99_ms']:.3f} ms", ""),
+        ("replanning tick, p99", f"{out['replan_p99_ms']:.3f} ms", "target ≤ 3 ms"),
+        ("peer: tick with the pure-torch kernels, median", f"{out['replan_torch_kernels_median_ms']:.3f} ms",
+         f"{out['ratio_torch_kernels']:.2f}× the tick"),
         ("replanning tick with input validation, median", f"{out['replan_validated_median_ms']:.3f} ms",
          f"{out['ratio_validated']:.2f}× the unvalidated tick"),
         ("peer: tick with one-step Riccati (block_size=1), median", f"{out['replan_one_step_lqt_median_ms']:.3f} ms",
