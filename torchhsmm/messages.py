@@ -202,8 +202,9 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     With ``censored=False`` the log-likelihood includes the requirement that the last segment ends
     at the last step; the filtered probabilities (which only look at the past) do not depend on it.
     """
-    dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)
-    batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
+    log_emit = log_emit_w
     fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
     log_c, last = fw.log_c, fw.last
     ll = log_c.sum(-1)
@@ -240,8 +241,9 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
 
 
 def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
-    dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)
-    batch, lengths, init, trans, dur, log_emit = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
+    log_emit = log_emit_w
     return Posterior(*(x.to(dtype) for x in _posterior(init, trans, dur, log_emit, lengths, censored)))
 
 

@@ -16,10 +16,10 @@
 
 namespace {
 
-// Condition a predicted (K, D) table on one emission and renormalise (kernels.emit_step).
-// mass (K) holds the per-state sums of pred on entry; writes table, probs (K); returns log p(y_t|y_<t).
+// The per-state factors of the emission step (emit without touching the table): factor(k) becomes
+// exp(le(k) - shift) / norm, so that table = pred * factor; writes probs (K); returns log c.
 template <typename S>
-S emit(const S* pred, const S* mass, const S* le, S cap, int64_t K, int64_t D, S* table, S* probs, S* factor) {
+S scales(const S* mass, const S* le, S cap, int64_t K, S* probs, S* factor) {
   const S ninf = -std::numeric_limits<S>::infinity();
   S shift = ninf;
   for (int64_t k = 0; k < K; ++k) {
@@ -36,13 +36,20 @@ S emit(const S* pred, const S* mass, const S* le, S cap, int64_t K, int64_t D, S
   }
   S safe = norm > 0 ? norm : S(1);
   for (int64_t k = 0; k < K; ++k) {
-    S f = factor[k] / safe;
+    factor[k] /= safe;
     probs[k] /= safe;
-    const S* p = pred + k * D;
-    S* a = table + k * D;
-    for (int64_t d = 0; d < D; ++d) a[d] = p[d] * f;
   }
   return shift + std::log(norm);
+}
+
+// Condition a predicted (K, D) table on one emission and renormalise (kernels.emit_step).
+// mass (K) holds the per-state sums of pred on entry; writes table, probs (K); returns log p(y_t|y_<t).
+template <typename S>
+S emit(const S* pred, const S* mass, const S* le, S cap, int64_t K, int64_t D, S* table, S* probs, S* factor) {
+  S log_c = scales(mass, le, cap, K, probs, factor);
+  for (int64_t k = 0; k < K; ++k)
+    for (int64_t d = 0; d < D; ++d) table[k * D + d] = pred[k * D + d] * factor[k];
+  return log_c;
 }
 
 // One step of the residual-time shift register (kernels.propagate), fused with the per-state sums.
@@ -88,7 +95,7 @@ void start_table(const S* init, const S* dur, int64_t K, int64_t D, S* pred, S* 
 template <typename S>
 void forward(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S* trans, const S* dur, const S* log_emit,
              const int64_t* lengths, S cap, S* alpha, S* alpha0, S* probs, S* entry, S* log_c, S* last) {
-  std::vector<S> pred(K * D), table(K * D), mass(K), factor(K);
+  std::vector<S> pred(K * D), next(K * D), mass(K), factor(K);
   std::memset(alpha0, 0, sizeof(S) * B * T * K);
   std::memset(probs, 0, sizeof(S) * B * T * K);
   std::memset(entry, 0, sizeof(S) * B * T * K);
@@ -102,13 +109,43 @@ void forward(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S*
     start_table(init + b * K, du, K, D, pred.data(), mass.data());
     std::memcpy(entry + b * T * K, init + b * K, sizeof(S) * K);
     for (int64_t t = 0; t < L; ++t) {
-      S* tab = alpha ? alpha + ((b * T + t) * K) * D : table.data();
-      log_c[b * T + t] = emit(pred.data(), mass.data(), le + t * K, cap, K, D, tab, probs + (b * T + t) * K, factor.data());
-      for (int64_t k = 0; k < K; ++k) alpha0[(b * T + t) * K + k] = tab[k * D];
-      if (t + 1 < L)
-        propagate(tab, tr, du, K, D, pred.data(), entry + (b * T + t + 1) * K, mass.data());
-      else
-        std::memcpy(last + b * K * D, tab, sizeof(S) * K * D);
+      S* tab = alpha ? alpha + ((b * T + t) * K) * D : nullptr;
+      S* pr = probs + (b * T + t) * K;
+      S* a0 = alpha0 + (b * T + t) * K;
+      log_c[b * T + t] = scales(mass.data(), le + t * K, cap, K, pr, factor.data());
+      for (int64_t k = 0; k < K; ++k) a0[k] = pred[k * D] * factor[k];
+      if (t + 1 == L) {
+        S* out = last + b * K * D;
+        for (int64_t i = 0; i < K * D; ++i) out[i] = pred[i] * factor[i / D];
+        if (tab) std::memcpy(tab, out, sizeof(S) * K * D);
+        break;
+      }
+      // the emission step of t fused with the propagation to t+1: one pass over the table
+      S* ent = entry + (b * T + t + 1) * K;
+      for (int64_t j = 0; j < K; ++j) ent[j] = 0;
+      for (int64_t k = 0; k < K; ++k)
+        if (a0[k] != 0)
+          for (int64_t j = 0; j < K; ++j) ent[j] += a0[k] * tr[k * K + j];
+      for (int64_t k = 0; k < K; ++k) {
+        const S* p = pred.data() + k * D;
+        const S* dk = du + k * D;
+        S* q = next.data() + k * D;
+        const S f = factor[k], e = ent[k];
+        S m = 0;
+        if (tab) {
+          S* a = tab + k * D;
+          a[0] = a0[k];
+          for (int64_t d = 0; d < D - 1; ++d) a[d + 1] = p[d + 1] * f;
+        }
+#pragma omp simd reduction(+ : m)
+        for (int64_t d = 0; d < D - 1; ++d) {
+          q[d] = p[d + 1] * f + e * dk[d];
+          m += q[d];
+        }
+        q[D - 1] = e * dk[D - 1];
+        mass[k] = m + q[D - 1];
+      }
+      pred.swap(next);
     }
   }
 }
@@ -148,24 +185,28 @@ int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S
         for (int64_t j = 0; j < K; ++j) {
           S e = le[(t + 1) * K + j] - lc[t + 1];
           scale[j] = std::exp(e < cap ? e : cap);
-          S s = 0;
+          // one pass over the row: u(j) = scale(j) sum_r p_j(r) beta(j, r), the duration sums, and
+          // the shifted row beta_t(j, r + 1) = w(j, r)
           const S* bj = beta.data() + j * D;
           const S* pj = du + j * D;
-#pragma omp simd reduction(+ : s)
-          for (int64_t d = 0; d < D; ++d) s += bj[d] * pj[d];
-          ex[(t + 1) * K + j] = scale[j] * s;
-          S w = en[(t + 1) * K + j] * scale[j];
           S* aj = acc + j * D;
-          for (int64_t d = 0; d < D; ++d) aj[d] += w * bj[d];
+          S* nj = nb.data() + j * D;
+          const S w = en[(t + 1) * K + j] * scale[j], sc = scale[j];
+          S s = 0;
+#pragma omp simd reduction(+ : s)
+          for (int64_t d = 0; d < D - 1; ++d) {
+            s += bj[d] * pj[d];
+            aj[d] += w * bj[d];
+            nj[d + 1] = bj[d] * sc;
+          }
+          s += bj[D - 1] * pj[D - 1];
+          aj[D - 1] += w * bj[D - 1];
+          ex[(t + 1) * K + j] = sc * s;
         }
         for (int64_t k = 0; k < K; ++k) {
           S s = 0;
           for (int64_t j = 0; j < K; ++j) s += tr[k * K + j] * ex[(t + 1) * K + j];
-          S* nk = nb.data() + k * D;
-          const S* bk = beta.data() + k * D;
-          nk[0] = s;
-          S sc = scale[k];
-          for (int64_t d = 1; d < D; ++d) nk[d] = bk[d - 1] * sc;
+          nb[k * D] = s;
         }
         beta.swap(nb);
       }
