@@ -13,6 +13,8 @@ NINF = float("-inf")
 
 @pytest.fixture(params=["torch", "cpp"])
 def backend(request):
+    if request.param == "cpp" and kernels.get_backend() != "cpp":
+        pytest.skip("the compiled kernels could not be built on this machine")
     with kernels.use_backend(request.param):
         yield request.param
 
@@ -82,7 +84,7 @@ def test_online_float32_filter_stays_finite_when_an_unreachable_state_emits_far_
     m32 = m32.to(F32)
     f64, f32 = Filter(m64), Filter(m32)
     le = torch.tensor([0.0, 300.0, 300.0], dtype=F64)
-    for backend in ("torch", "cpp"):
+    for backend in ("torch", "cpp") if kernels._library() is not None else ("torch",):
         with kernels.use_backend(backend):
             t64 = kernels.filter_step(None, f64._init, f64._trans, f64._dur, le)
             t32 = kernels.filter_step(None, f32._init, f32._trans, f32._dur, le.float())
@@ -125,7 +127,7 @@ def test_masked_backward_fallback_runs_and_matches_enumeration(backend, case, ce
 @pytest.mark.parametrize("dtype", [F64, F32])
 def test_compiled_loops_equal_the_torch_reference(dtype):
     """The fused C++ loops against the plain per-step functions, in the kernels' own dtype."""
-    if kernels.get_backend() != "cpp":
+    if kernels._library() is None:
         pytest.skip("no compiled kernels on this machine")
     tol = dict(rtol=1e-10, atol=1e-12) if dtype == F64 else dict(rtol=2e-4, atol=1e-5)
     params = random_params(4, 7, 30, batch=(2, 3), seed=5, dtype=dtype)
@@ -170,7 +172,7 @@ def test_compiled_loops_equal_the_torch_reference(dtype):
 
 @pytest.mark.parametrize("dtype", [F64, F32])
 def test_compiled_online_step_and_prediction_equal_the_reference(dtype):
-    if kernels.get_backend() != "cpp":
+    if kernels._library() is None:
         pytest.skip("no compiled kernels on this machine")
     tol = dict(rtol=1e-10, atol=1e-12) if dtype == F64 else dict(rtol=1e-4, atol=1e-6)
     log_init, log_trans, log_dur, log_emit = random_params(5, 40, 6, seed=9, dtype=dtype)

@@ -13,6 +13,8 @@ F64 = torch.float64
 @pytest.fixture(params=["torch", "cpp"], autouse=True)
 def kernel_backend(request):
     """Every test of this file runs on both kernel backends."""
+    if request.param == "cpp" and kernels.get_backend() != "cpp":
+        pytest.skip("the compiled kernels could not be built on this machine")
     with kernels.use_backend(request.param):
         yield request.param
 

@@ -154,6 +154,9 @@ def _build():
             os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
         except ImportError:
             pass
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"no C++ compiler: {compiler!r} is not on PATH")
     source = Path(__file__).with_name("csrc") / "kernels.cpp"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # cpp_extension's notes on compiler versions
