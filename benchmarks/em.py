@@ -216,7 +216,8 @@ def main(argv=None):
     with kernels.use_backend("torch"):
         grad_unrolled_s, (v_ur, g_ur) = timed(lambda: loglik_and_grad(params, lens, unrolled), R)
         grad_torch_s, _ = timed(lambda: loglik_and_grad(params, lens, log_likelihood), R)
-    grad_gap = max(float((a - b).abs().max()) for a, b in zip(g_fb, g_ur))
+    # over the finite parameters: at a structural zero (a -inf log-parameter) the unrolled gradient is NaN
+    grad_gap = max(float((a - b)[torch.isfinite(p)].abs().max()) for a, b, p in zip(g_fb, g_ur, params))
 
     us = 1e6
     out = {

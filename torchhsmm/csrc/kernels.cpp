@@ -13,8 +13,22 @@
 #include <cstring>
 #include <limits>
 #include <vector>
+#if defined(__SSE2__)
+#include <xmmintrin.h>
+#endif
 
 namespace {
+
+// Subnormal numbers (below finfo.tiny) flushed to zero while a kernel runs: they are weights
+// below the dtype's normal range, which the scaled recursions drop anyway, and arithmetic on
+// them is about a hundred times slower (Gaussian duration tails produce them). Restored after.
+struct FlushSubnormals {
+#if defined(__SSE2__)
+  unsigned int saved = _mm_getcsr();
+  FlushSubnormals() { _mm_setcsr(saved | 0x8040u); }  // FTZ | DAZ
+  ~FlushSubnormals() { _mm_setcsr(saved); }
+#endif
+};
 
 // The per-state factors of the emission step (emit without touching the table): factor(k) becomes
 // exp(le(k) - shift) / norm, so that table = pred * factor; writes probs (K); returns log c.
@@ -341,26 +355,31 @@ void predict(const S* table, const S* trans, const S* dur, const S* log_factor, 
   extern "C" void forward_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S* trans,         \
                                    const S* dur, const S* log_emit, const int64_t* lengths, double cap, S* alpha,      \
                                    S* alpha0, S* probs, S* entry, S* log_c, S* last) {                                 \
+    FlushSubnormals guard;                                                                                             \
     forward<S>(B, T, K, D, init, trans, dur, log_emit, lengths, S(cap), alpha, alpha0, probs, entry, log_c, last);    \
   }                                                                                                                    \
   extern "C" int backward_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S* alpha0,       \
                                    const S* entry, const S* log_c, const S* log_emit, const S* init, const S* trans,   \
                                    const S* dur, const S* beta_end, const int64_t* lengths, double cap, S* gamma,      \
                                    S* exit_next, S* dur_acc) {                                                         \
+    FlushSubnormals guard;                                                                                             \
     return backward<S>(B, T, K, D, alpha, alpha0, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, S(cap), \
                        gamma, exit_next, dur_acc);                                                                     \
   }                                                                                                                    \
   extern "C" void viterbi_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* log_init_surv,                \
                                    const S* log_trans, const S* log_exit, const S* log_cont, const S* log_emit,        \
                                    const int64_t* lengths, S* delta, int64_t* prev_k, int64_t* prev_e) {               \
+    FlushSubnormals guard;                                                                                             \
     viterbi<S>(B, T, K, D, log_init_surv, log_trans, log_exit, log_cont, log_emit, lengths, delta, prev_k, prev_e);   \
   }                                                                                                                    \
   extern "C" double filter_step_##SUFFIX(S* table, const S* init, const S* trans, const S* dur, const S* le,           \
                                          int64_t K, int64_t D, int first, double cap, S* probs) {                      \
+    FlushSubnormals guard;                                                                                             \
     return double(filter_step<S>(table, init, trans, dur, le, K, D, first, S(cap), probs));                           \
   }                                                                                                                    \
   extern "C" void predict_##SUFFIX(const S* table, const S* trans, const S* dur, const S* log_factor, int64_t K,      \
                                    int64_t W, int64_t H, double cap, S* out) {                                         \
+    FlushSubnormals guard;                                                                                             \
     predict<S>(table, trans, dur, log_factor, K, W, H, S(cap), out);                                                   \
   }
 
