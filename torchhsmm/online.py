@@ -2,8 +2,11 @@
 
 :class:`Filter` carries the filtered (K × Dmax) residual-time table: fixed memory, O(K·Dmax) per
 step, and the same numbers as the offline :func:`~torchhsmm.messages.filter_messages` at every t.
-Prediction starts from the current table (elapsed time is not forgotten) and leaves it unchanged;
-it solves the renewal equation of the prediction a block of steps at a time (Filter._predict_blocked).
+Prediction starts from the current table (elapsed time is not forgotten) and leaves it unchanged.
+The per-step recursions are those of :mod:`torchhsmm.kernels`: with the compiled kernels the
+prediction runs the exact recursion (``kernels.predict_steps``) on the table cut to the horizon;
+in pure torch it solves the renewal equation a block of steps at a time (Filter._predict_blocked),
+whose few large operations beat a hundred small ones.
 """
 
 from __future__ import annotations
