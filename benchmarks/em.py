@@ -149,7 +149,6 @@ def main(argv=None):
     # em_iterations returns seconds per iteration (initialisation excluded)
     em_iter_1 = statistics.median(em_iterations(demos, 1, 10) for _ in range(R))
     em_iter_20 = statistics.median(em_iterations(demos, 20, 5) for _ in range(R))
-    hmm_iter_1 = statistics.median(em_iterations(demos, 1, 10, procedure="hmm-then-count") for _ in range(R))
     with kernels.use_backend("torch"):
         em_iter_20_torch = em_iterations(demos, 20, 3)
         hmm_iter_1_torch = em_iterations(demos, 1, 10, procedure="hmm-then-count")
@@ -188,7 +187,15 @@ def main(argv=None):
         hl_30, _ = timed(lambda: hmmlearn_fits(1, n_iter=30, **kw), R)
         return (hl_30 - hl_10) / 20
 
-    hl_iter_s = hl_iteration("scaling")
+    # ours and hmmlearn's (scaling) iteration interleaved round by round: the machine's load drifts
+    ours, tens, thirties = [], [], []
+    kw = dict(implementation="scaling", tol=-np.inf, min_covar=1e-6)
+    for _ in range(max(R, 5)):
+        ours.append(em_iterations(demos, 1, 10, procedure="hmm-then-count"))
+        tens.append(timed(lambda: hmmlearn_fits(1, n_iter=10, **kw), 1)[0])
+        thirties.append(timed(lambda: hmmlearn_fits(1, n_iter=30, **kw), 1)[0])
+    hmm_iter_1 = statistics.median(ours)
+    hl_iter_s = (statistics.median(thirties) - statistics.median(tens)) / 20
     hl_iter_log_s = hl_iteration("log")
 
     # online latency: step + 100-step prediction on the fitted model ("all dims")
@@ -216,8 +223,11 @@ def main(argv=None):
     with kernels.use_backend("torch"):
         grad_unrolled_s, (v_ur, g_ur) = timed(lambda: loglik_and_grad(params, lens, unrolled), R)
         grad_torch_s, _ = timed(lambda: loglik_and_grad(params, lens, log_likelihood), R)
-    # over the finite parameters: at a structural zero (a -inf log-parameter) the unrolled gradient is NaN
-    grad_gap = max(float((a - b)[torch.isfinite(p)].abs().max()) for a, b, p in zip(g_fb, g_ur, params))
+    # where both are finite: the unrolled graph gives NaN (0 · inf through log(mass = 0)) wherever a
+    # probability underflows to zero, e.g. a Gaussian duration tail; log_likelihood stays finite
+    grad_gap = max(float((a - b)[torch.isfinite(a) & torch.isfinite(b)].abs().max()) for a, b in zip(g_fb, g_ur))
+    grad_nan_unrolled = sum(int(torch.isnan(b).sum()) for b in g_ur)
+    grad_nan_ours = sum(int(torch.isnan(a).sum()) for a in g_fb)
 
     us = 1e6
     out = {
@@ -253,6 +263,8 @@ def main(argv=None):
         "loglik_grad_torch_kernels_ms": grad_torch_s * 1e3,
         "loglik_grad_unrolled_ms": grad_unrolled_s * 1e3,
         "loglik_grad_max_abs_difference": grad_gap,
+        "loglik_grad_nan_entries": grad_nan_ours,
+        "loglik_grad_unrolled_nan_entries": grad_nan_unrolled,
         "load_average": os.getloadavg()[0],
         "python": platform.python_version(),
         "torch": torch.__version__,
@@ -285,7 +297,7 @@ def main(argv=None):
          f"torch kernels {out['loglik_grad_torch_kernels_ms']:.1f} ms"),
         ("peer: unrolled autograd of filter_messages", f"{out['loglik_grad_unrolled_ms']:.1f} ms", "",
          f"{out['loglik_grad_unrolled_ms'] / out['loglik_grad_ms']:.1f}× log_likelihood; gradients differ by "
-         f"{grad_gap:.1e}"),
+         f"{grad_gap:.1e} where both are finite; NaN entries: unrolled {grad_nan_unrolled}, ours {grad_nan_ours}"),
     ]
     print(f"kernels: {backend}; load average {out['load_average']:.1f} on {os.cpu_count()} cores")
     report(rows, out, args.out, header=("measure", "now", "target", "note"))
