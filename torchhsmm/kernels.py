@@ -160,8 +160,9 @@ def _build():
     source = Path(__file__).with_name("csrc") / "kernels.cpp"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # cpp_extension's notes on compiler versions
-        path = cpp_extension.load("torchhsmm_kernels", [str(source)], extra_cflags=["-O3", "-fopenmp-simd"], is_python_module=False,
-                                  verbose=False)
+        # -fopenmp-simd: the reduction loops vectorise (omp simd pragmas), no OpenMP runtime
+        path = cpp_extension.load("torchhsmm_kernels", [str(source)], extra_cflags=["-O3", "-fopenmp-simd"],
+                                  is_python_module=False, verbose=False)
     lib = ctypes.CDLL(path)
     i64, dbl, ptr, i32 = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p, ctypes.c_int
     for suffix in ("f64", "f32"):

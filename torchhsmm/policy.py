@@ -237,8 +237,8 @@ def _world_targets(intercept: Tensor, slope: Tensor, cov: Tensor, A: Tensor, b: 
     intercept and slope go through one call as a leading batch of two, the slope (a direction)
     untranslated. Returns m0, m1 (K, d), cov (K, d, d) and precision (K, d, d).
     """
-    world = frame_gaussians_to_world(torch.stack([intercept, slope]), cov, A, torch.stack([b, torch.zeros_like(b)]).unsqueeze(1),
-                                     validate=False)
+    offsets = torch.stack([b, torch.zeros_like(b)]).unsqueeze(1)  # (2, 1, P, d)
+    world = frame_gaussians_to_world(torch.stack([intercept, slope]), cov, A, offsets, validate=False)
     return world.loc[0], world.loc[1], world.cov[0], world.precision[0]
 
 
