@@ -225,7 +225,8 @@ def main(argv=None):
         grad_torch_s, _ = timed(lambda: loglik_and_grad(params, lens, log_likelihood), R)
     # where both are finite: the unrolled graph gives NaN (0 · inf through log(mass = 0)) wherever a
     # probability underflows to zero, e.g. a Gaussian duration tail; log_likelihood stays finite
-    grad_gap = max(float((a - b)[torch.isfinite(a) & torch.isfinite(b)].abs().max()) for a, b in zip(g_fb, g_ur))
+    both = [(a - b)[torch.isfinite(a) & torch.isfinite(b)].abs() for a, b in zip(g_fb, g_ur)]
+    grad_gap = max((float(x.max()) for x in both if x.numel()), default=float("nan"))
     grad_nan_unrolled = sum(int(torch.isnan(b).sum()) for b in g_ur)
     grad_nan_ours = sum(int(torch.isnan(a).sum()) for a in g_fb)
 
