@@ -233,7 +233,9 @@ def test_float32_map_em_fits():
     ref = HSMM(3, 2, 60)
     ref.fit([d.double() for d in demos], n_restarts=2, prior=weak_prior(ref, [d.double() for d in demos]), max_iter=15,
             verbose=False)
-    torch.testing.assert_close(model.means.double(), ref.means, atol=1e-3, rtol=0)
+    # restarts that reach one optimum under two labellings tie: compare the states up to relabelling
+    order = lambda m: m[torch.argsort(m[:, 0])]  # noqa: E731
+    torch.testing.assert_close(order(model.means.double()), order(ref.means), atol=1e-3, rtol=0)
 
 
 def test_prior_from_sigmas_is_close_to_eq19_and_proper():
