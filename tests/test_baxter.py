@@ -196,6 +196,40 @@ def test_null_space_term_does_not_change_the_end_effector_force(robot):
     torch.testing.assert_close(_task_force(jv, per_joint - robot.gravity(q)), u, rtol=0, atol=1e-9)
 
 
+def test_posture_torque_pulls_towards_the_rest_posture(robot):
+    """Sign of eq. 18's posture term, independent of the projector's code path: with a scalar gain
+    (q_rest − q)ᵀ(τ − Jᵀu − g) = k ‖N (q_rest − q)‖² ≥ 0 (N the orthogonal projector onto the null
+    space of J, built here from an SVD), > 0 with a null-space component, 0 without one."""
+    gen = torch.Generator().manual_seed(21)
+    mid = 0.5 * (robot.lower + robot.upper)
+    q = mid + 0.3 * (robot.upper - robot.lower) * (torch.rand(10, 7, generator=gen, dtype=F64) - 0.5)
+    qd = torch.randn(10, 7, generator=gen, dtype=F64)
+    u = 10 * torch.randn(10, 3, generator=gen, dtype=F64)
+    jv = robot.jacobian(q)[..., :3, :]
+    _, _, vh = torch.linalg.svd(jv)                        # rows 3..6 of vh span the null space
+    null_basis = vh[..., 3:, :].mT                         # (10, 7, 4)
+    row_basis = vh[..., :3, :].mT                          # (10, 7, 3)
+    k = 12.0
+
+    def posture_torque(q_rest):
+        return robot.torque(q, qd, u, q_rest, k) - (jv.mT @ u[..., None])[..., 0] - robot.gravity(q)
+
+    # a null-space offset: the posture torque does positive work towards q_rest
+    coeffs = torch.randn(10, 4, 1, generator=gen, dtype=F64)
+    e_null = 0.05 * (null_basis @ coeffs)[..., 0]
+    e_row = 0.05 * (row_basis @ torch.randn(10, 3, 1, generator=gen, dtype=F64))[..., 0]
+    for e in (e_null, e_null + e_row):
+        work = (e * posture_torque(q + e)).sum(-1)
+        expected = k * ((null_basis.mT @ e[..., None])[..., 0] ** 2).sum(-1)
+        assert bool((expected > 1e-4).all())
+        torch.testing.assert_close(work, expected, rtol=1e-9, atol=1e-12)
+    # a random offset: ≥ 0 always
+    e = 0.05 * torch.randn(10, 7, generator=gen, dtype=F64)
+    assert bool(((e * posture_torque(q + e)).sum(-1) >= 0).all())
+    # an offset in the row space of J only: no posture torque at all
+    torch.testing.assert_close(posture_torque(q + e_row), torch.zeros_like(q), rtol=0, atol=1e-10)
+
+
 def test_orientation_hold_applies_the_rotational_spring_and_keeps_the_wrench(robot):
     gen = torch.Generator().manual_seed(10)
     q = random_configurations(robot, 20, seed=11)

@@ -146,6 +146,67 @@ def test_solver_reuse_equals_functional_form(gen):
     torch.testing.assert_close(first.K, again.K, rtol=1e-13, atol=1e-13)  # K does not depend on the targets
 
 
+def _scalar_lqr_by_hand(a, b, r, q, x_hat):
+    """Backward Riccati recursion of eq. 15 for x_{t+1} = a x_t + b u_t written out in scalars.
+
+    V_t(x) = s_t x² − 2 v_t x + const; minimising r u² + V_{t+1}(a x + b u) gives
+    u_t = −K_t x + k_t with K_t = s a b / (r + s b²), k_t = b v / (r + s b²); then
+    s_t = q_t + a² s r / (r + s b²), v_t = q_t x̂_t + a v r / (r + s b²) (q_t, x̂_t: weight and
+    target of x_t; the plan's row i is x_{i+1})."""
+    T = len(q)
+    s, v = q[-1], q[-1] * x_hat[-1]
+    K, k = [0.0] * T, [0.0] * T
+    for i in range(T - 1, -1, -1):
+        denominator = r + s * b * b
+        K[i], k[i] = s * a * b / denominator, b * v / denominator
+        if i > 0:
+            s, v = q[i - 1] + a * a * s * r / denominator, q[i - 1] * x_hat[i - 1] + a * v * r / denominator
+    return K, k
+
+
+@pytest.mark.parametrize("r", [0.05, 1.0, 20.0])
+def test_scalar_R_gains_match_a_hand_written_1d_riccati(r):
+    """Independent of lqt._control_weight: a 1-D LQR in plain floats, and the cost computed by hand."""
+    a, b, T = 1.1, 0.4, 7
+    q = [0.5, 2.0, 0.0, 1.0, 3.0, 0.7, 4.0]
+    x_hat = [1.0, -0.5, 2.0, 0.3, 0.8, -1.2, 0.6]
+    K_ref, k_ref = _scalar_lqr_by_hand(a, b, r, q, x_hat)
+    A = torch.tensor([[a]], dtype=DTYPE)
+    B = torch.tensor([[b]], dtype=DTYPE)
+    targets = torch.tensor(x_hat, dtype=DTYPE)[:, None]
+    Q = torch.tensor(q, dtype=DTYPE)[:, None, None]
+    for block_size in (1, 3):
+        gains = lqt_riccati(A, B, targets, Q, r, block_size=block_size)
+        torch.testing.assert_close(gains.K[:, 0, 0], torch.tensor(K_ref, dtype=DTYPE), rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(gains.k[:, 0], torch.tensor(k_ref, dtype=DTYPE), rtol=1e-10, atol=1e-12)
+    # the same R on a decoupled 2-D system: R means r·I, not anything else
+    gains2 = lqt_riccati(a * torch.eye(2, dtype=DTYPE), b * torch.eye(2, dtype=DTYPE),
+                         targets.expand(T, 2), Q * torch.eye(2, dtype=DTYPE), r)
+    torch.testing.assert_close(gains2.K, torch.tensor(K_ref, dtype=DTYPE)[:, None, None] * torch.eye(2, dtype=DTYPE),
+                               rtol=1e-10, atol=1e-12)
+    # the closed-loop cost, summed by hand, is the optimum: perturbing any control raises it
+    x0 = 0.4
+
+    def cost(us):
+        x, total = x0, 0.0
+        for i, u in enumerate(us):
+            x = a * x + b * u
+            total += q[i] * (x_hat[i] - x) ** 2 + r * u * u
+        return total
+
+    us, x = [], x0
+    for i in range(T):
+        u = k_ref[i] - K_ref[i] * x
+        us.append(u)
+        x = a * x + b * u
+    rollout = lqt_rollout(A, B, gains, torch.tensor([x0], dtype=DTYPE))
+    torch.testing.assert_close(rollout.u[:, 0], torch.tensor(us, dtype=DTYPE), rtol=1e-10, atol=1e-12)
+    best = cost(us)
+    for i in range(T):
+        for step in (-1e-3, 1e-3):
+            assert cost([u + step * (j == i) for j, u in enumerate(us)]) > best
+
+
 # ------------------------------------------------------------------------------ weights and eq. 16
 
 
