@@ -1,0 +1,346 @@
+"""Putting on a shoe with an obstacle: the paper's Table 2 and Fig. 18-22 (sec. 4.3).
+
+Task generator: :mod:`experiments.tasks.shoe` (2-D, metres). Reproductions run the 100 Hz
+receding-horizon policy (relative-time GMR, minimal-intervention LQT) on a simulated unit point
+mass driven at 500 Hz (a robot with a known dynamic model, as in the paper's evaluation).
+
+**Variant (b)** (Table 2, Fig. 19, 21, 22): the foot is fixed, the obstacle moves; frames j = 1
+robot, j = 2 obstacle; sensory data: the obstacle position. Six obstacle positions (three in the
+way, three far), three demonstrations each. Three models with K = 8:
+
+* sensorimotor (this paper): frame blocks plus the sensory block, k-means initialisation on all
+  data (sensory block included), reproduced with the forward variable computed from the obstacle
+  reading (eq. 13, ``observe="sensory"``);
+* TP model (a): the standard task-parametrized HSMM (no sensory block), k-means initialisation;
+* TP model (b): the same with equal time-bin initialisation (left-to-right).
+
+The TP models have no sensory data: their forward variable is computed from the robot's own
+position seen in both frames, and planned with the transitions and durations (eq. 12).
+Relative RMSE (eq. 20): the time-aligned RMSE between a demonstration and the reproduction in its
+situation, divided by the mean RMSE between the demonstrations of that situation (pairs padded
+with their last point to a common length). Training set: every demo in the model; testing set:
+leave one *situation* out (all its demonstrations), so that the reproduction is tested in an
+unseen situation. The pull towards a far obstacle (Fig. 21): in the far situations, how much
+closer to the obstacle the reproduction comes than the demonstration (cm, positive = drawn
+towards it).
+
+**Variant (a)** (Fig. 18, 20): the obstacle is static, the foot moves; frames j = 1 robot, j = 2
+foot; sensory data: the foot position. 11 demonstrations (5 round one side, 4 round the other, 2
+with the foot out of reach, where the robot waits); sensorimotor model with K = 7; leave-one-out.
+Metrics: the side the reproduction goes round the obstacle against the demonstration's, the
+smallest clearance to the obstacle's edge, the largest displacement while waiting.
+
+Run: ``python -m experiments.shoe [--quick] [--seed N] [--out DIR]``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List
+
+import torch
+from tqdm.auto import tqdm
+
+from .dressing import FIT_WARNINGS, Settings, _stats, duration_bound, fit_variant, reproduce, rmse_cm
+from ._common import markdown_table, parser, write_outputs
+from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
+
+NAME = "shoe"
+TASK = ShoeTask()
+#: name: (uses the sensory block, initialisation, policy mode, what the filter observes)
+MODELS_B = {
+    "sensorimotor": (True, "kmeans", "sensory-constant", "sensory"),
+    "tp_a": (False, "kmeans", "transitions", "sensorimotor"),
+    "tp_b": (False, "bins", "transitions", "sensorimotor"),
+}
+ROW_NAMES = {"sensorimotor": "sensorimotor", "tp_a": "TP model (a), k-means", "tp_b": "TP model (b), time bins"}
+PAPER_TABLE2 = {"sensorimotor": ("1.26 ± 0.45", "1.48 ± 0.47"), "tp_a": ("2.69 ± 1.96", "2.99 ± 1.65"),
+                "tp_b": ("1.35 ± 0.49", "2.23 ± 1.59")}
+REG_MOTOR, REG_SENSORY = 0.01, 0.05  # σ of eq. 19 (m): the sensory σ is about the spread of obstacle positions
+CONTROL_WEIGHT, HORIZON = 1e-3, 100
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+def _pad(x: torch.Tensor, T: int) -> torch.Tensor:
+    return torch.cat([x, x[-1:].expand(T - x.shape[0], -1)])
+
+
+def demo_spread_cm(demos, members: List[int]) -> float:
+    """Denominator of eq. 20: the mean RMSE between the demonstrations of one situation (padded pairs)."""
+    errs = []
+    for i, n in enumerate(members):
+        for m in members[i + 1:]:
+            a, b = demos.demo(n).x, demos.demo(m).x
+            T = max(a.shape[0], b.shape[0])
+            errs.append(rmse_cm(_pad(a, T), _pad(b, T)))
+    if not errs:
+        raise ValueError(f"situation with demos {members}: eq. 20 needs at least two demonstrations")
+    return sum(errs) / len(errs)
+
+
+def _reproduce_situation(fitted, demos, members, spec, cfg):
+    """One rollout in the situation of ``members`` (they share start, foot and obstacle), as long as the longest."""
+    model, phase = fitted
+    _, mode, observe = spec[1], spec[2], spec[3]
+    T = max(int(demos.lengths[n]) for n in members)
+    return reproduce(model, phase, demos, members[0], mode, observe, cfg, n_ticks=T)[1]
+
+
+def _settings(demos, K, init, quick):
+    return Settings(n_states=K, max_duration=duration_bound(demos), reg_motor=REG_MOTOR, reg_sensory=REG_SENSORY,
+                    restarts=2 if quick else 10, control_weight=CONTROL_WEIGHT, horizon=HORIZON, init=init)
+
+
+def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
+    """Table 2: relative RMSE on the training set and leaving one situation out (quick: only the last one)."""
+    demos = data.demos
+    situations = sorted(set(data.situation.tolist()))
+    members = {i: [n for n in range(demos.n_demos) if int(data.situation[n]) == i] for i in situations}
+    spread = {i: demo_spread_cm(demos, members[i]) for i in situations}
+    far = [i for i in situations if int(data.side[members[i][0]]) == 0]
+    tested = situations[-1:] if quick else situations
+    results, paths = {}, {}
+    for name, spec in MODELS_B.items():
+        cfg = _settings(demos, 8, spec[1], quick)
+        full = fit_variant(demos, list(range(demos.n_demos)), spec[0], cfg, seed)
+        rel = {"train": [], "test": []}
+        rmse = {"train": [], "test": []}
+        pull = {"train": [], "test": []}
+        paths[name] = {"train": {}, "test": {}}
+        for i in situations:
+            held_out = [n for n in range(demos.n_demos) if n not in members[i]]
+            splits = [("train", full)]
+            if i in tested:
+                splits.append(("test", fit_variant(demos, held_out, spec[0], cfg, seed)))
+            for split, fitted in splits:
+                x = _reproduce_situation(fitted, demos, members[i], spec, cfg)
+                paths[name][split][i] = x
+                obstacle = data.obstacle[members[i][0]]
+                for n in members[i]:
+                    ref = demos.demo(n).x
+                    e = rmse_cm(x[: ref.shape[0]], ref)
+                    rmse[split].append(e)
+                    rel[split].append(e / spread[i])
+                    if i in far:
+                        closest = lambda p: float((p - obstacle).norm(dim=-1).min())
+                        pull[split].append(100 * (closest(ref) - closest(x[: ref.shape[0]])))
+            bar.update(1)
+        results[name] = {"relative": {s: _stats(v) for s, v in rel.items()},
+                         "rmse_cm": {s: _stats(v) for s, v in rmse.items()},
+                         "pull_far_obstacle_cm": {s: _stats(v) for s, v in pull.items()},
+                         "per_demo_relative": rel, "models": full}
+    return {"results": results, "paths": paths, "spread_cm": spread, "members": members, "far": far}
+
+
+def _side(x: torch.Tensor, obstacle: torch.Tensor) -> int:
+    """+1 / −1: the path passes the obstacle above / below (at its closest point)."""
+    closest = x[(x - obstacle).norm(dim=-1).argmin()]
+    return 1 if float(closest[1] - obstacle[1]) >= 0 else -1
+
+
+def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
+    demos = data.demos
+    spec = (True, "kmeans", "sensory-constant", "sensory")
+    cfg = _settings(demos, 7, "kmeans", quick)
+    everyone = list(range(demos.n_demos))
+    full = fit_variant(demos, everyone, True, cfg, seed)
+    loo = everyone[:1] + everyone[-1:] if quick else everyone
+    obstacle, start = data.obstacle[0], demos.demo(0).x[0]
+    out = {"train": {}, "test": {}}
+    for split in ("train", "test"):
+        for n in (loo if split == "test" else everyone):
+            fitted = full if split == "train" else fit_variant(demos, [m for m in everyone if m != n], True, cfg, seed)
+            x = _reproduce_situation(fitted, demos, [n], spec, cfg)
+            side = int(data.side[n])
+            row = {"demo_side": side, "path": x}
+            if side == 0:
+                row["displacement_cm"] = 100 * float((x - start).norm(dim=-1).max())
+            else:
+                row["side"] = _side(x, obstacle)
+                row["clearance_cm"] = 100 * (float((x - obstacle).norm(dim=-1).min()) - TASK.radius)
+                row["final_distance_to_foot_cm"] = 100 * float((x[-1] - data.foot[n]).norm())
+            out[split][n] = row
+            bar.update(1)
+    summary = {}
+    for split, rows in out.items():
+        reach = [n for n, r in rows.items() if r["demo_side"] != 0]
+        wait = [n for n, r in rows.items() if r["demo_side"] == 0]
+        wrong = [n for n in reach if rows[n]["side"] != rows[n]["demo_side"]]
+        summary[split] = {
+            "side_correct": (len(reach) - len(wrong)) / len(reach) if reach else None,
+            "wrong_side_demos": wrong,
+            "wrong_side_feet_m": [[round(float(c), 3) for c in data.foot[n]] for n in wrong],
+            "min_clearance_cm": min(rows[n]["clearance_cm"] for n in reach) if reach else None,
+            "waiting_displacement_cm": max(rows[n]["displacement_cm"] for n in wait) if wait else None,
+            "max_final_distance_to_foot_cm": max(rows[n]["final_distance_to_foot_cm"] for n in reach) if reach else None,
+            "per_demo": {int(n): {k: v for k, v in r.items() if k != "path"} for n, r in rows.items()},
+        }
+    return {"summary": summary, "rows": out, "model": full, "loo_demos": loo}
+
+
+# ------------------------------------------------------------------ main
+
+
+def main(argv=None) -> dict:
+    args = parser(__doc__.splitlines()[0], NAME).parse_args(argv)
+    t0 = time.time()
+    FIT_WARNINGS.clear()
+    torch.set_num_threads(1)
+    quick = args.quick
+    g = torch.Generator().manual_seed(args.seed)
+    # quick: two situations in the way, two far, two demos each
+    obstacles = [VARIANT_B_OBSTACLES[i] for i in ((0, 1, 3, 4) if quick else range(len(VARIANT_B_OBSTACLES)))]
+    data_b = variant_b(2 if quick else 3, obstacles, generator=g, task=TASK)
+    data_a = variant_a(generator=g, task=TASK)
+    n_sit = len(set(data_b.situation.tolist()))
+    n_a = data_a.demos.n_demos
+    bar = tqdm(total=len(MODELS_B) * n_sit + n_a + (2 if quick else n_a), desc="shoe: fits and reproductions")
+    res_b = evaluate_b(data_b, args.seed, quick, bar)
+    res_a = evaluate_a(data_a, args.seed, quick, bar)
+    bar.close()
+
+    r = res_b["results"]
+    relative = {name: {s: v["relative"][s] for s in ("train", "test")} for name, v in r.items()}
+    test_mean = {name: relative[name]["test"]["mean"] for name in relative}
+    pull = {name: v["pull_far_obstacle_cm"] for name, v in r.items()}
+    sa = res_a["summary"]
+    claims = {
+        "sensorimotor_best_test": test_mean["sensorimotor"] < min(test_mean["tp_a"], test_mean["tp_b"]),
+        "tp_b_better_than_tp_a_test": test_mean["tp_b"] < test_mean["tp_a"],
+        "tp_b_drawn_to_far_obstacle_more_than_sensorimotor":
+            pull["tp_b"]["test"]["mean"] > pull["sensorimotor"]["test"]["mean"],
+        "variant_a_no_collision_test": sa["test"]["min_clearance_cm"] > 0,
+    }
+    metrics = {
+        "seed": args.seed, "quick": quick, "robot": "unit point mass, 500 Hz control, 100 Hz planning",
+        "relative_rmse": relative,
+        "rmse_cm": {name: v["rmse_cm"] for name, v in r.items()},
+        "pull_far_obstacle_cm": pull,
+        "demo_spread_cm": {str(i): v for i, v in res_b["spread_cm"].items()},
+        "per_demo_relative_rmse": {name: v["per_demo_relative"] for name, v in r.items()},
+        "variant_a": {"side_correct": sa["test"]["side_correct"], "min_clearance_cm": sa["test"]["min_clearance_cm"],
+                      "waiting_displacement_cm": sa["test"]["waiting_displacement_cm"],
+                      "wrong_side_demos": sa["test"]["wrong_side_demos"],
+                      "wrong_side_feet_m": sa["test"]["wrong_side_feet_m"],
+                      "max_final_distance_to_foot_cm": sa["test"]["max_final_distance_to_foot_cm"],
+                      "train": {k: v for k, v in sa["train"].items()}, "test_per_demo": sa["test"]["per_demo"],
+                      "leave_one_out_demos": res_a["loo_demos"], "n_states": 7},
+        "variant_b": {"n_situations": n_sit, "demos_per_situation": 2 if quick else 3, "n_states": 8,
+                      "far_situations": res_b["far"], "obstacles_m": [list(map(float, o)) for o in obstacles],
+                      "tested_situations": "last only (quick)" if quick else "all"},
+        "reg_motor_m": REG_MOTOR, "reg_sensory_m": REG_SENSORY, "control_weight": CONTROL_WEIGHT,
+        "horizon": HORIZON, "n_restarts": 2 if quick else 10,
+        "claims": claims,
+    }
+    text = _tables(metrics)
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    _figures(data_b, res_b, data_a, res_a, args.out)
+    metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
+    metrics["seconds"] = time.time() - t0
+    write_outputs(args.out, metrics, text, "Shoe with an obstacle (Table 2, Fig. 18-22)")
+    print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")
+    return metrics
+
+
+def _fmt(s: dict) -> str:
+    return f"{s['mean']:.2f} ± {s['std']:.2f}"
+
+
+def _tables(m: dict) -> str:
+    rows = [[ROW_NAMES[n], _fmt(v["train"]), _fmt(v["test"]), *PAPER_TABLE2[n],
+             _fmt(m["pull_far_obstacle_cm"][n]["test"])] for n, v in m["relative_rmse"].items()]
+    table2 = markdown_table(["relative RMSE (eq. 20)", "training set", "testing set (leave one situation out)",
+                             "paper: training", "paper: testing", "pull towards a far obstacle [cm] (test)"], rows)
+    a = m["variant_a"]
+    tr = a["train"]
+    rows_a = [["leave-one-out", f"{a['side_correct']:.2f}", f"{a['min_clearance_cm']:.1f}",
+               f"{a['waiting_displacement_cm']:.1f}", f"{a['max_final_distance_to_foot_cm']:.1f}",
+               a["wrong_side_demos"] or "none"],
+              ["training set", f"{tr['side_correct']:.2f}", f"{tr['min_clearance_cm']:.1f}",
+               f"{tr['waiting_displacement_cm']:.1f}", f"{tr['max_final_distance_to_foot_cm']:.1f}",
+               tr["wrong_side_demos"] or "none"]]
+    table_a = markdown_table(["variant (a), K = 7", "side correct (fraction)", "min clearance [cm]",
+                              "waiting displacement [cm]", "max final distance to foot [cm]", "wrong-side demos"],
+                             rows_a)
+    claims = markdown_table(["claim", "holds"], [[k, v] for k, v in m["claims"].items()])
+    return (f"## Table 2 — variant (b)\n\n{table2}\n\n## Variant (a)\n\n{table_a}\n\n"
+            f"The paper reports one ambiguous case in variant (a) (the reproduction went round the other side); "
+            f"here: {a['wrong_side_feet_m'] or 'none'} (feet of the wrong-side demos, m).\n\n## Claims\n\n{claims}")
+
+
+# ------------------------------------------------------------------ figures
+
+
+def _obstacle(ax, centre, **kw):
+    import matplotlib.patches as patches
+
+    ax.add_patch(patches.Circle((float(centre[0]), float(centre[1])), TASK.radius, **kw))
+
+
+def _figures(data_b, res_b, data_a, res_a, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = plt.cm.tab10.colors
+    demos = data_b.demos
+    members = res_b["members"]
+    # Fig. 19: variant (b) demonstrations; Fig. 21 (TP b), 22 (sensorimotor) and TP a: reproductions
+    for fname, name, title in (("variant_b_demos.png", None, "Fig. 19: variant (b) demonstrations"),
+                               ("variant_b_tp_b.png", "tp_b", "Fig. 21: TP model (b), time-bin initialisation"),
+                               ("variant_b_sensorimotor.png", "sensorimotor", "Fig. 22: sensorimotor model"),
+                               ("variant_b_tp_a.png", "tp_a", "TP model (a), k-means initialisation")):
+        splits = ("test", "train") if name else ("demos",)
+        fig, axes = plt.subplots(len(splits), 1, figsize=(6.5, 4.2 * len(splits)), squeeze=False)
+        for ax, split in zip(axes[:, 0], splits):
+            for c, (i, ns) in enumerate(members.items()):
+                col = colors[c % 10]
+                _obstacle(ax, data_b.obstacle[ns[0]], color=col, alpha=0.3)
+                for n in ns:
+                    d = demos.demo(n).x
+                    ax.plot(d[:, 0], d[:, 1], color=col, lw=0.7, ls="--" if name else "-")
+                if name and i in res_b["paths"][name][split]:
+                    x = res_b["paths"][name][split][i]
+                    ax.plot(x[:, 0], x[:, 1], color=col, lw=2)
+            ax.plot(*TASK.foot, "ks", label="foot")
+            ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
+                   title={"test": "leave one situation out", "train": "all demonstrations used",
+                          "demos": "dashed/solid: demonstrations; circles: obstacles"}[split])
+        fig.suptitle(title + ("" if name is None else " (dashed: demos, thick: reproduction)"))
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=120)
+        plt.close(fig)
+
+    # Fig. 18 / 20: variant (a)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8), sharey=True)
+    da = data_a.demos
+    for ax, split in zip(axes, ("demos", "test", "train")):
+        _obstacle(ax, data_a.obstacle[0], color="0.5", alpha=0.5)
+        for n in range(da.n_demos):
+            col = colors[n % 10]
+            d = da.demo(n).x
+            ax.plot(*data_a.foot[n].tolist(), "s", color=col)
+            ax.plot(d[:, 0], d[:, 1], color=col, lw=0.8 if split != "demos" else 1.5,
+                    ls="--" if split != "demos" else "-")
+            row = res_a["rows"].get(split, {}).get(n)
+            if row is not None:
+                ax.plot(row["path"][:, 0], row["path"][:, 1], color=col, lw=2)
+                if row["demo_side"] != 0 and row["side"] != row["demo_side"]:
+                    ax.annotate("wrong side", row["path"][-1].tolist(), color=col, fontsize=8)
+        ax.set(xlabel="x [m]", aspect="equal",
+               title={"demos": "Fig. 18: demonstrations (squares: feet)", "test": "Fig. 20 (left): leave-one-out",
+                      "train": "Fig. 20 (right): all demos used"}[split])
+    axes[0].set_ylabel("y [m]")
+    fig.tight_layout()
+    fig.savefig(out / "variant_a.png", dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
