@@ -1,1 +1,1 @@
-"""Task generators of the experiments: synthetic demonstrations and their ground truth, one file per task."""
+"""Synthetic task generators and their ground truth, one module per task."""
