@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench clean
+.PHONY: run test bench paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +19,10 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# every experiment in full, then results/index.md (tables beside the paper's, claims, figures, run times)
+paper: $(STAMP)
+	$(PY) -m experiments.paper
 
 bench: $(STAMP)
 	$(PY) benchmarks/em.py

@@ -16,7 +16,8 @@ import torch
 from torchhsmm.data import Demos
 from torchhsmm.policy import PointMass, ReplanningPolicy, Rollout, rollout
 
-__all__ = ["leave_one_out", "path_error_cm", "reproduce", "rmse_cm", "stats", "waiting_displacement_cm"]
+__all__ = ["clearance_cm", "demo_spread_cm", "leave_one_out", "path_error_cm", "relative_rmse", "reproduce", "rmse_cm",
+           "stats", "waiting_displacement_cm"]
 
 
 def reproduce(model, phase, demos: Demos, n: int, *, mode: str, observe: str, horizon: int,
@@ -61,6 +62,46 @@ def path_error_cm(x: torch.Tensor, ref: torch.Tensor) -> float:
     """
     d = torch.cdist(x, ref)
     return 100 * float(0.5 * (d.min(1).values.mean() + d.min(0).values.mean()))
+
+
+def _hold_last(x: torch.Tensor, T: int) -> torch.Tensor:
+    return torch.cat([x, x[-1:].expand(T - x.shape[0], -1)])
+
+
+def demo_spread_cm(paths: Sequence[torch.Tensor]) -> float:
+    """Denominator of eq. 20: the mean time-aligned RMSE (cm) between the demonstrations of one situation.
+
+    Every pair is compared step by step, the shorter one holding its last point. Shapes: paths, at
+    least two (T_n, d) tensors in metres.
+    """
+    if len(paths) < 2:
+        raise ValueError(f"paths has {len(paths)} demonstration(s); eq. 20 needs at least two of the same situation")
+    errs = []
+    for i, a in enumerate(paths):
+        for b in paths[i + 1:]:
+            T = max(a.shape[0], b.shape[0])
+            errs.append(rmse_cm(_hold_last(a, T), _hold_last(b, T)))
+    return sum(errs) / len(errs)
+
+
+def relative_rmse(x: torch.Tensor, ref: torch.Tensor, same_situation: Sequence[torch.Tensor]) -> float:
+    """Eq. 20: RMSE(demo, reproduction) / mean RMSE between the demos of the same situation.
+
+    ``x`` is the reproduction, compared step by step with the demonstration ``ref`` over the
+    demo's length (x must be at least as long); ``same_situation`` are the demos of that situation
+    (``ref`` among them), see :func:`demo_spread_cm`. Shapes: x (T', d), T' ≥ T; ref (T, d).
+    """
+    if x.shape[0] < ref.shape[0]:
+        raise ValueError(f"x has {x.shape[0]} steps; expected at least the demo's {ref.shape[0]}")
+    return rmse_cm(x[: ref.shape[0]], ref) / demo_spread_cm(same_situation)
+
+
+def clearance_cm(x: torch.Tensor, centre: torch.Tensor, radius: float) -> float:
+    """Smallest distance (cm) from a path to the edge of a round obstacle (negative: a collision).
+
+    Shapes: x (T, d), centre (d,) in metres; radius in metres.
+    """
+    return 100 * (float((x - centre).norm(dim=-1).min()) - radius)
 
 
 def waiting_displacement_cm(x: torch.Tensor) -> float:

@@ -43,8 +43,9 @@ from typing import Dict, List
 import torch
 from tqdm.auto import tqdm
 
-from .dressing import FIT_WARNINGS, Settings, _stats, duration_bound, fit_variant, reproduce, rmse_cm
 from ._common import markdown_table, parser, write_outputs
+from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
+from .dressing import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
 
 NAME = "shoe"
@@ -65,23 +66,6 @@ CONTROL_WEIGHT, HORIZON = 1e-3, 100
 # ------------------------------------------------------------------ evaluation
 
 
-def _pad(x: torch.Tensor, T: int) -> torch.Tensor:
-    return torch.cat([x, x[-1:].expand(T - x.shape[0], -1)])
-
-
-def demo_spread_cm(demos, members: List[int]) -> float:
-    """Denominator of eq. 20: the mean RMSE between the demonstrations of one situation (padded pairs)."""
-    errs = []
-    for i, n in enumerate(members):
-        for m in members[i + 1:]:
-            a, b = demos.demo(n).x, demos.demo(m).x
-            T = max(a.shape[0], b.shape[0])
-            errs.append(rmse_cm(_pad(a, T), _pad(b, T)))
-    if not errs:
-        raise ValueError(f"situation with demos {members}: eq. 20 needs at least two demonstrations")
-    return sum(errs) / len(errs)
-
-
 def _reproduce_situation(fitted, demos, members, spec, cfg):
     """One rollout in the situation of ``members`` (they share start, foot and obstacle), as long as the longest."""
     model, phase = fitted
@@ -100,7 +84,7 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     demos = data.demos
     situations = sorted(set(data.situation.tolist()))
     members = {i: [n for n in range(demos.n_demos) if int(data.situation[n]) == i] for i in situations}
-    spread = {i: demo_spread_cm(demos, members[i]) for i in situations}
+    spread = {i: demo_spread_cm([demos.demo(n).x for n in members[i]]) for i in situations}
     far = [i for i in situations if int(data.side[members[i][0]]) == 0]
     tested = situations[-1:] if quick else situations
     results, paths = {}, {}
@@ -122,16 +106,14 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
                 obstacle = data.obstacle[members[i][0]]
                 for n in members[i]:
                     ref = demos.demo(n).x
-                    e = rmse_cm(x[: ref.shape[0]], ref)
-                    rmse[split].append(e)
-                    rel[split].append(e / spread[i])
-                    if i in far:
-                        closest = lambda p: float((p - obstacle).norm(dim=-1).min())
-                        pull[split].append(100 * (closest(ref) - closest(x[: ref.shape[0]])))
+                    rmse[split].append(rmse_cm(x[: ref.shape[0]], ref))
+                    rel[split].append(relative_rmse(x, ref, [demos.demo(m).x for m in members[i]]))
+                    if i in far:  # how much closer than the demo the reproduction comes to the obstacle
+                        pull[split].append(clearance_cm(ref, obstacle, 0.0) - clearance_cm(x[: ref.shape[0]], obstacle, 0.0))
             bar.update(1)
-        results[name] = {"relative": {s: _stats(v) for s, v in rel.items()},
-                         "rmse_cm": {s: _stats(v) for s, v in rmse.items()},
-                         "pull_far_obstacle_cm": {s: _stats(v) for s, v in pull.items()},
+        results[name] = {"relative": {s: stats(v) for s, v in rel.items()},
+                         "rmse_cm": {s: stats(v) for s, v in rmse.items()},
+                         "pull_far_obstacle_cm": {s: stats(v) for s, v in pull.items()},
                          "per_demo_relative": rel, "models": full}
     return {"results": results, "paths": paths, "spread_cm": spread, "members": members, "far": far}
 
@@ -149,7 +131,7 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     everyone = list(range(demos.n_demos))
     full = fit_variant(demos, everyone, True, cfg, seed)
     loo = everyone[:1] + everyone[-1:] if quick else everyone
-    obstacle, start = data.obstacle[0], demos.demo(0).x[0]
+    obstacle = data.obstacle[0]
     out = {"train": {}, "test": {}}
     for split in ("train", "test"):
         for n in (loo if split == "test" else everyone):
@@ -158,10 +140,10 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
             side = int(data.side[n])
             row = {"demo_side": side, "path": x}
             if side == 0:
-                row["displacement_cm"] = 100 * float((x - start).norm(dim=-1).max())
+                row["displacement_cm"] = waiting_displacement_cm(x)
             else:
                 row["side"] = _side(x, obstacle)
-                row["clearance_cm"] = 100 * (float((x - obstacle).norm(dim=-1).min()) - TASK.radius)
+                row["clearance_cm"] = clearance_cm(x, obstacle, TASK.radius)
                 row["final_distance_to_foot_cm"] = 100 * float((x[-1] - data.foot[n]).norm())
             out[split][n] = row
             bar.update(1)

@@ -27,7 +27,7 @@ Two variants (the paper's):
   the side of the foot (``side = sign(foot_y − obstacle_y)``); a foot beyond ``reach`` from the
   start is out of reach and the robot waits at the start for the whole demonstration.
 
-Every generator returns a :class:`ShoeData`: the :class:`~torchhsmm.datasets.Demos` (labels are the
+Every generator returns a :class:`ShoeData`: the :class:`~torchhsmm.data.Demos` (labels are the
 option shown, not used for learning), the situation index of each demo, the obstacle and foot
 positions and the side of each demo (+1, −1, 0 for straight or waiting).
 """
@@ -40,7 +40,7 @@ from typing import List, NamedTuple, Optional, Sequence
 
 import torch
 
-from torchhsmm.datasets import Demos, stack_demos
+from torchhsmm.data import Demos, stack_demos
 
 __all__ = ["ShoeTask", "ShoeData", "shoe_path", "variant_a", "variant_b", "VARIANT_A_FEET", "VARIANT_B_OBSTACLES"]
 

@@ -1,0 +1,222 @@
+"""Every experiment of the paper's section 4, then one summary: ``results/index.md``.
+
+Runs each experiment of :data:`EXPERIMENTS` in its own process (``python -m experiments.<name>``,
+full settings unless ``--quick``) with a progress bar over the experiments, then writes
+``<out>/index.md``: the paper's numbers beside ours (:data:`PAPER_TABLES`, read from each
+experiment's ``metrics.json``), every claim an experiment checked (its ``metrics.json["claims"]``)
+as true or false, each experiment's own tables (``results.md``), links to every figure, the run
+time of each experiment, and the machine and versions. An experiment whose module is not there is
+reported as missing; one that fails is reported with its exit code and the tail of its log
+(``<out>/<name>/log.txt``); neither stops the others.
+
+Run: ``python -m experiments.paper [--quick] [--only a,b] [--seed N] [--out DIR]`` (``make paper``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, NamedTuple, Optional, Sequence
+
+from tqdm.auto import tqdm
+
+from ._common import REPO, git_commit, markdown_table
+
+#: (module name, what it reproduces), in the paper's order; a module not present is reported, not run
+EXPERIMENTS = [
+    ("dressing", "sec. 4.1: synthetic dressing, Table 1, Fig. 7-9"),
+    ("relative_time", "sec. 2.3 / 4.2: relative-time encoding for trajectory synthesis"),
+    ("baxter_dressing", "sec. 4.2: dressing on the simulated Baxter arm, push, GMR-only and time-only baselines"),
+    ("structure", "sec. 4.2: structures learned by EM, Fig. 16-17"),
+    ("options", "sec. 4.2: periodic and discrete motion, switching on the user's behaviour"),
+    ("shoe", "sec. 4.3: shoe with an obstacle, Table 2, Fig. 18-22"),
+    ("priors", "Bayesian priors on the HSMM parameters"),
+    ("hsmm_recovery", "EM recovers a known HSMM (a check of the learner, not in the paper)"),
+]
+
+
+class PaperRow(NamedTuple):
+    """One row of a paper table: our value is metrics[key path] as mean ± std (or a single number)."""
+
+    label: str
+    paper: str
+    key: str  # dotted path into metrics.json to a {"mean", "std"} dict or a number
+
+
+#: tables of the paper with their numbers; (title, experiment, column names, rows per column)
+PAPER_TABLES = [
+    ("Table 1: RMSE [cm], synthetic dressing (option a)", "dressing", ("training set", "testing set"), [
+        [PaperRow("only motor", "1.37 ± 0.21", "rmse_cm.only_motor.train"),
+         PaperRow("only motor", "1.51 ± 0.16", "rmse_cm.only_motor.test")],
+        [PaperRow("sensorimotor", "1.26 ± 0.31", "rmse_cm.sensorimotor.train"),
+         PaperRow("sensorimotor", "1.48 ± 0.21", "rmse_cm.sensorimotor.test")],
+    ]),
+    ("Table 2: relative RMSE (eq. 20), shoe variant (b)", "shoe", ("training set", "testing set"), [
+        [PaperRow("sensorimotor", "1.26 ± 0.45", "relative_rmse.sensorimotor.train"),
+         PaperRow("sensorimotor", "1.48 ± 0.47", "relative_rmse.sensorimotor.test")],
+        [PaperRow("TP model (a)", "2.69 ± 1.96", "relative_rmse.tp_a.train"),
+         PaperRow("TP model (a)", "2.99 ± 1.65", "relative_rmse.tp_a.test")],
+        [PaperRow("TP model (b)", "1.35 ± 0.49", "relative_rmse.tp_b.train"),
+         PaperRow("TP model (b)", "2.23 ± 1.59", "relative_rmse.tp_b.test")],
+    ]),
+]
+
+
+class Outcome(NamedTuple):
+    name: str
+    status: str  # "ok", "failed (exit N)", "missing"
+    seconds: Optional[float]
+    out: Path
+
+
+def available(name: str) -> bool:
+    return importlib.util.find_spec(f"experiments.{name}") is not None
+
+
+def run_one(name: str, out: Path, quick: bool, seed: int) -> Outcome:
+    """``python -m experiments.<name>`` in a child process, its output in ``out/log.txt``."""
+    if not available(name):
+        return Outcome(name, "missing", None, out)
+    out.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", f"experiments.{name}", "--out", str(out), "--seed", str(seed)]
+    if quick:
+        cmd.append("--quick")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    start = time.perf_counter()
+    with open(out / "log.txt", "w") as log:
+        code = subprocess.call(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+    seconds = time.perf_counter() - start
+    return Outcome(name, "ok" if code == 0 else f"failed (exit {code})", seconds, out)
+
+
+def _lookup(metrics: dict, key: str):
+    value = metrics
+    for part in key.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return None
+        value = value[part]
+    return value
+
+
+def _format(value) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, dict) and "mean" in value:
+        return f"{value['mean']:.2f} ± {value.get('std', 0.0):.2f}"
+    if isinstance(value, (int, float)):
+        return f"{value:.3g}"
+    return str(value)
+
+
+def _metrics(outcome: Outcome) -> Optional[dict]:
+    path = outcome.out / "metrics.json"
+    if outcome.status != "ok" or not path.exists():
+        return None
+    return json.loads(path.read_text())
+
+
+def _machine() -> dict:
+    import numpy
+    import torch
+
+    import torchhsmm
+
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "numpy": numpy.__version__, "torchhsmm": torchhsmm.__version__, "git_commit": git_commit()}
+
+
+def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: float) -> str:
+    """results/index.md from the outcomes and each experiment's metrics.json / results.md / figures."""
+    metrics = {o.name: _metrics(o) for o in outcomes}
+    lines = [f"# Results{' (quick mode: small settings, not the paper protocol)' if quick else ''}", ""]
+    lines += ["## Experiments", "", markdown_table(
+        ["experiment", "reproduces", "status", "run time [s]"],
+        [[f"[{o.name}]({o.name}/results.md)" if o.status == "ok" else o.name, dict(EXPERIMENTS).get(o.name, ""),
+          o.status, "–" if o.seconds is None else f"{o.seconds:.0f}"] for o in outcomes]), ""]
+    lines += ["## The paper's tables beside ours", ""]
+    for title, name, columns, rows in PAPER_TABLES:
+        m = metrics.get(name)
+        if name not in metrics:
+            title += f" ({name} not run)"
+        elif m is None:
+            title += f" ({name}: {next(o.status for o in outcomes if o.name == name)})"
+        header = ["", *[f"paper: {c}" for c in columns], *[f"ours: {c}" for c in columns]]
+        body = [[row[0].label, *[r.paper for r in row], *[_format(None if m is None else _lookup(m, r.key))
+                                                          for r in row]] for row in rows]
+        lines += [f"### {title}", "", markdown_table(header, body), ""]
+    lines += ["## Claims", ""]
+    claim_rows = []
+    for o in outcomes:
+        claims = (metrics.get(o.name) or {}).get("claims")
+        if claims:
+            claim_rows += [[o.name, claim, "**true**" if bool(v) else "**false**"] for claim, v in claims.items()]
+        else:
+            claim_rows.append([o.name, "–", "no claims recorded" if o.status == "ok" else o.status])
+    lines += [markdown_table(["experiment", "claim", "holds"], claim_rows), ""]
+    lines += ["## Each experiment's tables", ""]
+    for o in outcomes:
+        lines += [f"### {o.name}", ""]
+        md = o.out / "results.md"
+        if o.status == "ok" and md.exists():
+            text = md.read_text().split("\n", 1)[-1].strip()  # drop its title
+            lines += [text.replace("\n# ", "\n#### ").replace("\n## ", "\n#### "), ""]
+        elif o.status == "missing":
+            lines += [f"`experiments/{o.name}.py` is not in this checkout.", ""]
+        else:
+            tail = (o.out / "log.txt").read_text().splitlines()[-15:] if (o.out / "log.txt").exists() else []
+            lines += [f"{o.status}; last lines of `{o.name}/log.txt`:", "", "```", *tail, "```", ""]
+        figures = sorted(o.out.glob("*.png")) if o.out.exists() else []
+        if figures:
+            lines += ["Figures: " + ", ".join(f"[{p.name}]({o.name}/{p.name})" for p in figures), ""]
+    machine = _machine()
+    lines += ["## Machine and versions", "", markdown_table(["", ""], [[k, v] for k, v in machine.items()]), "",
+              f"Total run time {seconds:.0f} s.", ""]
+    text = "\n".join(lines)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "index.md").write_text(text)
+    (root / "index.json").write_text(json.dumps(
+        {"quick": quick, "seconds": seconds, "machine": machine,
+         "experiments": {o.name: {"status": o.status, "seconds": o.seconds,
+                                  "claims": (metrics.get(o.name) or {}).get("claims")} for o in outcomes}},
+        indent=2))
+    return text
+
+
+def main(argv=None) -> List[Outcome]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="every experiment in its --quick mode (a smoke run)")
+    p.add_argument("--only", default=None, help="comma-separated experiment names (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results"), help="results root (default results/)")
+    args = p.parse_args(argv)
+    names = [n for n, _ in EXPERIMENTS]
+    if args.only:
+        names = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = [n for n in names if n not in dict(EXPERIMENTS)]
+        if unknown:
+            raise SystemExit(f"--only: unknown experiment(s) {unknown}; expected some of {[n for n, _ in EXPERIMENTS]}")
+    start = time.perf_counter()
+    outcomes = []
+    bar = tqdm(names, desc="experiments", unit="exp")
+    for name in bar:
+        bar.set_postfix_str(name)
+        outcome = run_one(name, args.out / name, args.quick, args.seed)
+        outcomes.append(outcome)
+        tqdm.write(f"{name}: {outcome.status}" + ("" if outcome.seconds is None else f" ({outcome.seconds:.0f} s)"))
+    text = write_index(outcomes, args.out, args.quick, time.perf_counter() - start)
+    print(text)
+    print(f"\nwrote {args.out / 'index.md'}")
+    return outcomes
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,37 @@
+"""experiments._harness: eq. 20 (relative RMSE) and the obstacle clearance, on cases worked by hand."""
+
+import math
+
+import pytest
+import torch
+
+from experiments._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm
+
+F64 = torch.float64
+
+
+def test_demo_spread_is_the_mean_pairwise_rmse_with_the_last_point_held():
+    a = torch.zeros(4, 2, dtype=F64)
+    b = torch.tensor([[0.01, 0.0]] * 4, dtype=F64)            # 1 cm from a at every step
+    c = torch.tensor([[0.0, 0.02]] * 2, dtype=F64)            # 2 cm from a, shorter: held for 2 more steps
+    # pairs: (a, b) 1 cm; (a, c) 2 cm; (b, c) √5 cm
+    assert demo_spread_cm([a, b, c]) == pytest.approx((1 + 2 + math.sqrt(5)) / 3, rel=1e-12)
+    with pytest.raises(ValueError, match="at least two"):
+        demo_spread_cm([a])
+
+
+def test_relative_rmse_divides_by_the_spread_of_the_situation():
+    a = torch.zeros(5, 2, dtype=F64)
+    b = torch.full((5, 2), 0.01, dtype=F64)                    # √2 cm from a
+    x = torch.cat([torch.full((5, 2), 0.03, dtype=F64), torch.ones(3, 2, dtype=F64)])  # longer: cut to the demo
+    assert relative_rmse(x, a, [a, b]) == pytest.approx(rmse_cm(x[:5], a) / math.sqrt(2), rel=1e-12)
+    assert relative_rmse(x, a, [a, b]) == pytest.approx(3.0, rel=1e-12)  # 3√2 cm / √2 cm
+    with pytest.raises(ValueError, match="at least the demo's"):
+        relative_rmse(x[:3], a, [a, b])
+
+
+def test_clearance_is_the_distance_to_the_obstacle_edge():
+    x = torch.tensor([[0.0, 0.3], [0.3, 0.12], [0.6, 0.3]], dtype=F64)
+    centre = torch.tensor([0.3, 0.0], dtype=F64)
+    assert clearance_cm(x, centre, 0.05) == pytest.approx(7.0, rel=1e-12)
+    assert clearance_cm(x, centre, 0.2) == pytest.approx(-8.0, rel=1e-12)  # a collision is negative
