@@ -33,6 +33,28 @@ The same-time error against :func:`~experiments.tasks.dressing.dressing_ground_t
 (the ground truth takes the mid-range phase durations, the policy its learned ones); the path
 error (distance from each ground-truth point to the nearest point of the path) does not.
 
+The comparison of sec. 4.2 (``compare_controllers``, table "Proposed vs GMR-only vs time-only",
+``comparison.png``): a person whose hand is not there at first (it rests at the waiting
+position, out of reach), then approaches a random place of the dressing box at a random time
+(0.5-1.5 s, :mod:`experiments.tasks.approach`) and stays; in the last scenario it moves 4 cm
+sideways during the dressing. The demos follow the paper's set: sleeve demos at several hand
+positions, waiting demos, and demos of the whole task (hand absent, approaching, dressing), with
+the hand frame following the hand. One sensorimotor HSMM is learned from them; three controllers
+drive the arm through eq. (18) at 500 Hz with planning at 100 Hz:
+
+* proposed: forward messages on the hand reading (eq. 13), relative-time GMR, LQT;
+* GMR-only: the target is p(x | hand) by GMR over the states (one Gaussian by moment matching)
+  for the LQT: it reacts to the hand, but the states of the whole dressing movement share the
+  same hand, so the target is their blend;
+* time-only: durations and transitions only (the person is not sensed; the frames still move).
+
+Per scenario: completed (the sleeve ends within ``COMPLETION_TOLERANCE`` = 5 cm of the shoulder,
+having passed within 5 cm of the hand), |start delay| (when the end-effector is 3 cm from its start
+against when the hand came to rest), the final distance to the shoulder, the largest distance
+between the sleeve and the forearm segment (hand → shoulder) during the slide, and the largest
+|τ| (gravity included) over Baxter's effort limit. Force peaks during a push are measured for the
+proposed controller only (the push tables above).
+
 Run: ``python -m experiments.baxter_dressing [--quick] [--seed N] [--out DIR]``.
 """
 
@@ -53,6 +75,8 @@ from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes, markdown_table, parser, write_outputs
+from ._harness import stats
+from .tasks.approach import random_scenarios, with_approaches
 
 NAME = "baxter_dressing"
 F64 = torch.float64
@@ -147,17 +171,32 @@ def main(argv=None) -> dict:
             alt_push = {name: run(arm(alt), force=_push(n)) for name, n in directions.items()}
             mappings[label] = _mapping_row(alt_free, alt_push, point, directions)
     mappings[f"{mass:.2f} kg = mean eig Λ(q0) (chosen)"] = _mapping_row(free, pushes, point, directions)
+    pushed_done = time.perf_counter()
+
+    # sec. 4.2: the proposed controller against GMR-only and time-only, person absent at first
+    comparison = compare_controllers(robot, q0, x0, mass, args.quick, g, restarts)
     elapsed = time.perf_counter() - clock
 
     metrics = _metrics(args, robot, task, demos, fit, situation, gt_path, point, free, pushes,
                        directions, mass, workspace, mappings)
     metrics["fit_notes"] = fit_notes
-    metrics["seconds"] = {"setup_and_fit": round(fitted - clock, 1), "total": round(elapsed, 1)}
-    table = _tables(metrics)
+    for name, summary in comparison["summary"].items():
+        metrics[name] = summary
+    metrics["claims"] = comparison["claims"]
+    metrics["comparison"] = {
+        "controllers": CONTROLLERS, "completion_tolerance_cm": comparison["completion_tolerance_cm"],
+        "moved_threshold_cm": comparison["moved_threshold_cm"], "n_demos": comparison["n_demos"],
+        "fit_notes": comparison["fit_notes"],
+        "scenarios": [{"hand_m": [round(float(c), 4) for c in sc.near], "arrives_s": round(sc.arrived(), 3),
+                       "moves": sc.shift is not None} for sc in comparison["scenarios"]]}
+    metrics["seconds"] = {"setup_and_fit": round(fitted - clock, 1), "push": round(pushed_done - fitted, 1),
+                          "comparison": round(elapsed - (pushed_done - clock), 1), "total": round(elapsed, 1)}
+    table = _tables(metrics) + "\n\n## Proposed vs GMR-only vs time-only (sec. 4.2)\n\n" + _comparison_table(comparison)
     print(table)
     write_outputs(args.out, metrics, table, "Baxter dressing: the policy on the simulated arm")
     _figure_paths(demos, situation, gt_path, point, free, pushes, args.out / "paths.png")
     _figure_push(free, pushes, directions, mass, args.out / "push.png")
+    _figure_comparison(comparison, args.out / "comparison.png")
     print(f"results in {args.out}/")
     return metrics
 
@@ -399,6 +438,202 @@ def _figure_push(free, pushes, directions, mass, path) -> None:
     ax2.set(xlabel="time [s]", ylabel="stiffness along n [N/m]",
             title="stiffness of the controller along the push directions (first plan step)")
     ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- the comparison of sec. 4.2
+
+#: the sleeve counts as on when it ends within this distance of the shoulder, having passed within it of the hand
+COMPLETION_TOLERANCE = 0.05  # m
+MOVED = 0.03                 # m from the start: the robot has started moving towards the hand
+CONTROLLERS = {
+    "proposed": "sensorimotor HSMM, forward messages on the hand (eq. 13), relative-time GMR, LQT",
+    "gmr_only": "p(ξ | ξ^S) by GMR on the hand position, one Gaussian target for the LQT",
+    "time_only": "durations and transitions only (the person is not sensed)",
+}
+
+
+class GMRPolicy:
+    """The GMR-only baseline: the target is p(x | s) of the states' joint Gaussians, moment-matched.
+
+    Each state k gives a world Gaussian N(μ_k, Σ_k) (its frame Gaussians through the current
+    frames and their product, eq. 5-8) and a sensory one; conditioning on the hand reading s gives
+    the mixture Σ_k w_k(s) N(μ_k, Σ_k) with w_k ∝ π_k N(s | μ_k^S, Σ_k^S) (the sensory and motor
+    blocks are independent within a state), π_k the state's share of the training data. Its mean
+    and covariance (moment matching) are the single target of the LQT, held over the horizon.
+    Same interface as :class:`~torchhsmm.policy.ReplanningPolicy` for :func:`~torchhsmm.policy.rollout`.
+    """
+
+    def __init__(self, model, ys, dt: float, horizon: int, control_weight: float):
+        from torchhsmm.lqt import LQTSolver, double_integrator
+
+        self.model, self.dt, self.horizon = model, dt, horizon
+        self.dtype = model.hsmm.means.dtype
+        system = double_integrator(model.motor_dim, dt, dtype=self.dtype)
+        self.solver = LQTSolver(system.A, system.B, control_weight)
+        with torch.no_grad():
+            occupancy = sum(model.hsmm.posterior(y).state_marginals.sum(0) for y in ys)
+        self.log_prior = (occupancy / occupancy.sum()).clamp(min=1e-12).log()
+
+    def reset(self) -> None:
+        pass
+
+    @torch.no_grad()
+    def replan(self, x, v, s, A, b, validate: bool = True):
+        from torchhsmm.frames import frame_gaussians_to_world
+        from torchhsmm.lqt import tracking_reference
+        from torchhsmm.policy import Plan
+
+        means, covs = self.model.frame_gaussians()
+        world = frame_gaussians_to_world(means, covs, A, b)
+        w = torch.softmax(self.log_prior + self.model.sensory_log_emissions(s[None])[0], -1)  # (K,)
+        mean = w @ world.loc
+        spread = world.loc - mean
+        cov = (w[:, None, None] * (world.cov + spread[:, :, None] * spread[:, None, :])).sum(0)
+        H, d = self.horizon, self.model.motor_dim
+        target = mean.expand(H, d)
+        precision = torch.linalg.inv(cov).expand(H, d, d)
+        gains = self.solver.solve(target, 0.5 * (precision + precision.mT))
+        reference = tracking_reference(gains, target)[0]
+        return Plan(w, w.expand(H, -1), w.argmax().expand(H), torch.zeros(H, dtype=self.dtype), target,
+                    cov.expand(H, d, d), gains.K_P, gains.K_V, gains.k, reference, gains.K[0].contiguous())
+
+    control = staticmethod(ReplanningPolicy.control)
+
+
+def _segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance from points p (T, d) to the segments [a_t, b_t] (T, d): the sleeve to the forearm."""
+    ab = b - a
+    s = (((p - a) * ab).sum(-1) / (ab * ab).sum(-1)).clamp(0.0, 1.0)
+    return (p - (a + s[:, None] * ab)).norm(dim=-1)
+
+
+def _scenario_metrics(out, scenario, robot) -> dict:
+    t = out.t
+    x = out.x
+    hands = torch.stack([scenario.hand(float(ti)) for ti in t])
+    shoulders = hands + scenario.arm_vector
+    moved = torch.nonzero((x - x[0]).norm(dim=-1) > MOVED).flatten()
+    t_move = float(t[moved[0]]) if len(moved) else None
+    arrived = scenario.arrived()
+    to_hand = (x - hands).norm(dim=-1)
+    near = torch.nonzero((to_hand < COMPLETION_TOLERANCE) & (t >= arrived - 1e-9)).flatten()
+    final = float((x[-1] - shoulders[-1]).norm())
+    slide = (100 * float(_segment_distance(x[near[0]:], hands[near[0]:], shoulders[near[0]:]).max())
+             if len(near) else None)
+    tau = out.extra["tau"][1:]
+    ratio = float((tau.abs() / robot.effort_limit).max())
+    return {"completed": bool(len(near) > 0 and final < COMPLETION_TOLERANCE),
+            "reached_hand": bool(len(near) > 0),
+            "hand_arrived_s": round(arrived, 3),
+            "started_moving_s": None if t_move is None else round(t_move, 3),
+            # never moved: the delay is at least the rest of the run
+            "start_delay_s": round(abs(t_move - arrived) if t_move is not None else float(t[-1]) - arrived, 3),
+            "never_moved": t_move is None,
+            "final_distance_to_shoulder_cm": round(100 * final, 2),
+            "max_distance_sleeve_to_arm_during_slide_cm": None if slide is None else round(slide, 2),
+            "max_torque_ratio": round(ratio, 4),
+            "joint_limit_hits": int(out.extra["limit_hit"].sum()),
+            "moving_hand": scenario.shift is not None}
+
+
+def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: int, bar=None) -> dict:
+    """The three controllers of sec. 4.2 on the same scenarios, all on the arm through eq. (18)."""
+    task = DressingTask.for_dim(3, base=tuple(x0.tolist()), **TASK)
+    n_dressing, n_waiting, n_approach = (5, 2, 2) if quick else (8, 3, 3)
+    demos = with_approaches(synthetic_dressing(n_dressing, n_waiting, task=task, generator=generator), task,
+                            n_approach, generator=generator)
+    model = SensorimotorHSMM(8, 2, 3, 3, max_duration=int(1.3 * int(demos.lengths.max())) + 10)
+    ys = model.demo_observations(demos)
+    _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(0.01, 0.3), n_restarts=restarts,
+                                    init="bins", generator=generator, verbose=False)
+    phase = fit_phase(model, ys)
+    policies = {
+        "proposed": ReplanningPolicy(model, phase, dt=demos.dt, horizon=100, mode="sensory-constant",
+                                     observe="sensory", control_weight=CONTROL_WEIGHT),
+        "gmr_only": GMRPolicy(model, ys, dt=demos.dt, horizon=100, control_weight=CONTROL_WEIGHT),
+        "time_only": ReplanningPolicy(model, phase, dt=demos.dt, horizon=100, mode="time-only",
+                                      control_weight=CONTROL_WEIGHT),
+    }
+    scenarios = random_scenarios(task, 1 if quick else 5, generator=generator)  # the last one moves
+    substeps = round(demos.dt / CONTROL_DT)
+    per_scenario = {name: [] for name in policies}
+    paths = {name: [] for name in policies}
+    for scenario in scenarios:
+        n_ticks = round((scenario.arrived() + (2.6 if quick else 3.2)) / demos.dt)
+        for name, policy in policies.items():
+            plant = ArmPlant(robot, ArmSimulator(robot, q0.clone(), dt=demos.dt / substeps), q0, K_NULL, mass=mass)
+            out = rollout(policy, plant, n_ticks, sensory=scenario.hand, frames=scenario.frames,
+                          substeps=substeps, record=ArmPlant.record)
+            per_scenario[name].append(_scenario_metrics(out, scenario, robot))
+            paths[name].append(out.x[::substeps])
+            if bar is not None:
+                bar.update(1)
+    summary = {}
+    for name, rows in per_scenario.items():
+        slides = [r["max_distance_sleeve_to_arm_during_slide_cm"] for r in rows
+                  if r["max_distance_sleeve_to_arm_during_slide_cm"] is not None]
+        summary[name] = {
+            "completed": sum(r["completed"] for r in rows) / len(rows),
+            "start_delay_s": stats([r["start_delay_s"] for r in rows]),
+            "final_distance_to_shoulder_cm": stats([r["final_distance_to_shoulder_cm"] for r in rows]),
+            "max_torque_ratio": max(r["max_torque_ratio"] for r in rows),
+            "max_distance_sleeve_to_arm_during_slide_cm": max(slides) if slides else None,
+            "never_moved": sum(r["never_moved"] for r in rows),
+            "per_scenario": rows,
+        }
+    proposed = summary["proposed"]
+    others = [summary[n] for n in ("gmr_only", "time_only")]
+    claims = {
+        "only_proposed_completes": proposed["completed"] == 1.0 and all(o["completed"] < 1.0 for o in others),
+        "proposed_synchronises_best": all(proposed["start_delay_s"]["mean"] < o["start_delay_s"]["mean"]
+                                          for o in others),
+        "torques_within_effort_limits": all(summary[n]["max_torque_ratio"] <= 1.0 for n in summary),
+    }
+    return {"summary": summary, "claims": claims, "paths": paths, "scenarios": scenarios, "demos": demos,
+            "fit_notes": notes, "n_demos": {lab: demos.labels.count(lab) for lab in set(demos.labels)},
+            "completion_tolerance_cm": 100 * COMPLETION_TOLERANCE, "moved_threshold_cm": 100 * MOVED}
+
+
+def _comparison_table(c: dict) -> str:
+    rows = []
+    for name, s in c["summary"].items():
+        slide = s["max_distance_sleeve_to_arm_during_slide_cm"]
+        rows.append([name, f"{s['completed']:.2f}", f"{s['start_delay_s']['mean']:.2f} ± {s['start_delay_s']['std']:.2f}",
+                     f"{s['final_distance_to_shoulder_cm']['mean']:.1f} ± {s['final_distance_to_shoulder_cm']['std']:.1f}",
+                     "–" if slide is None else f"{slide:.1f}", f"{s['max_torque_ratio']:.3f}", s["never_moved"]])
+    table = markdown_table(["controller", "completed (fraction)", "|start delay| [s]", "final distance to shoulder [cm]",
+                            "max sleeve-arm distance in slide [cm]", "max |τ| / effort limit", "never moved"], rows)
+    claims = markdown_table(["claim", "holds"], [[k, v] for k, v in c["claims"].items()])
+    return (f"{table}\n\nCompleted: the sleeve ends within {c['completion_tolerance_cm']:.0f} cm of the shoulder "
+            f"after passing within {c['completion_tolerance_cm']:.0f} cm of the hand. Start delay: |time the "
+            f"end-effector is {c['moved_threshold_cm']:.0f} cm from its start − time the hand came to rest|. "
+            f"Demos: {c['n_demos']}. The last scenario moves the hand during the dressing.\n\n{claims}")
+
+
+def _figure_comparison(c: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = c["scenarios"]
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(4.5 * len(scenarios), 4.2), squeeze=False)
+    colors = {"proposed": "tab:orange", "gmr_only": "tab:blue", "time_only": "tab:green"}
+    for i, (ax, sc) in enumerate(zip(axes[0], scenarios)):
+        for name, xs in c["paths"].items():
+            x = xs[i]
+            ax.plot(x[:, 0], x[:, 2], color=colors[name], lw=1.5, label=name)
+        end = sc.hand(1e6)
+        ax.plot(float(sc.near[0]), float(sc.near[2]), "o", color="tab:red", label="hand")
+        ax.plot(float(end[0] + sc.arm_vector[0]), float(end[2] + sc.arm_vector[2]), "s", color="tab:red",
+                label="shoulder")
+        ax.set(xlabel="x (forward) [m]", ylabel="z (up) [m]", aspect="equal",
+               title=f"hand arrives at {sc.arrived():.2f} s" + (", then moves" if sc.shift is not None else ""))
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Baxter: proposed vs GMR-only vs time-only (side view)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

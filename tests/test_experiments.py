@@ -16,7 +16,10 @@ def test_every_script_is_listed():
     assert scripts == sorted(EXPERIMENTS + DRIVERS), "add new experiment scripts to EXPERIMENTS"
 
 
-@pytest.mark.parametrize("name", [e for e in EXPERIMENTS if e != "shoe"])  # shoe: test_shoe_quick_values
+VALUE_TESTED = ["shoe", "baxter_dressing"]  # their own tests below run them once and check values
+
+
+@pytest.mark.parametrize("name", [e for e in EXPERIMENTS if e not in VALUE_TESTED])
 def test_quick_run(name, tmp_path):
     module = importlib.import_module(f"experiments.{name}")
     metrics = module.main(["--quick", "--out", str(tmp_path), "--seed", "0"])
@@ -84,3 +87,24 @@ def test_paper_index_puts_the_paper_beside_ours_and_checks_claims(tmp_path):
     assert "| shoe | sensorimotor_best_test | **true** |" in text
     assert "| shoe | tp_b_better_than_tp_a_test | **false** |" in text
     assert "dressing not run" in text
+
+
+def test_baxter_dressing_quick_values(tmp_path):
+    """The push results stay; the three controllers of sec. 4.2 get the issue's keys with finite values,
+    and in the moving-hand scenario the proposed controller dresses while GMR-only stops short."""
+    import math
+
+    from experiments import baxter_dressing
+
+    m = baxter_dressing.main(["--quick", "--out", str(tmp_path), "--seed", "0"])
+    assert m["push"]["varied"]["max_deviation_cm"] > m["push"]["agreed"]["max_deviation_cm"]
+    for name in ("proposed", "gmr_only", "time_only"):
+        c = m[name]
+        assert 0.0 <= c["completed"] <= 1.0
+        assert math.isfinite(c["start_delay_s"]["mean"]) and c["start_delay_s"]["mean"] >= 0
+        assert math.isfinite(c["final_distance_to_shoulder_cm"]["mean"])
+        assert 0 < c["max_torque_ratio"] < 10
+    assert m["proposed"]["completed"] == 1.0
+    assert m["gmr_only"]["final_distance_to_shoulder_cm"]["mean"] > m["comparison"]["completion_tolerance_cm"]
+    assert all(isinstance(v, bool) for v in m["claims"].values())
+    assert {"paths.png", "push.png", "comparison.png"} <= {p.name for p in tmp_path.glob("*.png")}
