@@ -97,6 +97,17 @@ def run_one(name: str, out: Path, quick: bool, seed: int) -> Outcome:
     return Outcome(name, "ok" if code == 0 else f"failed (exit {code})", seconds, out)
 
 
+def existing(name: str, out: Path) -> Outcome:
+    """The outcome of an earlier run in ``out``: its metrics.json, run time from its ``seconds``."""
+    path = out / "metrics.json"
+    if not path.exists():
+        return Outcome(name, "missing" if not available(name) else "not run", None, out)
+    seconds = json.loads(path.read_text()).get("seconds")
+    if isinstance(seconds, dict):
+        seconds = seconds.get("total")
+    return Outcome(name, "ok", float(seconds) if isinstance(seconds, (int, float)) else None, out)
+
+
 def _lookup(metrics: dict, key: str):
     value = metrics
     for part in key.split("."):
@@ -197,6 +208,8 @@ def main(argv=None) -> List[Outcome]:
     p.add_argument("--only", default=None, help="comma-separated experiment names (default: all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("results"), help="results root (default results/)")
+    p.add_argument("--index-only", action="store_true",
+                   help="run nothing: rebuild index.md from the results already in --out (run times from metrics.json)")
     args = p.parse_args(argv)
     names = [n for n, _ in EXPERIMENTS]
     if args.only:
@@ -205,6 +218,11 @@ def main(argv=None) -> List[Outcome]:
         if unknown:
             raise SystemExit(f"--only: unknown experiment(s) {unknown}; expected some of {[n for n, _ in EXPERIMENTS]}")
     start = time.perf_counter()
+    if args.index_only:
+        outcomes = [existing(name, args.out / name) for name in names]
+        text = write_index(outcomes, args.out, args.quick, sum(o.seconds or 0.0 for o in outcomes))
+        print(text)
+        return outcomes
     outcomes = []
     bar = tqdm(names, desc="experiments", unit="exp")
     for name in bar:

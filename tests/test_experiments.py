@@ -108,3 +108,13 @@ def test_baxter_dressing_quick_values(tmp_path):
     assert m["gmr_only"]["final_distance_to_shoulder_cm"]["mean"] > m["comparison"]["completion_tolerance_cm"]
     assert all(isinstance(v, bool) for v in m["claims"].values())
     assert {"paths.png", "push.png", "comparison.png"} <= {p.name for p in tmp_path.glob("*.png")}
+
+
+def test_paper_index_only_rebuilds_from_existing_results(tmp_path):
+    from experiments import paper
+
+    (tmp_path / "shoe").mkdir()
+    (tmp_path / "shoe" / "metrics.json").write_text(json.dumps({"seconds": 42.0, "claims": {"x": True}}))
+    outcomes = paper.main(["--index-only", "--only", "shoe,dressing", "--out", str(tmp_path)])
+    assert [(o.name, o.status, o.seconds) for o in outcomes] == [("shoe", "ok", 42.0), ("dressing", "not run", None)]
+    assert "| shoe | x | **true** |" in (tmp_path / "index.md").read_text()
