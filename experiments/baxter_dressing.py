@@ -524,7 +524,9 @@ def _scenario_metrics(out, scenario, robot) -> dict:
     slide = (100 * float(_segment_distance(x[near[0]:], hands[near[0]:], shoulders[near[0]:]).max())
              if len(near) else None)
     tau = out.extra["tau"][1:]
-    ratio = float((tau.abs() / robot.effort_limit).max())
+    ratios = tau.abs() / robot.effort_limit                            # (N-1, 7)
+    peak = int(ratios.max(-1).values.argmax())
+    ratio = float(ratios[peak].max())
     return {"completed": bool(len(near) > 0 and final < COMPLETION_TOLERANCE),
             "reached_hand": bool(len(near) > 0),
             "hand_arrived_s": round(arrived, 3),
@@ -535,6 +537,9 @@ def _scenario_metrics(out, scenario, robot) -> dict:
             "final_distance_to_shoulder_cm": round(100 * final, 2),
             "max_distance_sleeve_to_arm_during_slide_cm": None if slide is None else round(slide, 2),
             "max_torque_ratio": round(ratio, 4),
+            "max_torque_ratio_joint": robot.joint_names[int(ratios[peak].argmax())],
+            "max_torque_ratio_at_s": round(float(t[peak + 1]), 3),
+            "max_torque_ratio_per_joint": [round(float(r), 3) for r in ratios.max(0).values],
             "joint_limit_hits": int(out.extra["limit_hit"].sum()),
             "moving_hand": scenario.shift is not None}
 
@@ -547,8 +552,9 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
                             n_approach, generator=generator)
     model = SensorimotorHSMM(8, 2, 3, 3, max_duration=int(1.3 * int(demos.lengths.max())) + 10)
     ys = model.demo_observations(demos)
-    _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(0.01, 0.3), n_restarts=restarts,
-                                    init="bins", generator=generator, verbose=False)
+    _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(0.01, 0.3),
+                                    n_restarts=2 if quick else restarts, init="bins", generator=generator,
+                                    verbose=False)
     phase = fit_phase(model, ys)
     policies = {
         "proposed": ReplanningPolicy(model, phase, dt=demos.dt, horizon=100, mode="sensory-constant",
