@@ -114,7 +114,7 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
         results[name] = {"relative": {s: stats(v) for s, v in rel.items()},
                          "rmse_cm": {s: stats(v) for s, v in rmse.items()},
                          "pull_far_obstacle_cm": {s: stats(v) for s, v in pull.items()},
-                         "per_demo_relative": rel, "models": full}
+                         "per_demo_relative": rel, "pull_per_demo": pull, "models": full}
     return {"results": results, "paths": paths, "spread_cm": spread, "members": members, "far": far}
 
 
@@ -167,6 +167,21 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
 # ------------------------------------------------------------------ main
 
 
+def claims(m: dict) -> dict:
+    """The paper's claims checked on the numbers of metrics.json (Table 2, Fig. 21, Fig. 20)."""
+    test = {name: m["relative_rmse"][name]["test"]["mean"] for name in ("sensorimotor", "tp_a", "tp_b")}
+    pull = {name: m["pull_far_obstacle_cm"][name]["test"]["mean"] for name in ("sensorimotor", "tp_b")}
+    return {
+        "sensorimotor_best_test": test["sensorimotor"] < min(test["tp_a"], test["tp_b"]),
+        "tp_b_better_than_tp_a_test": test["tp_b"] < test["tp_a"],
+        # Fig. 21: on average the left-to-right model comes closer to a far obstacle than the demos; Fig. 22: ours does not
+        "tp_b_drawn_to_far_obstacle": pull["tp_b"] > 0,
+        "sensorimotor_not_drawn_to_far_obstacle": pull["sensorimotor"] <= 0,
+        "variant_a_no_collision_test": m["variant_a"]["min_clearance_cm"] > 0,
+    }
+
+
+
 def main(argv=None) -> dict:
     args = parser(__doc__.splitlines()[0], NAME).parse_args(argv)
     t0 = time.time()
@@ -190,13 +205,6 @@ def main(argv=None) -> dict:
     test_mean = {name: relative[name]["test"]["mean"] for name in relative}
     pull = {name: v["pull_far_obstacle_cm"] for name, v in r.items()}
     sa = res_a["summary"]
-    claims = {
-        "sensorimotor_best_test": test_mean["sensorimotor"] < min(test_mean["tp_a"], test_mean["tp_b"]),
-        "tp_b_better_than_tp_a_test": test_mean["tp_b"] < test_mean["tp_a"],
-        "tp_b_drawn_to_far_obstacle_more_than_sensorimotor":
-            pull["tp_b"]["test"]["mean"] > pull["sensorimotor"]["test"]["mean"],
-        "variant_a_no_collision_test": sa["test"]["min_clearance_cm"] > 0,
-    }
     metrics = {
         "seed": args.seed, "quick": quick, "robot": "unit point mass, 500 Hz control, 100 Hz planning",
         "relative_rmse": relative,
@@ -216,8 +224,9 @@ def main(argv=None) -> dict:
                       "tested_situations": "last only (quick)" if quick else "all"},
         "reg_motor_m": REG_MOTOR, "reg_sensory_m": REG_SENSORY, "control_weight": CONTROL_WEIGHT,
         "horizon": HORIZON, "n_restarts": 2 if quick else 10,
-        "claims": claims,
+        "pull_far_obstacle_per_demo_cm": {name: v["pull_per_demo"] for name, v in r.items()},
     }
+    metrics["claims"] = claims(metrics)
     text = _tables(metrics)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -294,7 +303,7 @@ def _figures(data_b, res_b, data_a, res_a, out: Path) -> None:
             ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
                    title={"test": "leave one situation out", "train": "all demonstrations used",
                           "demos": "dashed/solid: demonstrations; circles: obstacles"}[split])
-        fig.suptitle(title + ("" if name is None else " (dashed: demos, thick: reproduction)"))
+        fig.suptitle(title + ("" if name is None else "\n(dashed: demos, thick: reproduction)"))
         fig.tight_layout()
         fig.savefig(out / fname, dpi=120)
         plt.close(fig)
