@@ -179,7 +179,8 @@ def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: f
         md = o.out / "results.md"
         if o.status == "ok" and md.exists():
             text = md.read_text().split("\n", 1)[-1].strip()  # drop its title
-            lines += [text.replace("\n# ", "\n#### ").replace("\n## ", "\n#### "), ""]
+            text = ("\n" + text).replace("\n# ", "\n#### ").replace("\n## ", "\n#### ").strip()
+            lines += [text, ""]
         elif o.status == "missing":
             lines += [f"`experiments/{o.name}.py` is not in this checkout.", ""]
         else:
