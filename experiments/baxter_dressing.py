@@ -583,8 +583,11 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
                   if r["max_distance_sleeve_to_arm_during_slide_cm"] is not None]
         summary[name] = {
             "completed": sum(r["completed"] for r in rows) / len(rows),
-            "start_delay_s": stats([r["start_delay_s"] for r in rows]),
-            "final_distance_to_shoulder_cm": stats([r["final_distance_to_shoulder_cm"] for r in rows]),
+            # mean over scenarios (the keys), spread beside
+            "start_delay_s": stats([r["start_delay_s"] for r in rows])["mean"],
+            "start_delay_s_std": stats([r["start_delay_s"] for r in rows])["std"],
+            "final_distance_to_shoulder_cm": stats([r["final_distance_to_shoulder_cm"] for r in rows])["mean"],
+            "final_distance_to_shoulder_cm_std": stats([r["final_distance_to_shoulder_cm"] for r in rows])["std"],
             "max_torque_ratio": max(r["max_torque_ratio"] for r in rows),
             "max_distance_sleeve_to_arm_during_slide_cm": max(slides) if slides else None,
             "never_moved": sum(r["never_moved"] for r in rows),
@@ -594,8 +597,7 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
     others = [summary[n] for n in ("gmr_only", "time_only")]
     claims = {
         "only_proposed_completes": proposed["completed"] == 1.0 and all(o["completed"] < 1.0 for o in others),
-        "proposed_synchronises_best": all(proposed["start_delay_s"]["mean"] < o["start_delay_s"]["mean"]
-                                          for o in others),
+        "proposed_synchronises_best": all(proposed["start_delay_s"] < o["start_delay_s"] for o in others),
         "torques_within_effort_limits": all(summary[n]["max_torque_ratio"] <= 1.0 for n in summary),
     }
     return {"summary": summary, "claims": claims, "paths": paths, "scenarios": scenarios, "demos": demos,
@@ -607,8 +609,8 @@ def _comparison_table(c: dict) -> str:
     rows = []
     for name, s in c["summary"].items():
         slide = s["max_distance_sleeve_to_arm_during_slide_cm"]
-        rows.append([name, f"{s['completed']:.2f}", f"{s['start_delay_s']['mean']:.2f} ± {s['start_delay_s']['std']:.2f}",
-                     f"{s['final_distance_to_shoulder_cm']['mean']:.1f} ± {s['final_distance_to_shoulder_cm']['std']:.1f}",
+        rows.append([name, f"{s['completed']:.2f}", f"{s['start_delay_s']:.2f} ± {s['start_delay_s_std']:.2f}",
+                     f"{s['final_distance_to_shoulder_cm']:.1f} ± {s['final_distance_to_shoulder_cm_std']:.1f}",
                      "–" if slide is None else f"{slide:.1f}", f"{s['max_torque_ratio']:.3f}", s["never_moved"]])
     table = markdown_table(["controller", "completed (fraction)", "|start delay| [s]", "final distance to shoulder [cm]",
                             "max sleeve-arm distance in slide [cm]", "max |τ| / effort limit", "never moved"], rows)

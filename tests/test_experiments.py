@@ -101,11 +101,11 @@ def test_baxter_dressing_quick_values(tmp_path):
     for name in ("proposed", "gmr_only", "time_only"):
         c = m[name]
         assert 0.0 <= c["completed"] <= 1.0
-        assert math.isfinite(c["start_delay_s"]["mean"]) and c["start_delay_s"]["mean"] >= 0
-        assert math.isfinite(c["final_distance_to_shoulder_cm"]["mean"])
+        assert math.isfinite(c["start_delay_s"]) and c["start_delay_s"] >= 0
+        assert math.isfinite(c["final_distance_to_shoulder_cm"])
         assert 0 < c["max_torque_ratio"] < 10
     assert m["proposed"]["completed"] == 1.0
-    assert m["gmr_only"]["final_distance_to_shoulder_cm"]["mean"] > m["comparison"]["completion_tolerance_cm"]
+    assert m["gmr_only"]["final_distance_to_shoulder_cm"] > m["comparison"]["completion_tolerance_cm"]
     assert all(isinstance(v, bool) for v in m["claims"].values())
     assert {"paths.png", "push.png", "comparison.png"} <= {p.name for p in tmp_path.glob("*.png")}
 
