@@ -49,8 +49,8 @@ drive the arm through eq. (18) at 500 Hz with planning at 100 Hz:
 * time-only: durations and transitions only (the person is not sensed; the frames still move).
 
 Per scenario: completed (the sleeve ends within ``COMPLETION_TOLERANCE`` = 5 cm of the shoulder,
-having passed within 5 cm of the hand), |start delay| (when the end-effector is 3 cm from its start
-against when the hand came to rest), the final distance to the shoulder, the largest distance
+having passed within 5 cm of the hand), |start delay| (when the end-effector has covered a quarter
+of the way from its start to the hand, against when the hand came to rest), the final distance to the shoulder, the largest distance
 between the sleeve and the forearm segment (hand → shoulder) during the slide, and the largest
 |τ| (gravity included) over Baxter's effort limit. Force peaks during a push are measured for the
 proposed controller only (the push tables above).
@@ -185,7 +185,8 @@ def main(argv=None) -> dict:
     metrics["claims"] = comparison["claims"]
     metrics["comparison"] = {
         "controllers": CONTROLLERS, "completion_tolerance_cm": comparison["completion_tolerance_cm"],
-        "moved_threshold_cm": comparison["moved_threshold_cm"], "n_demos": comparison["n_demos"],
+        "moved_threshold_cm": comparison["moved_threshold_cm"], "towards_fraction": comparison["towards_fraction"],
+        "n_demos": comparison["n_demos"],
         "fit_notes": comparison["fit_notes"],
         "scenarios": [{"hand_m": [round(float(c), 4) for c in sc.near], "arrives_s": round(sc.arrived(), 3),
                        "moves": sc.shift is not None} for sc in comparison["scenarios"]]}
@@ -447,7 +448,8 @@ def _figure_push(free, pushes, directions, mass, path) -> None:
 
 #: the sleeve counts as on when it ends within this distance of the shoulder, having passed within it of the hand
 COMPLETION_TOLERANCE = 0.05  # m
-MOVED = 0.03                 # m from the start: the robot has started moving towards the hand
+MOVED = 0.03                 # m from the start: the robot has started moving (reported)
+TOWARDS = 0.25               # fraction of the start → hand distance covered: it moves towards the hand
 CONTROLLERS = {
     "proposed": "sensorimotor HSMM, forward messages on the hand (eq. 13), relative-time GMR, LQT",
     "gmr_only": "p(ξ | ξ^S) by GMR on the hand position, one Gaussian target for the LQT",
@@ -516,8 +518,13 @@ def _scenario_metrics(out, scenario, robot) -> dict:
     hands = torch.stack([scenario.hand(float(ti)) for ti in t])
     shoulders = hands + scenario.arm_vector
     moved = torch.nonzero((x - x[0]).norm(dim=-1) > MOVED).flatten()
-    t_move = float(t[moved[0]]) if len(moved) else None
+    t_first = float(t[moved[0]]) if len(moved) else None
     arrived = scenario.arrived()
+    # moving towards the hand: a quarter of the way from the start to where the hand comes to rest covered
+    # (a drift of a few cm at the start, or a move towards the absent hand, does not count)
+    progress = (x - scenario.near).norm(dim=-1) <= (1 - TOWARDS) * float((x[0] - scenario.near).norm())
+    towards = torch.nonzero(progress).flatten()
+    t_move = float(t[towards[0]]) if len(towards) else None
     to_hand = (x - hands).norm(dim=-1)
     near = torch.nonzero((to_hand < COMPLETION_TOLERANCE) & (t >= arrived - 1e-9)).flatten()
     final = float((x[-1] - shoulders[-1]).norm())
@@ -530,7 +537,8 @@ def _scenario_metrics(out, scenario, robot) -> dict:
     return {"completed": bool(len(near) > 0 and final < COMPLETION_TOLERANCE),
             "reached_hand": bool(len(near) > 0),
             "hand_arrived_s": round(arrived, 3),
-            "started_moving_s": None if t_move is None else round(t_move, 3),
+            "started_moving_s": None if t_first is None else round(t_first, 3),
+            "started_towards_hand_s": None if t_move is None else round(t_move, 3),
             # never moved: the delay is at least the rest of the run
             "start_delay_s": round(abs(t_move - arrived) if t_move is not None else float(t[-1]) - arrived, 3),
             "never_moved": t_move is None,
@@ -602,7 +610,8 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
     }
     return {"summary": summary, "claims": claims, "paths": paths, "scenarios": scenarios, "demos": demos,
             "fit_notes": notes, "n_demos": {lab: demos.labels.count(lab) for lab in set(demos.labels)},
-            "completion_tolerance_cm": 100 * COMPLETION_TOLERANCE, "moved_threshold_cm": 100 * MOVED}
+            "completion_tolerance_cm": 100 * COMPLETION_TOLERANCE, "moved_threshold_cm": 100 * MOVED,
+            "towards_fraction": TOWARDS}
 
 
 def _comparison_table(c: dict) -> str:
@@ -617,7 +626,8 @@ def _comparison_table(c: dict) -> str:
     claims = markdown_table(["claim", "holds"], [[k, v] for k, v in c["claims"].items()])
     return (f"{table}\n\nCompleted: the sleeve ends within {c['completion_tolerance_cm']:.0f} cm of the shoulder "
             f"after passing within {c['completion_tolerance_cm']:.0f} cm of the hand. Start delay: |time the "
-            f"end-effector is {c['moved_threshold_cm']:.0f} cm from its start − time the hand came to rest|. "
+            f"end-effector has covered {c['towards_fraction']:.0%} of the way from its start to the hand − time the "
+            "hand came to rest|. "
             f"Demos: {c['n_demos']}. The last scenario moves the hand during the dressing.\n\n{claims}")
 
 
