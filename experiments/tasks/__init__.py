@@ -1,0 +1,1 @@
+"""Synthetic task generators and their ground truth, one module per task."""
