@@ -95,7 +95,7 @@ def obstacle_setup(quick: bool, seed: int) -> TaskSetup:
     od = obstacle_demos(3, 3, task=task, generator=g) if quick else obstacle_demos(4, 4, task=task, generator=g)
     threshold = 0.5 * task.detour
     option = lambda path, n: detour_option(path, od.start[n], od.goal[n], threshold)
-    cfg = Settings(n_states=5, max_duration=_duration_bound(od.demos, 0.8), reg_motor=0.01, reg_sensory=0.1,
+    cfg = Settings(n_states=5, max_duration=_duration_bound(od.demos, 0.8), reg_motor=0.01, reg_sensory=0.05,
                    restarts=2 if quick else 6, control_weight=1e-3, horizon=25 if quick else 50, init="kmeans")
     return TaskSetup("obstacle", "Fig. 6: obstacle in front or beside", od.demos, od.situation, option, cfg,
                      obstacle=od.obstacle, radius=od.radius, basic="free", extended="blocked")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing"]
+EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing", "options"]
 
 
 def test_every_script_is_listed():
