@@ -364,7 +364,7 @@ def main(argv=None) -> dict:
     else:
         for name in (["test_HMR"] if quick else ["test_HMR", "test_options"]):
             setup = pbdlib_setup(name, quick)
-            m, text = run_task(setup, args.seed, args.out, _quick_loo(setup) if quick else None)
+            m, text = run_task(setup, args.seed, args.out, [0] if quick else None)  # quick: one left out
             metrics[setup.name] = m
             claims_all[setup.name] = m["claims"]
             sections.append((setup.title, text))
