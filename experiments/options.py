@@ -23,6 +23,19 @@ all demos (training set) and once with the model learned without it (leave-one-o
   only *other* situations used (eq. 13 should keep it low), and the largest mass on the
   primitives only this situation used (they should be activated).
 
+Settings (chosen by hand on seed 0 from a few fits, not swept): K = 8 for the S shape (each lobe
+needs about one primitive; relative-time GMR makes a primitive's mean linear in φ), K = 5 for the
+obstacle (K = 4 cut the detour into two straight segments that grazed the obstacle, K = 6 left one
+state to a single free demo), K = 6 for the pbdlib demos; k-means initialisation (time bins would
+force one left-to-right sequence for every option); sensory σ of eq. 19 = 5 cm for the synthetic
+tasks, below the 20 cm between situations (with 10 cm the first reading put up to 20 % of the
+filtered mass on the other option's primitives), 10 cm for the recordings (objects spread over
+about 30 cm within one option).
+
+Known limitation, seen in the tables: the HSMM has no end state, and with a constant sensory
+reading the filter's timing is open-loop, so a reproduction that outlasts its last primitive's
+learned duration moves on to another primitive near the end, which shows in the final distance.
+
 Run: ``python -m experiments.options [--quick] [--seed N] [--out DIR]``.
 """
 
