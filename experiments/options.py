@@ -25,8 +25,9 @@ all demos (training set) and once with the model learned without it (leave-one-o
 
 Settings (chosen by hand on seed 0 from a few fits, not swept): K = 8 for the S shape (each lobe
 needs about one primitive; relative-time GMR makes a primitive's mean linear in φ), K = 5 for the
-obstacle (K = 4 cut the detour into two straight segments that grazed the obstacle, K = 6 left one
-state to a single free demo), K = 6 for the pbdlib demos; k-means initialisation (time bins would
+obstacle (with K = 4, two primitives per option as in the paper, the detour became two near-straight
+segments and one training reproduction touched the obstacle; K = 6 gave one free demo a state of
+its own), K = 6 for the pbdlib demos; k-means initialisation (time bins would
 force one left-to-right sequence for every option); sensory σ of eq. 19 = 5 cm for the synthetic
 tasks, below the 20 cm between situations (with 10 cm the first reading put up to 20 % of the
 filtered mass on the other option's primitives), 10 cm for the recordings (objects spread over
