@@ -53,13 +53,16 @@ class Params(NamedTuple):
 class FitResult(NamedTuple):
     """What :meth:`HSMM.fit` returns; every restart is kept.
 
-    best: index of the selected restart (highest final log-likelihood).
+    best: index of the selected restart (highest final log-likelihood, or with
+        ``select="heldout"`` highest held-out predictive log-likelihood).
     log_likelihood: (R,) final total log-likelihood of each restart.
     history: R lists, mean log-likelihood per data point at each EM iteration.
     n_iter: (R,) iterations run; converged: (R,) bool; decreased: (R,) bool, True when the
         log-likelihood fell by more than rounding at some iteration (possible with eq. 19's
         regularisation or a re-seeded state, which make the M-step inexact).
     params: :class:`Params` of every restart, leading dimension R.
+    heldout: with ``select="heldout"``, the :class:`~torchhsmm.selection.HeldoutScores` of every
+        restart; None otherwise.
     """
 
     best: int
@@ -69,6 +72,7 @@ class FitResult(NamedTuple):
     converged: Tensor
     decreased: Tensor
     params: Params
+    heldout: Optional[object] = None
 
 
 class PackedDemos(NamedTuple):

@@ -18,6 +18,7 @@ from .duration import gaussian_log_durations, warn_if_outside_support
 from .em import FitResult, Params, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob
 from .init import INIT_METHODS, initial_labels
+from .selection import SELECT_METHODS, demo_folds, heldout_log_likelihood
 
 __all__ = ["HSMM"]
 
@@ -237,6 +238,13 @@ class HSMM(nn.Module):
                     raise ValueError(f"reg[{name!r}] must be a finite standard deviation >= 0; got {sigma}")
                 var[dims] = sigma ** 2
             return var
+        if isinstance(reg, Tensor) and reg.ndim == 1:
+            if reg.shape[0] != self.n_dims or not reg.is_floating_point():
+                raise ValueError(f"reg as a tensor must hold one σ per dimension, shape ({self.n_dims},) floats; "
+                                 f"got {reg.dtype} of shape {tuple(reg.shape)}")
+            if not (torch.isfinite(reg).all() and (reg >= 0).all()):
+                raise ValueError(f"reg must hold finite standard deviations >= 0; got {reg.tolist()}")
+            return reg.to(dtype) ** 2
         try:
             sigma = float(reg)
         except (TypeError, ValueError):
@@ -270,7 +278,7 @@ class HSMM(nn.Module):
     def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping] = 1e-3,
             max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
             procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True) -> FitResult:
+            verbose: bool = True, select: str = "likelihood", folds: Optional[int] = None) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
 
         Args:
@@ -279,15 +287,23 @@ class HSMM(nn.Module):
             n_restarts: initialisations run together as one batch.
             init: "kmeans", "bins" (left-to-right, equal time bins) or "random".
             reg: σ of the Tikhonov term Σ += σ² I (eq. 19), a standard deviation in data units:
-                one float for every dimension or a dict group → σ.
+                one float for every dimension, a dict group → σ, or a (n_dims,) tensor of σ per
+                dimension (e.g. σ_P and σ_v inside one [position, velocity] group).
             max_iter, tol: EM stops when the mean log-likelihood per point changes by at most
                 ``tol`` relative.
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
             min_duration_std: floor of the duration standard deviation, in steps.
             censored: the last segment of each demo is right-censored (cut by the recording).
             verbose: progress bar over EM iterations.
+            select: which restart the model keeps. "likelihood": the best training
+                log-likelihood. "heldout": the best held-out predictive log-likelihood, each
+                restart's initialisation refitted by EM on each fold's training demos and scored
+                on the fold's held-out demos (:mod:`torchhsmm.selection`); the model keeps the
+                all-demo fit of the winning initialisation. Costs about ``folds − 1`` more fits.
+            folds: with ``select="heldout"``: None for leave-one-demo-out, or an int k for k
+                contiguous folds over the demos.
 
-        Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the best.
+        Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the selected one.
         """
         demos = self._check_demos(demos)
         for name, value in (("n_restarts", n_restarts), ("max_iter", max_iter)):
@@ -297,6 +313,9 @@ class HSMM(nn.Module):
             raise ValueError(f"init must be one of {INIT_METHODS}; got {init!r}")
         if procedure not in PROCEDURES:
             raise ValueError(f"procedure must be one of {PROCEDURES}; got {procedure!r}")
+        if select not in SELECT_METHODS:
+            raise ValueError(f"select must be one of {SELECT_METHODS}; got {select!r}")
+        fold_sets = demo_folds(len(demos), folds) if select == "heldout" else None
         if not (isinstance(tol, (int, float)) and tol > 0):
             raise ValueError(f"tol must be a positive float; got {tol!r}")
         reg_var = self._reg_variance(reg)
@@ -309,6 +328,11 @@ class HSMM(nn.Module):
         start = params_from_labels(packed, labels, self.n_states, reg_var, self.block_mask(), min_duration_std)
         result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
                         procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose)
+        if fold_sets is not None:
+            scores = heldout_log_likelihood(demos, labels, self.n_states, self.max_duration, reg_var, self.block_mask(),
+                                            fold_sets, max_iter, tol, generator, procedure=procedure,
+                                            min_duration_std=min_duration_std, censored=censored)
+            result = result._replace(best=int(scores.total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))
         warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration)
         return result

@@ -4,7 +4,8 @@ After the HSMM is fitted on spatial data, each demonstration's Viterbi path cuts
 inside a segment the relative time φ runs from −1 (entering the state) to +1 (leaving it). Per
 state and per frame we then fit the joint Gaussian of ``[φ, ξ⁽ʲ⁾]`` (eq. 2): the frames stay
 block-diagonal among themselves while φ is correlated with every block. At run time each frame
-block is conditioned on φ (eq. 3-4) before the frames are combined (eq. 5-8).
+block is conditioned on φ (eq. 3-4) before the frames are combined (eq. 5-8). For a model with
+velocity blocks, ξ⁽ʲ⁾ is the frame's [position, velocity] (D = 2d) and the GMR gives both.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ __all__ = ["PhaseModel", "relative_time", "fit_phase", "gmr", "static_targets", 
 class PhaseModel(NamedTuple):
     """Per state and frame, the joint Gaussian of [φ, ξ⁽ʲ⁾] (eq. 2).
 
-    loc (K, P, 1 + d) with φ first; cov (K, P, 1 + d, 1 + d); counts (K,) data points per state.
+    loc (K, P, 1 + D) with φ first; cov (K, P, 1 + D, 1 + D); counts (K,) data points per state;
+    D = the model's ``frame_dim`` (d, or 2d = [position, velocity]).
     """
 
     loc: Tensor
@@ -50,20 +52,22 @@ def relative_time(path: Tensor) -> Tensor:
     return torch.where(run_len > 1, -1 + 2 * tau / (run_len - 1).clamp(min=1), torch.zeros_like(tau))
 
 
-def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float = 0.05) -> PhaseModel:
+def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float = 0.05,
+              reg_velocity: float = 0.05) -> PhaseModel:
     """Joint Gaussians of [φ, ξ⁽ʲ⁾] per state from the Viterbi segmentation of each demo.
 
     Args:
         model: a fitted :class:`~torchhsmm.sensorimotor.SensorimotorHSMM`.
         ys: the observation sequences it was fitted on, each (T_n, n).
-        reg: σ added to the spatial variances (eq. 19); reg_phase: σ added to the φ variance.
+        reg: σ added to the position variances (eq. 19); reg_phase: σ added to the φ variance;
+        reg_velocity: σ_v added to the velocity variances of a model with velocity blocks (eq. 19).
 
     A state that no Viterbi path visits keeps its spatial Gaussian with φ uncorrelated
     (φ ~ uniform on [−1, 1]: mean 0, variance 1/3).
     """
     if not ys:
         raise ValueError("ys is empty; expected the observation sequences of the demonstrations")
-    K, P, d = model.n_states, model.n_frames, model.motor_dim
+    K, P, d = model.n_states, model.n_frames, getattr(model, "frame_dim", model.motor_dim)
     dtype = model.hsmm.means.dtype
     phis, motor, states = [], [], []
     for i, y in enumerate(ys):
@@ -76,7 +80,8 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
     loc = torch.zeros(K, P, 1 + d, dtype=dtype)
     cov = torch.zeros(K, P, 1 + d, 1 + d, dtype=dtype)
     counts = torch.zeros(K, dtype=dtype)
-    reg_diag = torch.cat([torch.tensor([reg_phase ** 2], dtype=dtype), torch.full((d,), reg ** 2, dtype=dtype)])
+    sigma = [reg_phase] + [reg] * model.motor_dim + [reg_velocity] * (d - model.motor_dim)
+    reg_diag = torch.tensor(sigma, dtype=dtype) ** 2
     for k in range(K):
         sel = z == k
         counts[k] = sel.sum()
@@ -97,7 +102,7 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
 def gmr(phase: PhaseModel, states: Tensor, phi: Tensor):
     """Frame targets conditioned on the relative time (eq. 3-4), each frame block on its own.
 
-    Shapes: states (H,) int, phi (H,) → loc (H, P, d), cov (H, P, d, d).
+    Shapes: states (H,) int, phi (H,) → loc (H, P, D), cov (H, P, D, D).
     """
     K = phase.loc.shape[0]
     if not isinstance(states, Tensor) or states.ndim != 1 or states.is_floating_point():
@@ -117,7 +122,7 @@ def gmr(phase: PhaseModel, states: Tensor, phi: Tensor):
 def static_targets(model, states: Tensor):
     """Frame targets of the discrete states, without φ (the variant Fig. 13 compares against).
 
-    Shapes: states (H,) int → loc (H, P, d), cov (H, P, d, d).
+    Shapes: states (H,) int → loc (H, P, D), cov (H, P, D, D).
     """
     means, covs = model.frame_gaussians()
     return means[states], covs[states]

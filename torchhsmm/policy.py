@@ -8,7 +8,9 @@ Every replanning tick (the HSMM's time step, 100 Hz by default):
    probable state per step;
 3. φ per step, GMR in every frame (eq. 3-4), transform (eq. 5) and product over frames (eq. 6-8)
    give the targets ``{x̂_t, Σ̂_t}``;
-4. minimal-intervention LQT with ``Q_t = Σ̂_t⁻¹`` on the position (eq. 15-17) gives the gains.
+4. minimal-intervention LQT with ``Q_t = Σ̂_t⁻¹`` on the position (eq. 15-17) gives the gains;
+   for a model with velocity blocks the targets are full states [x̂^P, x̂^V] and Q_t the full-state
+   precision of the product of frames.
 
 A controller at a higher rate (500 Hz by default) applies the first step's feedback,
 ``u = K^P (x̂^P − x^P) + K^V (x̂^V − x^V)`` (eq. 16), to a plant: the :class:`PointMass` here, or
@@ -22,7 +24,7 @@ from typing import Callable, List, NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .frames import validate_frames
+from .frames import lift_frames, project, validate_frames
 from .gaussian import _cholesky, condition
 from .lqt import LQTSolver, double_integrator
 from .online import Filter
@@ -37,7 +39,8 @@ class Plan(NamedTuple):
     """One replanning tick.
 
     filtered (K,) p(z_t | y_0..t); probs (H, K) predicted; states (H,) argmax per step;
-    phi (H,); target (H, d) and target_cov (H, d, d) = x̂_t, Σ̂_t for t+1..t+H;
+    phi (H,); target (H, D) and target_cov (H, D, D) = x̂_t, Σ̂_t for t+1..t+H (D = d, or 2d =
+    [position, velocity] for a model with velocity blocks);
     K_P, K_V (H, d, d) gains of eq. 16; feedforward (H, d): u_t = k_t − K_t x_t;
     reference (d2,) = [x̂^P; x̂^V] of the first step in eq. 16 form;
     gain (d, 2d) = [K^P K^V] of the first step, contiguous for :meth:`ReplanningPolicy.control`
@@ -91,6 +94,8 @@ class ReplanningPolicy:
         self.model, self.phase, self.dt, self.horizon, self.mode = model, phase, dt, horizon, mode
         self.observe = observe
         d = model.motor_dim
+        D = getattr(model, "frame_dim", d)  # d, or 2d with velocity blocks
+        self._blocks = D // d
         self.dtype = model.hsmm.means.dtype
         predict_dims = model.sensory_dims or None
         dims = model.sensory_dims if observe == "sensory" and mode != "time-only" else None
@@ -100,9 +105,9 @@ class ReplanningPolicy:
         self.expected = model.hsmm.dur_mean.detach().clone()
         if phase is not None:
             K, P = model.n_states, model.n_frames
-            if tuple(phase.loc.shape) != (K, P, 1 + d) or tuple(phase.cov.shape) != (K, P, 1 + d, 1 + d):
+            if tuple(phase.loc.shape) != (K, P, 1 + D) or tuple(phase.cov.shape) != (K, P, 1 + D, 1 + D):
                 raise ValueError(f"phase has loc {tuple(phase.loc.shape)} and cov {tuple(phase.cov.shape)}; expected "
-                                 f"({K}, {P}, {1 + d}) and ({K}, {P}, {1 + d}, {1 + d}) for this model")
+                                 f"({K}, {P}, {1 + D}) and ({K}, {P}, {1 + D}, {1 + D}) for this model")
         # Per-tick work is kept to what changes between ticks; see _frame_targets and _check.
         with torch.no_grad():
             self._local = _local_targets(model, phase)
@@ -142,13 +147,14 @@ class ReplanningPolicy:
     def _frame_targets(self, A: Tensor, b: Tensor):
         """Per-state world targets for these frames (eq. 5-8), recomputed only when the frames change.
 
-        Returns m0, m1 (K, d), cov (K, d, d) and precision (K, d, d): the target of state k at
+        Returns m0, m1 (K, D), cov (K, D, D) and precision (K, D, D): the target of state k at
         relative time φ is N(m0_k + φ m1_k, cov_k) (the product mean is linear in the frame means,
         which are affine in φ; the covariances do not depend on φ).
         """
         if self._world_for is not None and torch.equal(A, self._world_for[0]) and torch.equal(b, self._world_for[1]):
             return self._world
-        self._world = _world_targets(*self._local, A, b)
+        # velocity blocks: every block rotated by A_j, only the position translated by b_j
+        self._world = _world_targets(*self._local, *lift_frames(A, b, self._blocks))
         self._world_for = (A.clone(), b.clone())
         return self._world
 
@@ -183,8 +189,11 @@ class ReplanningPolicy:
             step = self.filter._step(None)
         elif self.observe == "sensory":
             step = self.filter._step(s)
-        else:
+        elif self._blocks == 1:
             xi = torch.linalg.solve(A, (x - b).unsqueeze(-1)).reshape(-1)
+            step = self.filter._step(xi if s is None else torch.cat([xi, s]))
+        else:  # [ξ_P, ξ_V] per frame: velocities rotated, not translated
+            xi = project(torch.cat([x, v.to(dtype)]).unsqueeze(0), A, b, validate=False).reshape(-1)
             step = self.filter._step(xi if s is None else torch.cat([xi, s]))
         current = int(step.probs.argmax())
         self.elapsed = self.elapsed + 1 if current == self.current else 0
@@ -202,7 +211,7 @@ class ReplanningPolicy:
         precision = precision.index_select(0, states)
         # 4. gains (eq. 15-17) and the eq. 16 reference of the first step
         gains = self.solver.solve(target, precision, validate=False)
-        reference = _first_reference(gains, target[0])
+        reference = _first_reference(gains, target[0, : self.model.motor_dim])
         return Plan(step.probs, probs, states, phi, target, cov.index_select(0, states), gains.K_P, gains.K_V,
                     gains.k, reference, gains.K[0].contiguous())
 
@@ -218,7 +227,7 @@ class ReplanningPolicy:
 def _local_targets(model, phase: Optional[PhaseModel]):
     """Per state and frame, the target in the frame as an affine function of φ (eq. 3-4).
 
-    Returns intercept, slope (K, P, d) and cov (K, P, d, d): N(intercept + φ slope, cov), with
+    Returns intercept, slope (K, P, D) and cov (K, P, D, D): N(intercept + φ slope, cov), with
     slope Σ^Oφ Σ^φ⁻¹ and cov the conditional covariance of eq. 4 (independent of φ). Without a
     phase model: the static frame Gaussians of the states, slope 0.
     """
@@ -235,7 +244,8 @@ def _world_targets(intercept: Tensor, slope: Tensor, cov: Tensor, A: Tensor, b: 
 
     The world precision of frame j is (A_j Σ_j A_jᵀ)⁻¹ from its Cholesky factor; the product's
     mean is Λ⁻¹ Σ_j Λ_j μ_j, linear in the frame means, so intercept and slope are carried as two
-    right-hand sides. Returns m0, m1 (K, d), cov (K, d, d), precision (K, d, d).
+    right-hand sides. A and b act on the whole block (lifted for velocity blocks, see
+    :func:`~torchhsmm.frames.lift_frames`). Returns m0, m1 (K, D), cov (K, D, D), precision (K, D, D).
     """
     world_cov = A @ cov @ A.mT
     world_cov = 0.5 * (world_cov + world_cov.mT)
@@ -279,7 +289,7 @@ class Rollout(NamedTuple):
     """Record of a rollout: control ticks (N) and replanning ticks (M).
 
     t (N,) seconds; x, v, u, f_ext (N, d); plan_t (M,); filtered (M, K); states (M, H);
-    phi (M, H); targets (M, H, d); target_cov (M, H, d, d); K_P, K_V (M, d, d) first-step gains;
+    phi (M, H); targets (M, H, D); target_cov (M, H, D, D) (D = 2d with velocity blocks); K_P, K_V (M, d, d) first-step gains;
     reference (M, 2d) first-step eq. 16 reference; extra: plant-specific records (dict of lists).
     """
 

@@ -4,6 +4,11 @@ An observation is ``y_t = [ξ_t⁽¹⁾ … ξ_t⁽ᴾ⁾, ξ_t^S]``: the robot'
 frames (``ξ⁽ʲ⁾ = A_j⁻¹ (x − b_j)``) and the sensory data (e.g. the person's hand). Each state has one
 Gaussian block per frame and one for the sensory data, regularised per group (eq. 19). With
 ``sensory_dim=0`` the same class is the "only motor" HSMM of Table 1.
+
+With ``velocity=True`` (the paper's later experiments, Fig. 13-17) each frame block is
+``[ξ_P⁽ʲ⁾, ξ_V⁽ʲ⁾] = [A_j⁻¹ (x − b_j), A_j⁻¹ ẋ]``: velocities are rotated into the frame, not
+translated. Position and velocity share one covariance block per frame (they are correlated), and
+eq. 19 gives each its own σ (σ_P, σ_v) through a per-dimension regularisation.
 """
 
 from __future__ import annotations
@@ -29,22 +34,29 @@ class SensorimotorHSMM(nn.Module):
         motor_dim: d, dimension of the robot position (2 or 3).
         sensory_dim: dimension of the sensory data (0: the "only motor" model).
         max_duration: Dmax of the HSMM, in steps.
+        velocity: each frame block is [position, velocity] (module docstring); the demos' velocity
+            is their finite-difference derivative at the demos' ``dt``.
 
-    Dimension groups of the underlying :class:`HSMM`: ``"frame1" … "frameP"`` and ``"sensory"``.
+    Dimension groups of the underlying :class:`HSMM`: ``"frame1" … "frameP"`` (each of
+    :attr:`frame_dim` = d, or 2d with velocity: position first) and ``"sensory"``.
     """
 
     def __init__(self, n_states: int, n_frames: int, motor_dim: int, sensory_dim: int, max_duration: int,
-                 dtype=torch.float64):
+                 dtype=torch.float64, velocity: bool = False):
         super().__init__()
         for name, value, low in (("n_frames", n_frames, 1), ("motor_dim", motor_dim, 1), ("sensory_dim", sensory_dim, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{name} must be an int >= {low}; got {value!r}")
+        if not isinstance(velocity, bool):
+            raise TypeError(f"velocity must be a bool; got {type(velocity).__name__}")
         self.n_frames, self.motor_dim, self.sensory_dim = n_frames, motor_dim, sensory_dim
-        groups = {f"frame{j + 1}": list(range(j * motor_dim, (j + 1) * motor_dim)) for j in range(n_frames)}
+        self.velocity = velocity
+        D = self.frame_dim
+        groups = {f"frame{j + 1}": list(range(j * D, (j + 1) * D)) for j in range(n_frames)}
         if sensory_dim:
-            start = n_frames * motor_dim
+            start = n_frames * D
             groups["sensory"] = list(range(start, start + sensory_dim))
-        self.hsmm = HSMM(n_states, n_frames * motor_dim + sensory_dim, max_duration, groups=groups,
+        self.hsmm = HSMM(n_states, n_frames * D + sensory_dim, max_duration, groups=groups,
                          covariance="block", dtype=dtype)
 
     @property
@@ -52,32 +64,43 @@ class SensorimotorHSMM(nn.Module):
         return self.hsmm.n_states
 
     @property
+    def frame_dim(self) -> int:
+        """Size of one frame block: d, or 2d = [position, velocity] with ``velocity=True``."""
+        return self.motor_dim * (2 if self.velocity else 1)
+
+    @property
     def motor_dims(self) -> List[int]:
-        return list(range(self.n_frames * self.motor_dim))
+        return list(range(self.n_frames * self.frame_dim))
 
     @property
     def sensory_dims(self) -> List[int]:
         return self.hsmm.groups.get("sensory", [])
 
     def frame_gaussians(self):
-        """Per-state Gaussians of each frame block: means (K, P, d), covariances (K, P, d, d)."""
-        K, P, d = self.n_states, self.n_frames, self.motor_dim
+        """Per-state Gaussians of each frame block: means (K, P, D), covariances (K, P, D, D), D = :attr:`frame_dim`."""
+        K, P, d = self.n_states, self.n_frames, self.frame_dim
         cov = self.hsmm.covariances
         idx = torch.arange(P * d).view(P, d)
         means = self.hsmm.means[:, : P * d].reshape(K, P, d)
         covs = cov[:, idx[:, :, None], idx[:, None, :]]  # (K, P, d, d)
         return means, covs
 
-    def observations(self, x: Tensor, s: Optional[Tensor], A: Tensor, b: Tensor) -> Tensor:
+    def observations(self, x: Tensor, s: Optional[Tensor], A: Tensor, b: Tensor, dt: Optional[float] = None,
+                     v: Optional[Tensor] = None) -> Tensor:
         """Observation vectors of eq. 1 from world data.
 
         Shapes: x (..., T, d) robot positions; s (..., T, ds) sensory data (None when ds = 0);
         A (..., P, d, d), b (..., P, d) frames, constant over T, or (..., T, P, d, d) varying.
-        Returns y (..., T, P·d + ds).
+        With ``velocity=True``: the world velocities ``v`` (..., T, d), or ``dt`` (seconds per
+        step) to take them as the finite-difference derivative of x (central inside, one-sided
+        at the ends; needs T ≥ 2).
+        Returns y (..., T, P·D + ds), D = :attr:`frame_dim`.
         """
         if not isinstance(x, Tensor) or x.ndim < 2 or x.shape[-1] != self.motor_dim:
             raise ValueError(f"x has shape {tuple(getattr(x, 'shape', ()))}; expected (..., T, {self.motor_dim})")
         validate_frames(A, b)
+        if self.velocity:
+            x = torch.cat([x, self._velocity(x, dt, v)], -1)
         if A.shape[-3] != self.n_frames or A.shape[-1] != self.motor_dim:
             raise ValueError(f"A has shape {tuple(A.shape)}; expected (..., {self.n_frames}, {self.motor_dim}, "
                              f"{self.motor_dim}) for this model")
@@ -91,20 +114,49 @@ class SensorimotorHSMM(nn.Module):
             return torch.cat([xi, s.to(xi.dtype)], -1)
         return xi
 
+    def _velocity(self, x: Tensor, dt: Optional[float], v: Optional[Tensor]) -> Tensor:
+        if v is not None:
+            if not isinstance(v, Tensor) or v.shape != x.shape:
+                raise ValueError(f"v has shape {tuple(getattr(v, 'shape', ()))}; expected {tuple(x.shape)} like x")
+            return v.to(x.dtype)
+        if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and dt > 0):
+            raise ValueError(f"dt must be a positive float (seconds per step) to difference x for velocity=True; "
+                             f"got {dt!r}")
+        if x.shape[-2] < 2:
+            raise ValueError(f"x has {x.shape[-2]} time step(s); velocity=True needs at least 2 to difference")
+        return torch.gradient(x, spacing=float(dt), dim=-2)[0]
+
     def demo_observations(self, demos) -> List[Tensor]:
         """Unpadded observation sequences of a :class:`torchhsmm.datasets.Demos`."""
         out = []
         for n in range(demos.n_demos):
             demo = demos.demo(n)
-            out.append(self.observations(demo.x, demo.s if self.sensory_dim else None, demo.A, demo.b))
+            if self.velocity and demo.x.shape[0] < 2:
+                raise ValueError(f"demos: demo {n} has {demo.x.shape[0]} time step(s); velocity=True needs at "
+                                 "least 2 to difference")
+            out.append(self.observations(demo.x, demo.s if self.sensory_dim else None, demo.A, demo.b, dt=demos.dt))
         return out
 
-    def regularisation(self, motor: float, sensory: float = 0.0) -> Dict[str, float]:
-        """The per-group σ of eq. 19: ``motor`` for every frame block, ``sensory`` for the sensory one."""
-        reg = {f"frame{j + 1}": motor for j in range(self.n_frames)}
-        if self.sensory_dim:
-            reg["sensory"] = sensory
-        return reg
+    def regularisation(self, motor: float, sensory: float = 0.0, velocity: Optional[float] = None):
+        """The σ of eq. 19: ``motor`` (σ_P) for every frame block, ``sensory`` for the sensory one.
+
+        Position-only models get a dict group → σ. With ``velocity=True`` the model needs
+        ``velocity`` (σ_v, e.g. 0.05 m/s in the paper) and gets a (n_dims,) tensor of σ per
+        dimension, since position and velocity share a covariance block but not a σ.
+        """
+        if not self.velocity:
+            if velocity is not None:
+                raise ValueError("velocity (σ_v) was given but the model has no velocity blocks (velocity=False)")
+            reg = {f"frame{j + 1}": motor for j in range(self.n_frames)}
+            if self.sensory_dim:
+                reg["sensory"] = sensory
+            return reg
+        if velocity is None:
+            raise ValueError("velocity (σ_v of eq. 19, in m/s) is required for a model with velocity blocks")
+        d = self.motor_dim
+        block = [float(motor)] * d + [float(velocity)] * d
+        sigma = block * self.n_frames + [float(sensory)] * self.sensory_dim
+        return torch.tensor(sigma, dtype=self.hsmm.means.dtype)
 
     def fit(self, demos, reg: Union[float, Mapping[str, float]] = 0.01, **kwargs) -> FitResult:
         """Fit the HSMM by EM on the observations of ``demos`` (a ``Demos`` or a list of y tensors).
