@@ -7,7 +7,7 @@ import warnings
 import torch
 from torch import Tensor
 
-__all__ = ["gaussian_log_durations", "duration_moments", "warn_if_outside_support"]
+__all__ = ["gaussian_log_durations", "duration_moments", "censored_only", "warn_if_outside_support"]
 
 
 def gaussian_log_durations(mean: Tensor, std: Tensor, max_duration: int) -> Tensor:
@@ -44,15 +44,42 @@ def duration_moments(expected_durations: Tensor, min_std: float = 1.0):
     return mean, var.sqrt().clamp_min(min_std), total
 
 
-def warn_if_outside_support(mean: Tensor, std: Tensor, max_duration: int) -> None:
-    """Warn when a learned duration does not fit the fixed support (μ + 4σ > Dmax)."""
+def censored_only(expected_durations: Tensor, expected_transitions: Tensor) -> Tensor:
+    """States seen only censored: visited, but expected to end fewer than once inside the data.
+
+    A complete segment ends with a transition; a segment cut by the end of a recording does not.
+    A state whose segments are (almost) all cut, such as a waiting state that lasts until the
+    recording stops, has a duration bounded from below by the data and unidentified from above:
+    EM pushes its table to the long end of the support, which is what "at least this long" means
+    on 1..Dmax, not a sign that Dmax is too small.
+
+    Shapes: expected_durations (..., K, Dmax) and expected_transitions (..., K, K) summed over the
+    demos (:class:`~torchhsmm.messages.Posterior`); returns (..., K) bool.
+    """
+    total = expected_durations.sum(-1)
+    complete = expected_transitions.sum(-1)
+    return (total >= 0.5) & (complete < 0.5)
+
+
+def warn_if_outside_support(mean: Tensor, std: Tensor, max_duration: int, censored: Tensor | None = None) -> None:
+    """Warn when a learned duration does not fit the fixed support (μ + 4σ > Dmax).
+
+    States flagged in ``censored`` (K,) bool (:func:`censored_only`) are exempt: their data only
+    bound the duration from below, so a table reaching Dmax is their correct estimate.
+    """
     over = (mean + 4 * std) > max_duration
+    if censored is not None:
+        over = over & ~censored
     if over.any():
         idx = over.nonzero().flatten().tolist()[:5]
+        note = ""
+        if censored is not None and censored.any():
+            note = (f" (states {censored.nonzero().flatten().tolist()[:5]} are seen only censored, cut by the end of "
+                    "their recordings, and are not concerned)")
         warnings.warn(
             f"durations of states {idx} reach beyond max_duration = {max_duration} "
-            f"(mean + 4 std up to {float((mean + 4 * std).max()):.1f} steps); their tables are truncated. "
-            "Build the model with a larger max_duration.",
+            f"(mean + 4 std up to {float((mean + 4 * std)[over].max()):.1f} steps); their tables are truncated. "
+            f"Build the model with a larger max_duration{note}.",
             RuntimeWarning,
             stacklevel=3,
         )

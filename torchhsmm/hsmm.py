@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from . import messages
-from .duration import gaussian_log_durations, warn_if_outside_support
+from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
 from .em import FitResult, Params, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob
 from .init import INIT_METHODS, initial_labels
@@ -87,6 +87,7 @@ class HSMM(nn.Module):
         if covariance == "block" and not self.groups:
             raise ValueError("covariance='block' needs groups (dimension blocks); got groups=None")
         self.covariance = covariance
+        self.censored_only_states: List[int] = []  # set by fit (see there)
         K, n = n_states, n_dims
         eye = torch.eye(K, dtype=torch.bool)
         log_trans = torch.full((K, K), -math.log(K - 1) if K > 1 else 0.0, dtype=dtype).masked_fill(eye, float("-inf"))
@@ -304,6 +305,9 @@ class HSMM(nn.Module):
                 contiguous folds over the demos.
 
         Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the selected one.
+        Afterwards ``censored_only_states`` lists the states seen only censored (e.g. a waiting
+        state that lasts until each recording stops, :func:`~torchhsmm.duration.censored_only`):
+        their duration is bounded from below only, so their table reaching Dmax is not warned about.
         """
         demos = self._check_demos(demos)
         for name, value in (("n_restarts", n_restarts), ("max_iter", max_iter)):
@@ -334,5 +338,12 @@ class HSMM(nn.Module):
                                             min_duration_std=min_duration_std, censored=censored)
             result = result._replace(best=int(scores.total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))
-        warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration)
+        self.censored_only_states: List[int] = []
+        seen_cut = None
+        if censored:
+            with torch.no_grad():
+                post = self.posterior(packed.X[packed.index], packed.lengths)
+            seen_cut = censored_only(post.expected_durations.sum(0), post.expected_transitions.sum(0))
+            self.censored_only_states = seen_cut.nonzero().flatten().tolist()
+        warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration, censored=seen_cut)
         return result
