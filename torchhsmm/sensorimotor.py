@@ -127,7 +127,7 @@ class SensorimotorHSMM(nn.Module):
         return torch.gradient(x, spacing=float(dt), dim=-2)[0]
 
     def demo_observations(self, demos) -> List[Tensor]:
-        """Unpadded observation sequences of a :class:`torchhsmm.datasets.Demos`."""
+        """Unpadded observation sequences of a :class:`torchhsmm.data.Demos`."""
         out = []
         for n in range(demos.n_demos):
             demo = demos.demo(n)
