@@ -397,3 +397,43 @@ def test_moving_frames_are_validated_and_sliced_per_demo():
         validate_demos(demos._replace(A=A, b=b[:, :, 0]))
     with pytest.raises(ValueError, match=r"demos.A has shape \(3, 5, 2, 2, 2\); expected .*\(N, Tmax, P, d, d\)"):
         validate_demos(demos._replace(A=A[:, :5], b=b))
+
+
+# ---------------------------------------------------------------------------------------------
+# length_unit
+
+
+def test_npz_length_unit_gives_the_metre_demos_and_the_same_model(tmp_path):
+    """The same demos stored in m and in cm load as the same metre demos and fit the same model."""
+    from torchhsmm.sensorimotor import SensorimotorHSMM
+
+    demos = synthetic_dressing(2, 1, generator=gen(3)).demos
+    metre = load_demos_npz(save_demos_npz(tmp_path / "m.npz", demos))
+    with np.load(save_demos_npz(tmp_path / "cm.npz", demos, length_unit="cm")) as raw:
+        assert str(raw["length_unit"]) == "cm"
+        np.testing.assert_allclose(raw["x"], 100 * demos.x.numpy())
+    centi = load_demos_npz(tmp_path / "cm.npz")
+    for field in ("x", "s", "A", "b"):
+        torch.testing.assert_close(getattr(centi, field), getattr(metre, field), rtol=1e-12, atol=1e-14)
+    fits = []
+    for loaded in (metre, centi):
+        model = SensorimotorHSMM(4, 2, 2, 2, 800)
+        model.fit(loaded, reg=model.regularisation(0.01, 0.3), n_restarts=1, max_iter=5, init="bins", verbose=False)
+        fits.append(model.hsmm)
+    torch.testing.assert_close(fits[1].means, fits[0].means, rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(fits[1].dur_mean, fits[0].dur_mean, rtol=1e-8, atol=1e-8)
+
+
+def test_npz_centimetres_read_as_metres_warn_and_bad_unit_errors(tmp_path):
+    demos = synthetic_dressing(2, 0, generator=gen(4)).demos
+    scaled = demos._replace(x=demos.x * 100, s=demos.s * 100, b=demos.b * 100)  # cm numbers, no unit declared
+    path = save_demos_npz(tmp_path / "cm_as_m.npz", scaled)
+    with pytest.warns(UserWarning, match="length_unit"):
+        load_demos_npz(path)
+    with pytest.raises(ValueError, match="length_unit must be one of"):
+        save_demos_npz(tmp_path / "bad.npz", demos, length_unit="inch")
+    arrays = dict(np.load(path))
+    arrays["length_unit"] = np.array("km")
+    np.savez(tmp_path / "km.npz", **arrays)
+    with pytest.raises(ValueError, match="length_unit"):
+        load_demos_npz(tmp_path / "km.npz")

@@ -164,7 +164,8 @@ class SensorimotorHSMM(nn.Module):
         ``reg`` as in :meth:`HSMM.fit` (σ per group; see :meth:`regularisation`). Other keyword
         arguments go to :meth:`HSMM.fit`.
         """
-        ys = demos if isinstance(demos, (list, tuple)) else self.demo_observations(demos)
+        # a Demos is itself a (named) tuple: recognise it first
+        ys = self.demo_observations(demos) if hasattr(demos, "demo") else demos
         return self.hsmm.fit(ys, reg=reg, **kwargs)
 
     def sensory_log_emissions(self, s: Tensor) -> Tensor:

@@ -13,6 +13,11 @@ written by :func:`save_demos_npz` and read by :func:`load_demos_npz`, with these
 * ``labels`` (optional) -- (N,) strings (numpy unicode array, e.g. ``np.array(["dressing", ...])``).
 * ``dt`` (optional) -- scalar (shape ()) positive: seconds per step; 0.01 s (the paper's 100 Hz)
   when absent.
+* ``length_unit`` (optional) -- scalar string (shape ()), ``"m"``, ``"cm"`` or ``"mm"``: the unit of
+  the lengths ``x``, ``b`` and ``s`` (the sensory data are positions, e.g. the hand, in every task
+  here); ``"m"`` when absent. They are converted to metres on load, so that the metre settings of
+  the experiments (σ of eq. 19 in m, the LQT's weights) apply. Positions spanning more than
+  20 m after conversion get a warning that names ``length_unit`` (demos in cm read as metres).
 
 Other array names are rejected (a typo such as ``lenghts`` would otherwise go unnoticed). Every
 array is checked on load and an error names the file, the array, the shape that came and the one
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -39,21 +45,34 @@ __all__ = ["load_demos_npz", "save_demos_npz"]
 
 
 _NPZ_REQUIRED = ("x", "s", "lengths", "A", "b")
-_NPZ_OPTIONAL = ("labels", "dt")
+_NPZ_OPTIONAL = ("labels", "dt", "length_unit")
+LENGTH_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}  # metres per unit
+MAX_PLAUSIBLE_EXTENT_M = 20.0  # a demonstration spanning more than this is not in metres
 
 
-def save_demos_npz(path: str | os.PathLike, demos: Demos) -> Path:
+def _check_length_unit(unit) -> float:
+    if not isinstance(unit, str) or unit not in LENGTH_UNITS:
+        raise ValueError(f"length_unit must be one of {sorted(LENGTH_UNITS)}; got {unit!r}")
+    return LENGTH_UNITS[unit]
+
+
+def save_demos_npz(path: str | os.PathLike, demos: Demos, length_unit: str = "m") -> Path:
     """Write demos to a ``.npz`` file in the format of this module's docstring; returns the path.
 
     The file is written at exactly ``path`` (numpy would otherwise append ``.npz``); tensors are
-    stored in their dtype, labels as a numpy unicode array, dt as a float64 scalar.
+    stored in their dtype, labels as a numpy unicode array, dt as a float64 scalar. ``demos`` are
+    in metres; ``length_unit`` ("m", "cm" or "mm") is the unit the lengths x, b, s are written in.
 
     Shapes:
         demos.x: (N, Tmax, d); s: (N, Tmax, ds); lengths: (N,); A: (N, P, d, d); b: (N, P, d).
     """
     validate_demos(demos)
+    per_metre = 1.0 / _check_length_unit(length_unit)
     path = Path(path)
     arrays = {field: getattr(demos, field).detach().cpu().numpy() for field in _NPZ_REQUIRED}
+    for field in ("x", "s", "b"):
+        arrays[field] = arrays[field] * np.asarray(per_metre, dtype=arrays[field].dtype)
+    arrays["length_unit"] = np.array(length_unit)
     if demos.labels is not None:
         arrays["labels"] = np.array(demos.labels, dtype=str)
     arrays["dt"] = np.float64(demos.dt)
@@ -72,7 +91,8 @@ def load_demos_npz(
 
     ``dtype`` None gives float32 tensors x, s, A, b when the file's ``x`` is float32 and float64
     otherwise. ``dt`` is used when the file has no ``dt`` array (default 0.01 s); a file ``dt``
-    that differs from a given ``dt`` is an error. Errors name the file and the array, e.g.
+    that differs from a given ``dt`` is an error. Lengths are returned in metres (``length_unit``
+    of the file, "m" when absent); an extent over 20 m warns that the unit is probably not metres. Errors name the file and the array, e.g.
     ``FILE.npz: array 'A' has shape (4, 2, 3); expected (N, P, d, d) with N = 4, d = 2``.
 
     Shapes:
@@ -137,6 +157,27 @@ def load_demos_npz(
         if raw.shape != (N,):
             raise ValueError(f"{name('labels')} has shape {raw.shape}; expected (N,) with N = {N}")
         labels = [str(v) for v in raw]
+    unit = "m"
+    if "length_unit" in arrays:
+        raw = arrays["length_unit"]
+        if raw.shape != () or raw.dtype.kind != "U":
+            raise ValueError(f"{name('length_unit')} has shape {raw.shape} and dtype {raw.dtype}; expected a "
+                             f"string scalar, one of {sorted(LENGTH_UNITS)}")
+        unit = str(raw)
+        if unit not in LENGTH_UNITS:
+            raise ValueError(f"{name('length_unit')} = {unit!r}; expected one of {sorted(LENGTH_UNITS)}")
+    scale = LENGTH_UNITS[unit]
+    if scale != 1.0:
+        for field in ("x", "s", "b"):
+            tensors[field] = tensors[field] * scale
+    valid = torch.arange(tensors["x"].shape[1]) < lengths[:, None]
+    points = tensors["x"][valid]
+    extent = float((points.max(0).values - points.min(0).values).max()) if points.numel() else 0.0
+    if extent > MAX_PLAUSIBLE_EXTENT_M:
+        warnings.warn(f"{path}: positions x span {extent:.3g} m with length_unit = {unit!r}; a demonstration "
+                      f"over {MAX_PLAUSIBLE_EXTENT_M:g} m is implausible. If the file is in centimetres or "
+                      "millimetres, store length_unit = 'cm' or 'mm' in it (see torchhsmm.data.npz).",
+                      UserWarning, stacklevel=2)
     if "dt" in arrays:
         raw = arrays["dt"]
         if raw.shape != () or raw.dtype.kind not in "fiu":
