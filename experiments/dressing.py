@@ -7,12 +7,17 @@ waiting when it is not. Frames: the robot base (j = 1) and the hand (j = 2); sen
 hand position. Two models are learned from the same demonstrations:
 
 * only motor: the HSMM over the frame blocks alone, reproduced from durations and transitions
-  only ("time-only": p(ξ | t)). Without sensing it cannot choose an option, so, as Table 1
-  evaluates the dressing option, it learns from the dressing demonstrations only (in a waiting
-  situation it dresses anyway, and the table shows how far it moves);
+  only ("time-only": p(ξ | t)). Without sensing it cannot choose an option;
 * sensorimotor: the HSMM of eq. 1 with the sensory block, reproduced with the forward variable
   computed from the hand observation (eq. 13, Fig. 9), predicting with the sensory reading held
   constant. A third row filters on the robot's own position too (``observe="sensorimotor"``).
+
+Both rows always learn from the same demonstrations, under two protocols reported side by side:
+(i) ``all_demos``: all demos, dressing and waiting (the paper's setting; the only-motor model then
+mixes the options and cannot wait), (ii) ``dressing_only``: the dressing demos only (the option
+Table 1 scores). metrics.json keeps its top-level keys for protocol (i) and holds both under
+``protocols``. Leave-one-out leaves every demo of the pool out in turn, waiting demos included:
+a left-out dressing demo is scored by RMSE, a left-out waiting demo by how far the robot moves.
 
 Each dressing demonstration is reproduced in its own situation (hand position, frames, start)
 with the 100 Hz receding-horizon policy (relative-time GMR, minimal-intervention LQT) on a point
@@ -32,6 +37,7 @@ from pathlib import Path
 from typing import Dict, List, Optional
 
 import torch
+from torch import Tensor
 from tqdm.auto import tqdm
 
 from torchhsmm.data import Demos, load_demos_npz, load_pbdlib_test_wait
@@ -57,14 +63,25 @@ ROW_NAMES = {
 PAPER_TABLE1 = {"only_motor": ("1.37 ± 0.21", "1.51 ± 0.16"), "sensorimotor": ("1.26 ± 0.31", "1.48 ± 0.21")}
 
 
+DEFAULT_SELECT = "likelihood"  # measured: see README (Table 1) for what "heldout" gave
+DEFAULT_FOLDS = 4  # folds of the held-out selection (LOO inside LOO costs N - 1 fits per fit)
+PROTOCOLS = {
+    # name: (which demos both models learn from, description for the tables)
+    "all_demos": ("all", "both models learn from all demos, dressing and waiting (the only-motor model cannot wait)"),
+    "dressing_only": ("dressing", "both models learn from the dressing demos only"),
+}
+
+
 class Settings:
-    """Model and policy settings of one data set."""
+    """Model and policy settings of one data set (``select``, ``folds``: see :meth:`HSMM.fit`)."""
 
     def __init__(self, n_states: int, max_duration: int, reg_motor: float, reg_sensory: float, restarts: int,
-                 control_weight: float, horizon: int, init: str = "bins"):
+                 control_weight: float, horizon: int, init: str = "bins", select: str = "likelihood",
+                 folds: Optional[int] = None):
         self.n_states, self.max_duration, self.init = n_states, max_duration, init
         self.reg_motor, self.reg_sensory = reg_motor, reg_sensory
         self.restarts, self.control_weight, self.horizon = restarts, control_weight, horizon
+        self.select, self.folds = select, folds
 
 
 def duration_bound(demos: Demos) -> int:
@@ -72,24 +89,56 @@ def duration_bound(demos: Demos) -> int:
     return int(1.3 * int(demos.lengths.max())) + 10
 
 
-FIT_WARNINGS: List[str] = []  # what EM warned about (a waiting state's duration beyond Dmax, a re-seeded state)
+FIT_WARNINGS: List[str] = []  # what EM warned about: the run fails on these at the end (after writing its outputs)
 
 
 def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, seed: int):
     """Fit the HSMM (with or without the sensory block) and its relative-time model on ``train``.
 
-    EM's warnings are collected into ``FIT_WARNINGS`` and reported in metrics.json: a waiting
-    state is time-independent (a wide duration), so its table is often cut by Dmax, harmlessly.
+    Only the demos of ``train`` reach :meth:`HSMM.fit`, so a held-out restart selection nested in
+    a leave-one-out never sees the left-out demo. EM's warnings are collected into
+    ``FIT_WARNINGS``; :func:`main` fails on them once its outputs are written.
     """
     g = torch.Generator().manual_seed(seed)
     model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1] if sensory else 0,
                              cfg.max_duration, dtype=demos.x.dtype)
     ys = [model.demo_observations(demos)[n] for n in train]
-    _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
-                                    n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False)
+    result, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
+                                         n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False,
+                                         select=cfg.select, folds=min(cfg.folds, len(train)) if cfg.folds else None)
     FIT_WARNINGS.extend(notes)
     phase = fit_phase(model, ys, reg=cfg.reg_motor)
+    model.fit_result = result  # for the structure summary
     return model, phase
+
+
+def structure_summary(model, ys: List[Tensor], train: List[int]) -> dict:
+    """What EM chose: the restart, each demo's state sequence (runs), states only one demo uses, durations.
+
+    A small stand-in for :mod:`torchhsmm.structure` (built in parallel): per-demo branches and
+    broad durations are the overfitting the held-out selection is meant to avoid.
+    """
+    h = model.hsmm
+    res = getattr(model, "fit_result", None)
+    sequences, users = {}, {}
+    for n, y in zip(train, ys):
+        path = h.viterbi(y).path
+        change = torch.ones_like(path, dtype=torch.bool)
+        change[1:] = path[1:] != path[:-1]
+        runs = path[change].tolist()
+        sequences[str(n)] = runs
+        for k in set(runs):
+            users.setdefault(k, []).append(n)
+    return {
+        "restart": None if res is None else res.best,
+        "heldout_log_likelihood": None if res is None or res.heldout is None else res.heldout.total.tolist(),
+        "training_log_likelihood": None if res is None else res.log_likelihood.tolist(),
+        "state_sequences": sequences,
+        "single_demo_states": sorted(k for k, u in users.items() if len(u) == 1),
+        "duration_mean_steps": [round(float(v), 1) for v in h.dur_mean],
+        "duration_std_steps": [round(float(v), 1) for v in h.dur_std],
+        "censored_only_states": h.censored_only_states,
+    }
 
 
 def reproduce(model, phase, demos: Demos, n: int, mode: str, observe: str, cfg: Settings, n_ticks=None):
@@ -98,23 +147,31 @@ def reproduce(model, phase, demos: Demos, n: int, mode: str, observe: str, cfg: 
                       control_weight=cfg.control_weight, n_ticks=n_ticks)
 
 
-def evaluate(demos: Demos, cfg: Settings, seed: int, loo: Optional[List[int]] = None, label: str = "",
-             variants=VARIANTS) -> dict:
-    """Table 1 numbers for one data set: RMSE on the training set and by leave-one-out, waiting displacement."""
+def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos", loo: Optional[List[int]] = None,
+             label: str = "", variants=VARIANTS) -> dict:
+    """Table 1 numbers for one data set under one protocol (:data:`PROTOCOLS`).
+
+    Training set: every dressing demo reproduced by the models fitted on the protocol's pool;
+    every waiting situation scored by how far the robot moves. Leave-one-out: each demo of
+    ``loo`` (default: the whole pool, waiting demos included) left out in turn; a dressing demo is
+    scored by RMSE, a waiting one by the displacement. The leave-one-out fits are shared by the
+    rows that use the same model.
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {list(PROTOCOLS)}; got {protocol!r}")
     labels = demos.labels or ["dressing"] * demos.n_demos
     dressing = [n for n in range(demos.n_demos) if labels[n] == "dressing"]
     waiting = [n for n in range(demos.n_demos) if labels[n] == "waiting"]
     if not dressing:
         raise ValueError("the demonstrations contain no 'dressing' demo to reproduce (labels: "
                          f"{sorted(set(labels))})")
-    loo = dressing if loo is None else loo
-    everyone = list(range(demos.n_demos))
-    fitted = {}
+    pool = list(range(demos.n_demos)) if PROTOCOLS[protocol][0] == "all" else dressing
+    loo = pool if loo is None else loo
+    fitted, loo_fits = {}, {}
     results: Dict[str, dict] = {}
-    bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} fits and reproductions", leave=False)
+    bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: fits and reproductions", leave=False)
     for name, (sensory, mode, observe) in variants.items():
-        key = ("sm" if sensory else "mo")
-        pool = everyone if sensory else dressing
+        key = "sm" if sensory else "mo"
         if key not in fitted:
             fitted[key] = fit_variant(demos, pool, sensory, cfg, seed)
         model, phase = fitted[key]
@@ -127,28 +184,45 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, loo: Optional[List[int]] = 
                      for n in waiting]
         bar.update(1)
 
+        def fit(train, key=key, sensory=sensory):
+            cache = (key, tuple(train))
+            if cache not in loo_fits:
+                loo_fits[cache] = fit_variant(demos, train, sensory, cfg, seed)
+            return loo_fits[cache]
+
         def score(fitted_fold, n):
             x = reproduce(*fitted_fold, demos, n, mode, observe, cfg)[1]
-            return rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x)
+            if labels[n] == "waiting":
+                return ("waiting", waiting_displacement_cm(x))
+            return ("dressing", (rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x)))
 
-        scores = leave_one_out(pool, loo, lambda train: fit_variant(demos, train, sensory, cfg, seed), score,
-                               progress=lambda: bar.update(1))
-        test_err, test_path = [e for e, _ in scores], [p for _, p in scores]
+        scores = leave_one_out(pool, loo, fit, score, progress=lambda: bar.update(1))
+        test_err = [v[0] for kind, v in scores if kind == "dressing"]
+        test_path = [v[1] for kind, v in scores if kind == "dressing"]
+        test_wait = [v for kind, v in scores if kind == "waiting"]
         results[name] = {
-            "train": stats(train_err), "test": stats(test_err),
-            "path_train": stats(train_path), "path_test": stats(test_path),
+            "train": stats(train_err), "test": stats(test_err) if test_err else None,
+            "path_train": stats(train_path), "path_test": stats(test_path) if test_path else None,
             "train_per_demo": train_err, "test_per_demo": test_err,
             "waiting_displacement_cm": max(wait_disp) if wait_disp else None,
             "waiting_displacement_per_demo": wait_disp,
+            "waiting_displacement_loo_cm": max(test_wait) if test_wait else None,
+            "waiting_displacement_loo_per_demo": test_wait,
         }
     bar.close()
+    ys_of = lambda m: [m.demo_observations(demos)[n] for n in pool]
     return {
+        "protocol": protocol, "protocol_description": PROTOCOLS[protocol][1], "training_demos": pool,
         "rmse_cm": {k: {"train": v["train"], "test": v["test"]} for k, v in results.items()},
         "waiting_displacement_cm": {k: v["waiting_displacement_cm"] for k, v in results.items()},
+        "waiting_displacement_loo_cm": {k: v["waiting_displacement_loo_cm"] for k, v in results.items()},
         "path_error_cm": {k: {"train": v["path_train"], "test": v["path_test"]} for k, v in results.items()},
-        "per_demo": {k: {kk: v[kk] for kk in ("train_per_demo", "test_per_demo", "waiting_displacement_per_demo")}
+        "per_demo": {k: {kk: v[kk] for kk in ("train_per_demo", "test_per_demo", "waiting_displacement_per_demo",
+                                               "waiting_displacement_loo_per_demo")}
                      for k, v in results.items()},
+        "structure": {k: structure_summary(m, ys_of(m), pool) for k, (m, _) in fitted.items()},
         "n_states": cfg.n_states, "max_duration": cfg.max_duration, "n_restarts": cfg.restarts, "init": cfg.init,
+        "select": cfg.select, "folds": cfg.folds,
         "reg_motor_m": cfg.reg_motor, "reg_sensory_m": cfg.reg_sensory, "control_weight": cfg.control_weight,
         "dressing_demos": dressing, "waiting_demos": waiting, "leave_one_out_demos": loo, "dt": demos.dt,
         "models": fitted,
@@ -173,24 +247,27 @@ def timing_floor_cm(demos: Demos, task: DressingTask) -> dict:
     return stats(errs)
 
 
+def _cell(st) -> str:
+    return "–" if st is None else f"{st['mean']:.2f} ± {st['std']:.2f}"
+
+
 def table(res: dict, paper: bool) -> str:
-    """Table 1 layout (time-aligned RMSE), the waiting displacement and the timing-free path error."""
+    """Table 1 layout (time-aligned RMSE) under one protocol, the waiting displacement and the path error."""
     rows = []
     for name in res["rmse_cm"]:
         r, pth = res["rmse_cm"][name], res["path_error_cm"][name]
-        w = res["waiting_displacement_cm"][name]
-        row = [ROW_NAMES[name], f"{r['train']['mean']:.2f} ± {r['train']['std']:.2f}",
-               f"{r['test']['mean']:.2f} ± {r['test']['std']:.2f}"]
+        w, wl = res["waiting_displacement_cm"][name], res["waiting_displacement_loo_cm"][name]
+        row = [ROW_NAMES[name], _cell(r["train"]), _cell(r["test"])]
         if paper:
             row += list(PAPER_TABLE1.get(name, ("–", "–")))
-        row += ["–" if w is None else f"{w:.1f}",
-                f"{pth['train']['mean']:.2f} / {pth['test']['mean']:.2f}"]
+        row += ["–" if w is None else f"{w:.1f}", "–" if wl is None else f"{wl:.1f}",
+                f"{pth['train']['mean']:.2f} / " + ("–" if pth["test"] is None else f"{pth['test']['mean']:.2f}")]
         rows.append(row)
     header = ["RMSE [cm]", "training set", "testing set (leave-one-out)"]
     if paper:
         header += ["paper: training", "paper: testing"]
-    header += ["waiting: largest displacement [cm]", "path error [cm] train / test"]
-    return markdown_table(header, rows)
+    header += ["waiting: largest displacement [cm] train", "leave-one-out", "path error [cm] train / test"]
+    return f"Protocol: {res['protocol_description']}; restarts chosen by {res['select']!r}.\n\n" + markdown_table(header, rows)
 
 
 def synthetic_task(quick: bool) -> DressingTask:
@@ -199,9 +276,23 @@ def synthetic_task(quick: bool) -> DressingTask:
                         hold_s=(0.08, 0.12))
 
 
+def fail_on_notes(notes: List[str]) -> None:
+    """An experiment run stops on an EM warning instead of turning it into text (after writing its outputs)."""
+    if notes:
+        raise RuntimeError(f"EM warned {len(notes)} time(s) during the run, e.g.: {notes[0]} "
+                           "(all of them are in metrics.json under fit_warnings)")
+
+
+def _headline(res: dict) -> dict:
+    """The keys metrics.json has always had (rmse_cm, waiting_displacement_cm, ...) from one protocol."""
+    return {k: v for k, v in res.items() if k != "models"}
+
+
 def main(argv=None) -> dict:
     p = parser(__doc__.splitlines()[0], NAME)
     p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.data.npz)")
+    p.add_argument("--select", choices=("likelihood", "heldout"), default=DEFAULT_SELECT,
+                   help=f"how EM's restarts are chosen (HSMM.fit select=; default {DEFAULT_SELECT})")
     args = p.parse_args(argv)
     t0 = time.time()
     FIT_WARNINGS.clear()
@@ -215,21 +306,34 @@ def main(argv=None) -> dict:
         data = synthetic_dressing(3 if quick else 5, 2 if quick else 3, task=synthetic_task(quick), generator=g)
         demos = data.demos
         source = "synthetic"
+    folds = 3 if quick else DEFAULT_FOLDS
     cfg = Settings(n_states=10, max_duration=duration_bound(demos), reg_motor=0.01, reg_sensory=0.3,
-                   restarts=3 if quick else 10, control_weight=1e-3, horizon=100)
+                   restarts=3 if quick else 10, control_weight=1e-3, horizon=100, select=args.select, folds=folds)
     print(f"data: {source}, {demos.n_demos} demonstrations ({', '.join(demos.labels or [])}), dt = {demos.dt} s")
-    res = evaluate(demos, cfg, args.seed, loo=None, label="synthetic" if args.demos is None else "npz")
-    models = res.pop("models")
-    text = table(res, paper=args.demos is None)
+    title = "synthetic dressing" if args.demos is None else source
+    # quick: one protocol, leave out one dressing and one waiting demo
+    protocols = ["all_demos"] if quick else list(PROTOCOLS)
+    labels = demos.labels or ["dressing"] * demos.n_demos
+    quick_loo = [labels.index("dressing")] + ([labels.index("waiting")] if "waiting" in labels else [])
+    by_protocol, texts, models = {}, [], None
+    for protocol in protocols:
+        res = evaluate(demos, cfg, args.seed, protocol=protocol, loo=quick_loo if quick else None,
+                       label="synthetic" if args.demos is None else "npz")
+        fitted = res.pop("models")
+        models = fitted if protocol == "all_demos" else models
+        by_protocol[protocol] = res
+        texts.append(table(res, paper=args.demos is None))
+    text = "\n\n".join(texts)
+    metrics = {**_headline(by_protocol["all_demos"]), "protocols": by_protocol}
     if args.demos is None:
-        res["timing_floor_rmse_cm"] = timing_floor_cm(demos, synthetic_task(quick))
-        floor = res["timing_floor_rmse_cm"]
+        metrics["timing_floor_rmse_cm"] = timing_floor_cm(demos, synthetic_task(quick))
+        floor = metrics["timing_floor_rmse_cm"]
         text += (f"\n\nTiming floor: the noise-free path at the mean pace scores {floor['mean']:.2f} ± "
                  f"{floor['std']:.2f} cm RMSE against the dressing demos (their own timing varies).")
-    print("\nTable 1 — " + ("synthetic dressing" if args.demos is None else source))
+    print("\nTable 1 — " + title)
     print(text)
-    metrics = {**res, "seed": args.seed, "data": source}
-    sections = [("synthetic dressing" if args.demos is None else source, text)]
+    metrics.update({"seed": args.seed, "data": source})
+    sections = [(title, text)]
     args.out.mkdir(parents=True, exist_ok=True)
     _figures(demos, models, cfg, args.out)
 
@@ -244,8 +348,10 @@ def main(argv=None) -> dict:
         else:
             rec = load_pbdlib_test_wait(root)
             rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
-                               restarts=3 if quick else 10, control_weight=1e-3, horizon=40)
-            rec_res = evaluate(rec, rec_cfg, args.seed, loo=[0, 1] if quick else None, label="pbdlib")
+                               restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
+                               folds=folds)
+            rec_res = evaluate(rec, rec_cfg, args.seed, protocol="all_demos", loo=[0, 4] if quick else None,
+                               label="pbdlib")
             rec_models = rec_res.pop("models")
             rec_text = table(rec_res, paper=False)
             print("\nTable 1 layout — recorded pbdlib demos HMR/test_wait (0-3 reach, 4-7 wait)")
@@ -255,12 +361,11 @@ def main(argv=None) -> dict:
             _reproduction_figure(rec, rec_models["sm"], rec_cfg, [0, 4], args.out / "pbdlib_reproduction.png",
                                  title="pbdlib HMR/test_wait")
     metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
-    if FIT_WARNINGS:
-        print(f"\nEM warned {len(FIT_WARNINGS)} time(s), e.g.: {FIT_WARNINGS[0]}")
     metrics["seconds"] = time.time() - t0
     write_outputs(args.out, metrics, "\n\n".join(f"## {t}\n\n{s}" for t, s in sections),
                   "Dressing: RMSE between demonstrations and reproductions (Table 1)")
     print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")
+    fail_on_notes(FIT_WARNINGS)
     return metrics
 
 
