@@ -105,7 +105,8 @@ def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, se
     ys = [model.demo_observations(demos)[n] for n in train]
     result, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
                                          n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False,
-                                         select=cfg.select, folds=min(cfg.folds, len(train)) if cfg.folds else None)
+                                         select=cfg.select if len(train) > 1 else "likelihood",  # one demo: nothing to hold out
+                                         folds=min(cfg.folds, len(train)) if cfg.folds else None)
     FIT_WARNINGS.extend(notes)
     phase = fit_phase(model, ys, reg=cfg.reg_motor)
     model.fit_result = result  # for the structure summary

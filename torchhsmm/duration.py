@@ -64,8 +64,10 @@ def censored_only(expected_durations: Tensor, expected_transitions: Tensor) -> T
 def warn_if_outside_support(mean: Tensor, std: Tensor, max_duration: int, censored: Tensor | None = None) -> None:
     """Warn when a learned duration does not fit the fixed support (μ + 4σ > Dmax).
 
-    States flagged in ``censored`` (K,) bool (:func:`censored_only`) are exempt: their data only
-    bound the duration from below, so a table reaching Dmax is their correct estimate.
+    States flagged in ``censored`` (K,) bool are exempt: those seen only censored
+    (:func:`censored_only`), whose data bound the duration from below only, and those whose long
+    tail comes from segments cut by the end of a recording while every recording fits in 1..Dmax
+    (a larger Dmax would not change what the data say; see :meth:`HSMM.fit`).
     """
     over = (mean + 4 * std) > max_duration
     if censored is not None:
@@ -74,8 +76,8 @@ def warn_if_outside_support(mean: Tensor, std: Tensor, max_duration: int, censor
         idx = over.nonzero().flatten().tolist()[:5]
         note = ""
         if censored is not None and censored.any():
-            note = (f" (states {censored.nonzero().flatten().tolist()[:5]} are seen only censored, cut by the end of "
-                    "their recordings, and are not concerned)")
+            note = (f" (states {censored.nonzero().flatten().tolist()[:5]} are not concerned: their long durations "
+                    "come from segments cut by the end of a recording)")
         warnings.warn(
             f"durations of states {idx} reach beyond max_duration = {max_duration} "
             f"(mean + 4 std up to {float((mean + 4 * std)[over].max()):.1f} steps); their tables are truncated. "

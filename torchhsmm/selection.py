@@ -116,7 +116,8 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
             start = params_from_labels(packed, fold_labels, n_states, reg_var, block_mask, min_duration_std)
             fitted = run_em(packed, start, max_duration, reg_var, block_mask, max_iter, tol, generator,
                             procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=False)
-        per_demo[:, held] = _predictive_log_prob(fitted.params, [demos[n] for n in held], max_duration, censored)
+        ll = _predictive_log_prob(fitted.params, [demos[n] for n in held], max_duration, censored)
+        per_demo[:, held] = torch.nan_to_num(ll, nan=float("-inf"))  # a demo the fold fit cannot explain at all
     total = per_demo.sum(-1)
     n_points = sum(lengths[n] for fold in folds for n in fold)
     return HeldoutScores(total, per_demo, total / n_points, folds)
