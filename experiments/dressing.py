@@ -63,8 +63,11 @@ ROW_NAMES = {
 PAPER_TABLE1 = {"only_motor": ("1.37 ± 0.21", "1.51 ± 0.16"), "sensorimotor": ("1.26 ± 0.31", "1.48 ± 0.21")}
 
 
-DEFAULT_SELECT = "likelihood"  # measured: see README (Table 1) for what "heldout" gave
-DEFAULT_FOLDS = 4  # folds of the held-out selection (LOO inside LOO costs N - 1 fits per fit)
+# Restart selection of the main job. Measured on the synthetic data (sensorimotor, leave-one-out of
+# dressing demo 0): "likelihood" 7.21 cm, "heldout" with 4 folds 10.06 cm (its full-data fit chose
+# the same restart), at four times the fitting cost; so the default stays "likelihood".
+DEFAULT_SELECT = "likelihood"
+DEFAULT_FOLDS = 4  # folds of the held-out selection (leave-one-out inside leave-one-out costs N - 1 fits per fit)
 PROTOCOLS = {
     # name: (which demos both models learn from, description for the tables)
     "all_demos": ("all", "both models learn from all demos, dressing and waiting (the only-motor model cannot wait)"),
