@@ -61,27 +61,30 @@ def censored_only(expected_durations: Tensor, expected_transitions: Tensor) -> T
     return (total >= 0.5) & (complete < 0.5)
 
 
-def warn_if_outside_support(mean: Tensor, std: Tensor, max_duration: int, censored: Tensor | None = None) -> None:
-    """Warn when a learned duration does not fit the fixed support (μ + 4σ > Dmax).
+def warn_if_outside_support(mean: Tensor, std: Tensor, max_duration: int, censored: Tensor | None = None,
+                            longest: int | None = None) -> None:
+    """Warn when a learned duration does not fit the fixed support (μ + 4σ > Dmax) and that matters.
 
-    States flagged in ``censored`` (K,) bool are exempt: those seen only censored
-    (:func:`censored_only`), whose data bound the duration from below only, and those whose long
-    tail comes from segments cut by the end of a recording while every recording fits in 1..Dmax
-    (a larger Dmax would not change what the data say; see :meth:`HSMM.fit`).
+    It matters when the data may hold segments longer than Dmax: ``longest`` (the longest
+    recording, in steps) above Dmax, or unknown. When every recording fits in 1..Dmax, every
+    segment the data can show fits too; the truncation only removes durations never observed
+    (e.g. the far tail of a bimodal duration), and a larger Dmax would not change what the data
+    say. States flagged in ``censored`` (K,) bool (:func:`censored_only`) are exempt: their data
+    bound the duration from below only, so a table reaching Dmax is their correct estimate.
     """
+    if longest is not None and longest <= max_duration:
+        return
     over = (mean + 4 * std) > max_duration
     if censored is not None:
         over = over & ~censored
     if over.any():
         idx = over.nonzero().flatten().tolist()[:5]
-        note = ""
-        if censored is not None and censored.any():
-            note = (f" (states {censored.nonzero().flatten().tolist()[:5]} are not concerned: their long durations "
-                    "come from segments cut by the end of a recording)")
+        seen = "" if longest is None else f"; the longest recording has {longest} steps"
         warnings.warn(
             f"durations of states {idx} reach beyond max_duration = {max_duration} "
-            f"(mean + 4 std up to {float((mean + 4 * std)[over].max()):.1f} steps); their tables are truncated. "
-            f"Build the model with a larger max_duration{note}.",
+            f"(mean + 4 std up to {float((mean + 4 * std)[over].max()):.1f} steps{seen}); their tables are truncated "
+            "and segments longer than max_duration cannot be represented. Build the model with a larger "
+            "max_duration.",
             RuntimeWarning,
             stacklevel=3,
         )

@@ -308,6 +308,8 @@ class HSMM(nn.Module):
         Afterwards ``censored_only_states`` lists the states seen only censored (e.g. a waiting
         state that lasts until each recording stops, :func:`~torchhsmm.duration.censored_only`):
         their duration is bounded from below only, so their table reaching Dmax is not warned about.
+        A duration reaching beyond Dmax is warned about only when a recording is longer than Dmax
+        (otherwise every segment the data can show fits in 1..Dmax).
         """
         demos = self._check_demos(demos)
         for name, value in (("n_restarts", n_restarts), ("max_iter", max_iter)):
@@ -343,12 +345,8 @@ class HSMM(nn.Module):
         if censored:
             with torch.no_grad():
                 post = self.posterior(packed.X[packed.index], packed.lengths)
-            durations, transitions = post.expected_durations.sum(0), post.expected_transitions.sum(0)
-            only_cut = censored_only(durations, transitions)
-            self.censored_only_states = only_cut.nonzero().flatten().tolist()
-            # a state also seen cut by a recording, when every recording fits in 1..Dmax: its spread
-            # beyond Dmax comes from the cut segments, and a larger Dmax changes nothing the data say
-            some_cut = durations.sum(-1) - transitions.sum(-1) >= 0.5
-            seen_cut = only_cut | (some_cut & (int(packed.lengths.max()) <= self.max_duration))
-        warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration, censored=seen_cut)
+            seen_cut = censored_only(post.expected_durations.sum(0), post.expected_transitions.sum(0))
+            self.censored_only_states = seen_cut.nonzero().flatten().tolist()
+        warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration, censored=seen_cut,
+                                longest=int(packed.lengths.max()))
         return result
