@@ -56,7 +56,8 @@ class Params(NamedTuple):
 class FitResult(NamedTuple):
     """What :meth:`HSMM.fit` returns; every restart is kept.
 
-    best: index of the selected restart (highest final log-likelihood).
+    best: index of the selected restart (highest final log-likelihood, or with
+        ``select="heldout"`` highest held-out predictive log-likelihood).
     log_likelihood: (R,) final total log-likelihood of each restart.
     history: R lists, mean log-likelihood per data point at each EM iteration.
     n_iter: (R,) iterations run; converged: (R,) bool; decreased: (R,) bool, True when the
@@ -65,6 +66,8 @@ class FitResult(NamedTuple):
     params: :class:`Params` of every restart, leading dimension R.
     log_prior: (R,) final log-prior of each restart under MAP-EM (``fit(prior=...)``), else None;
         then ``best`` maximises log-likelihood + log-prior and ``history`` holds that objective.
+    heldout: with ``select="heldout"``, the :class:`~torchhsmm.selection.HeldoutScores` of every
+        restart; None otherwise.
     """
 
     best: int
@@ -75,6 +78,7 @@ class FitResult(NamedTuple):
     decreased: Tensor
     params: Params
     log_prior: Optional[Tensor] = None
+    heldout: Optional[object] = None
 
 
 class PackedDemos(NamedTuple):

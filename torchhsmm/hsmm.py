@@ -14,10 +14,11 @@ import torch
 from torch import Tensor, nn
 
 from . import messages
-from .duration import gaussian_log_durations, warn_if_outside_support
+from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
 from .em import FitResult, Params, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob
 from .init import INIT_METHODS, initial_labels
+from .selection import SELECT_METHODS, demo_folds, heldout_log_likelihood
 
 __all__ = ["HSMM"]
 
@@ -86,6 +87,7 @@ class HSMM(nn.Module):
         if covariance == "block" and not self.groups:
             raise ValueError("covariance='block' needs groups (dimension blocks); got groups=None")
         self.covariance = covariance
+        self.censored_only_states: List[int] = []  # set by fit (see there)
         K, n = n_states, n_dims
         eye = torch.eye(K, dtype=torch.bool)
         log_trans = torch.full((K, K), -math.log(K - 1) if K > 1 else 0.0, dtype=dtype).masked_fill(eye, float("-inf"))
@@ -237,6 +239,13 @@ class HSMM(nn.Module):
                     raise ValueError(f"reg[{name!r}] must be a finite standard deviation >= 0; got {sigma}")
                 var[dims] = sigma ** 2
             return var
+        if isinstance(reg, Tensor) and reg.ndim == 1:
+            if reg.shape[0] != self.n_dims or not reg.is_floating_point():
+                raise ValueError(f"reg as a tensor must hold one σ per dimension, shape ({self.n_dims},) floats; "
+                                 f"got {reg.dtype} of shape {tuple(reg.shape)}")
+            if not (torch.isfinite(reg).all() and (reg >= 0).all()):
+                raise ValueError(f"reg must hold finite standard deviations >= 0; got {reg.tolist()}")
+            return reg.to(dtype) ** 2
         try:
             sigma = float(reg)
         except (TypeError, ValueError):
@@ -270,7 +279,7 @@ class HSMM(nn.Module):
     def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
             max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
             procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True, prior=None) -> FitResult:
+            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
 
         Args:
@@ -279,8 +288,9 @@ class HSMM(nn.Module):
             n_restarts: initialisations run together as one batch.
             init: "kmeans", "bins" (left-to-right, equal time bins) or "random".
             reg: σ of the Tikhonov term Σ += σ² I (eq. 19), a standard deviation in data units:
-                one float for every dimension or a dict group → σ; 1e-3 when neither ``reg`` nor
-                ``prior`` is given.
+                one float for every dimension, a dict group → σ, or a (n_dims,) tensor of σ per
+                dimension (e.g. σ_P and σ_v inside one [position, velocity] group); 1e-3 when
+                neither ``reg`` nor ``prior`` is given.
             max_iter, tol: EM stops when the mean log-likelihood per point changes by at most
                 ``tol`` relative.
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
@@ -290,8 +300,20 @@ class HSMM(nn.Module):
             prior: a :class:`torchhsmm.bayes.HSMMPrior` in place of ``reg``: MAP-EM with conjugate
                 priors (the objective in ``history`` is log-likelihood + log-prior per point; no
                 state is re-seeded and ``min_duration_std`` is replaced by the duration prior).
+            select: which restart the model keeps. "likelihood": the best training
+                log-likelihood. "heldout": the best held-out predictive log-likelihood, each
+                restart's initialisation refitted by EM on each fold's training demos and scored
+                on the fold's held-out demos (:mod:`torchhsmm.selection`); the model keeps the
+                all-demo fit of the winning initialisation. Costs about ``folds − 1`` more fits.
+            folds: with ``select="heldout"``: None for leave-one-demo-out, or an int k for k
+                contiguous folds over the demos.
 
-        Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the best.
+        Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the selected one.
+        Afterwards ``censored_only_states`` lists the states seen only censored (e.g. a waiting
+        state that lasts until each recording stops, :func:`~torchhsmm.duration.censored_only`):
+        their duration is bounded from below only, so their table reaching Dmax is not warned about.
+        A duration reaching beyond Dmax is warned about only when a recording is longer than Dmax
+        (otherwise every segment the data can show fits in 1..Dmax).
         """
         demos = self._check_demos(demos)
         for name, value in (("n_restarts", n_restarts), ("max_iter", max_iter)):
@@ -301,6 +323,9 @@ class HSMM(nn.Module):
             raise ValueError(f"init must be one of {INIT_METHODS}; got {init!r}")
         if procedure not in PROCEDURES:
             raise ValueError(f"procedure must be one of {PROCEDURES}; got {procedure!r}")
+        if select not in SELECT_METHODS:
+            raise ValueError(f"select must be one of {SELECT_METHODS}; got {select!r}")
+        fold_sets = demo_folds(len(demos), folds) if select == "heldout" else None
         if not (isinstance(tol, (int, float)) and tol > 0):
             raise ValueError(f"tol must be a positive float; got {tol!r}")
         if prior is not None:
@@ -329,6 +354,19 @@ class HSMM(nn.Module):
         result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
                         procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose,
                         prior=prior)
+        if fold_sets is not None:
+            scores = heldout_log_likelihood(demos, labels, self.n_states, self.max_duration, reg_var, self.block_mask(),
+                                            fold_sets, max_iter, tol, generator, procedure=procedure,
+                                            min_duration_std=min_duration_std, censored=censored, prior=prior)
+            result = result._replace(best=int(scores.total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))
-        warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration)
+        self.censored_only_states: List[int] = []
+        seen_cut = None
+        if censored:
+            with torch.no_grad():
+                post = self.posterior(packed.X[packed.index], packed.lengths)
+            seen_cut = censored_only(post.expected_durations.sum(0), post.expected_transitions.sum(0))
+            self.censored_only_states = seen_cut.nonzero().flatten().tolist()
+        warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration, censored=seen_cut,
+                                longest=int(packed.lengths.max()))
         return result
