@@ -67,7 +67,7 @@ VARIANTS = {
 }
 MEASURES = ("rmse_cm", "velocity_rmse", "velocity_peak", "jerk", "stiffness")
 PEAK_WINDOW_S = 0.25
-R_SWEEP = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
+R_SWEEP = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
 R_SWEEP_QUICK = (1e-3, 1e-1)
 
 
@@ -306,7 +306,8 @@ def load_hmmr_plot(root: Path, scale: float = 0.01, dt: float = 0.05) -> Demos:
 def figure(demos: Demos, rollouts: Dict[str, object], n: int, cfg: Settings, axes_idx, names, path: Path,
            title: str) -> None:
     """Fig. 13 layout: per variant, the two position profiles and the velocity of the second coordinate,
-    with the retrieved targets (first planned step, ±2σ) and the demonstrations (grey)."""
+    with the retrieved targets (first planned step, ±2σ) and the demonstrations (grey); a fourth
+    column shows the path in the plane of the two coordinates (Fig. 2)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -314,7 +315,7 @@ def figure(demos: Demos, rollouts: Dict[str, object], n: int, cfg: Settings, axe
 
     i, j = axes_idx
     d = demos.dim
-    fig, axes = plt.subplots(len(VARIANTS), 3, figsize=(14, 3.2 * len(VARIANTS)), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(len(VARIANTS), 4, figsize=(18, 3.2 * len(VARIANTS)), squeeze=False)
     for row, (v, (desc, _, _)) in enumerate(VARIANTS.items()):
         out = rollouts[v]
         t_plan = out.plan_t.numpy()
@@ -341,9 +342,19 @@ def figure(demos: Demos, rollouts: Dict[str, object], n: int, cfg: Settings, axe
             ax.set_ylabel(f"{name}{'' if what == 'position' else ' velocity'} [{unit}]")
             if row == 0:
                 ax.set_title(f"{name} {what}")
+        ax = axes[row, 3]
+        for m in range(demos.n_demos):
+            demo = demos.demo(m)
+            ax.plot(demo.x[:, i], demo.x[:, j], color="0.75", lw=0.8)
+        ax.plot(target[:, i].numpy(), target[:, j].numpy(), color="tab:orange", lw=1.2)
+        ax.plot(out.x[:, i].numpy(), out.x[:, j].numpy(), color="tab:blue", lw=1.5)
+        ax.set(xlabel=f"{names[0]} [m]", ylabel=f"{names[1]} [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        if row == 0:
+            ax.set_title("path")
         axes[row, 0].annotate(f"({v}) {desc}", (0.02, 0.9), xycoords="axes fraction", fontsize=9,
                               fontweight="bold")
-    for ax in axes[-1]:
+    for ax in axes[-1, :3]:
         ax.set_xlabel("t [s]")
     axes[0, 2].legend(fontsize=7, loc="best")
     fig.suptitle(f"{title}: demo {n} reproduced from durations and transitions only, R = {cfg.control_weight:g} "

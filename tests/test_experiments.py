@@ -12,7 +12,9 @@ EXPERIMENTS = ["hsmm_recovery", "dressing", "baxter_dressing"]
 def test_every_script_is_listed():
     folder = Path(__file__).resolve().parents[1] / "experiments"
     scripts = sorted(p.stem for p in folder.glob("*.py") if not p.stem.startswith("_"))
-    assert scripts == sorted(EXPERIMENTS), "add new experiment scripts to EXPERIMENTS"
+    # an experiment with its own tests/test_<name>_experiment.py runs its --quick smoke test there
+    own = {p.stem[len("test_"):-len("_experiment")] for p in Path(__file__).parent.glob("test_*_experiment.py")}
+    assert scripts == sorted(set(EXPERIMENTS) | own), "add new experiment scripts to EXPERIMENTS"
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
