@@ -452,7 +452,15 @@ def main(argv=None) -> dict:
                "recorded S-shapes")
     metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
     metrics["seconds"] = time.time() - t0
-    write_outputs(args.out, metrics, "\n\n".join(f"## {t}\n\n{s}" for t, s in sections),
+    preface = ("Every demonstration is reproduced in its situation from durations and transitions only "
+               "(policy mode time-only), on the training set (model learned from every demo) and by "
+               "leave-one-out (model learned without it); mean ± std over demos. Position and velocity RMSE "
+               "are time-aligned against the demo (its finite-difference velocity). Velocity peak: the "
+               f"largest speed within {PEAK_WINDOW_S} s after a switch of the tracked state. Jerk: "
+               "∫‖d³x/dt³‖² dt of the reproduced path at the planning steps. Stiffness: the mean spectral "
+               "norm of the first-step K^P of eq. 16 (1 kg point mass). Claims are computed from the jerk "
+               "means at the reference R.")
+    write_outputs(args.out, metrics, preface + "\n\n" + "\n\n".join(f"## {t}\n\n{s}" for t, s in sections),
                   "Relative time against discrete states (Fig. 13)")
     print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")
     return metrics
