@@ -6,7 +6,7 @@ import warnings
 import pytest
 import torch
 
-from torchhsmm.datasets import synthetic_dressing
+from experiments.tasks.dressing import synthetic_dressing
 from torchhsmm.frames import frame_gaussians_to_world
 from torchhsmm.phase import fit_phase, gmr
 from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
