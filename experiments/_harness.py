@@ -14,21 +14,73 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 import torch
 
 from torchhsmm.data import Demos
+from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy, Rollout, rollout
+from torchhsmm.sensorimotor import SensorimotorHSMM
 
-__all__ = ["clearance_cm", "demo_spread_cm", "leave_one_out", "path_error_cm", "relative_rmse", "reproduce", "rmse_cm",
-           "stats", "waiting_displacement_cm"]
+from ._common import fit_collecting_notes
+
+__all__ = ["FIT_WARNINGS", "Settings", "clearance_cm", "demo_spread_cm", "duration_bound", "fit_variant", "leave_one_out",
+           "path_error_cm", "relative_rmse", "reproduce", "rmse_cm", "stats", "waiting_displacement_cm"]
 
 
-def reproduce(model, phase, demos: Demos, n: int, *, mode: str, observe: str, horizon: int,
-              control_weight: float, n_ticks: Optional[int] = None, substeps: int = 5,
-              sensory: Optional[Callable[[float], Optional[torch.Tensor]]] = None) -> Tuple[Rollout, torch.Tensor]:
+class Settings:
+    """Model and policy settings of one data set (``select``, ``folds``: see :meth:`HSMM.fit`)."""
+
+    def __init__(self, n_states: int, max_duration: int, reg_motor: float, reg_sensory: float, restarts: int,
+                 control_weight: float, horizon: int, init: str = "bins", select: str = "likelihood",
+                 folds: Optional[int] = None):
+        self.n_states, self.max_duration, self.init = n_states, max_duration, init
+        self.reg_motor, self.reg_sensory = reg_motor, reg_sensory
+        self.restarts, self.control_weight, self.horizon = restarts, control_weight, horizon
+        self.select, self.folds = select, folds
+
+
+def duration_bound(demos: Demos) -> int:
+    """Dmax from the data: a state may cover a whole demonstration (waiting), with margin for its spread."""
+    return int(1.3 * int(demos.lengths.max())) + 10
+
+
+FIT_WARNINGS: List[str] = []  # what EM warned about: the run fails on these at the end (after writing its outputs)
+
+
+def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, seed: int):
+    """Fit the HSMM (with or without the sensory block) and its relative-time model on ``train``.
+
+    Only the demos of ``train`` reach :meth:`HSMM.fit`, so a held-out restart selection nested in
+    a leave-one-out never sees the left-out demo. EM's warnings are collected into
+    ``FIT_WARNINGS``; an experiment fails on them once its outputs are written.
+    """
+    g = torch.Generator().manual_seed(seed)
+    model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1] if sensory else 0,
+                             cfg.max_duration, dtype=demos.x.dtype)
+    ys = [model.demo_observations(demos)[n] for n in train]
+    result, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
+                                         n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False,
+                                         select=cfg.select if len(train) > 1 else "likelihood",  # one demo: nothing to hold out
+                                         folds=min(cfg.folds, len(train)) if cfg.folds else None)
+    FIT_WARNINGS.extend(notes)
+    phase = fit_phase(model, ys, reg=cfg.reg_motor)
+    model.fit_result = result  # for the structure summary
+    return model, phase
+
+
+def reproduce(model, phase, demos: Demos, n: int, *, mode: str, observe: str, cfg: Optional[Settings] = None,
+              horizon: Optional[int] = None, control_weight: Optional[float] = None, n_ticks: Optional[int] = None,
+              substeps: int = 5, sensory: Optional[Callable[[float], Optional[torch.Tensor]]] = None
+              ) -> Tuple[Rollout, torch.Tensor]:
     """Roll the policy out in the situation of demo ``n``.
 
-    ``n_ticks`` planning steps (default: the demo's length); ``sensory`` maps time in seconds to
-    the reading (default: the demo's first reading, held). Returns the rollout and the positions
-    at the planning steps, (n_ticks, d), to compare step by step with the demo.
+    ``horizon`` and ``control_weight`` default to those of ``cfg``; ``n_ticks`` planning steps
+    (default: the demo's length); ``sensory`` maps time in seconds to the reading (default: the
+    demo's first reading, held). Returns the rollout and the positions at the planning steps,
+    (n_ticks, d), to compare step by step with the demo.
     """
+    if cfg is not None:
+        horizon = cfg.horizon if horizon is None else horizon
+        control_weight = cfg.control_weight if control_weight is None else control_weight
+    if horizon is None or control_weight is None:
+        raise ValueError("reproduce needs horizon and control_weight, or cfg: a Settings holding them")
     demo = demos.demo(n)
     policy = ReplanningPolicy(model, phase, dt=demos.dt, horizon=horizon, mode=mode,
                               control_weight=control_weight, observe=observe)

@@ -43,9 +43,12 @@ from tqdm.auto import tqdm
 from torchhsmm.data import Demos, load_demos_npz, load_pbdlib_test_wait
 from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
+from torchhsmm.structure import analyse, format_route
 
 from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_root, write_outputs
-from ._harness import leave_one_out, path_error_cm, reproduce as _reproduce, rmse_cm, stats, waiting_displacement_cm
+from ._harness import (FIT_WARNINGS, Settings, duration_bound, fit_variant, leave_one_out, path_error_cm, reproduce,
+                       rmse_cm, stats, waiting_displacement_cm)
+from ._plots import ellipse
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
@@ -75,81 +78,28 @@ PROTOCOLS = {
 }
 
 
-class Settings:
-    """Model and policy settings of one data set (``select``, ``folds``: see :meth:`HSMM.fit`)."""
-
-    def __init__(self, n_states: int, max_duration: int, reg_motor: float, reg_sensory: float, restarts: int,
-                 control_weight: float, horizon: int, init: str = "bins", select: str = "likelihood",
-                 folds: Optional[int] = None):
-        self.n_states, self.max_duration, self.init = n_states, max_duration, init
-        self.reg_motor, self.reg_sensory = reg_motor, reg_sensory
-        self.restarts, self.control_weight, self.horizon = restarts, control_weight, horizon
-        self.select, self.folds = select, folds
-
-
-def duration_bound(demos: Demos) -> int:
-    """Dmax from the data: a state may cover a whole demonstration (waiting), with margin for its spread."""
-    return int(1.3 * int(demos.lengths.max())) + 10
-
-
-FIT_WARNINGS: List[str] = []  # what EM warned about: the run fails on these at the end (after writing its outputs)
-
-
-def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, seed: int):
-    """Fit the HSMM (with or without the sensory block) and its relative-time model on ``train``.
-
-    Only the demos of ``train`` reach :meth:`HSMM.fit`, so a held-out restart selection nested in
-    a leave-one-out never sees the left-out demo. EM's warnings are collected into
-    ``FIT_WARNINGS``; :func:`main` fails on them once its outputs are written.
-    """
-    g = torch.Generator().manual_seed(seed)
-    model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1] if sensory else 0,
-                             cfg.max_duration, dtype=demos.x.dtype)
-    ys = [model.demo_observations(demos)[n] for n in train]
-    result, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
-                                         n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False,
-                                         select=cfg.select if len(train) > 1 else "likelihood",  # one demo: nothing to hold out
-                                         folds=min(cfg.folds, len(train)) if cfg.folds else None)
-    FIT_WARNINGS.extend(notes)
-    phase = fit_phase(model, ys, reg=cfg.reg_motor)
-    model.fit_result = result  # for the structure summary
-    return model, phase
-
-
 def structure_summary(model, ys: List[Tensor], train: List[int]) -> dict:
-    """What EM chose: the restart, each demo's state sequence (runs), states only one demo uses, durations.
+    """What EM chose (:func:`torchhsmm.structure.analyse`): the restart, each demo's state sequence,
+    the states only one demo uses (per-demo branches), broad or bimodal durations, the routes.
 
-    A small stand-in for :mod:`torchhsmm.structure` (built in parallel): per-demo branches and
-    broad durations are the overfitting the held-out selection is meant to avoid.
+    Per-demo branches and broad durations are the overfitting that costs leave-one-out accuracy.
     """
-    h = model.hsmm
-    res = getattr(model, "fit_result", None)
-    sequences, users = {}, {}
-    for n, y in zip(train, ys):
-        path = h.viterbi(y).path
-        change = torch.ones_like(path, dtype=torch.bool)
-        change[1:] = path[1:] != path[:-1]
-        runs = path[change].tolist()
-        sequences[str(n)] = runs
-        for k in set(runs):
-            users.setdefault(k, []).append(n)
+    h, res = model.hsmm, getattr(model, "fit_result", None)
+    st = analyse(h, ys)
     return {
         "restart": None if res is None else res.best,
         "heldout_log_likelihood": None if res is None or res.heldout is None else res.heldout.total.tolist(),
         "training_log_likelihood": None if res is None else res.log_likelihood.tolist(),
-        "state_sequences": sequences,
-        "single_demo_states": sorted(k for k, u in users.items() if len(u) == 1),
+        "state_sequences": {str(n): seq for n, seq in zip(train, st.sequences)},
+        "single_demo_states": sorted(k for states in st.branches.values() for k in states),
+        "branches": {str(train[n]): states for n, states in st.branches.items()},
+        "broad_duration_states": st.broad, "bimodal_duration_states": st.bimodal,
+        "routes": [[format_route(route), [train[n] for n in demos]] for route, demos in st.routes],
         "duration_mean_steps": [round(float(v), 1) for v in h.dur_mean],
         "duration_std_steps": [round(float(v), 1) for v in h.dur_std],
         "censored_only_states": h.censored_only_states,
+        "describe": st.describe(),
     }
-
-
-def reproduce(model, phase, demos: Demos, n: int, mode: str, observe: str, cfg: Settings, n_ticks=None):
-    """The harness's reproduction with this data set's policy settings."""
-    return _reproduce(model, phase, demos, n, mode=mode, observe=observe, horizon=cfg.horizon,
-                      control_weight=cfg.control_weight, n_ticks=n_ticks)
-
 
 def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos", loo: Optional[List[int]] = None,
              label: str = "", variants=VARIANTS) -> dict:
@@ -181,10 +131,10 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         model, phase = fitted[key]
         train_err, train_path = [], []
         for n in dressing:
-            x = reproduce(model, phase, demos, n, mode, observe, cfg)[1]
+            x = reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
             train_err.append(rmse_cm(x, demos.demo(n).x))
             train_path.append(path_error_cm(x, demos.demo(n).x))
-        wait_disp = [waiting_displacement_cm(reproduce(model, phase, demos, n, mode, observe, cfg)[1])
+        wait_disp = [waiting_displacement_cm(reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1])
                      for n in waiting]
         bar.update(1)
 
@@ -195,7 +145,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
             return loo_fits[cache]
 
         def score(fitted_fold, n):
-            x = reproduce(*fitted_fold, demos, n, mode, observe, cfg)[1]
+            x = reproduce(*fitted_fold, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
             if labels[n] == "waiting":
                 return ("waiting", waiting_displacement_cm(x))
             return ("dressing", (rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x)))
@@ -376,16 +326,6 @@ def main(argv=None) -> dict:
 # ------------------------------------------------------------------ figures
 
 
-def _ellipse(ax, mean, cov, color, alpha=0.3):
-    import matplotlib.patches as patches
-
-    vals, vecs = torch.linalg.eigh(cov[:2, :2])
-    angle = float(torch.atan2(vecs[1, 1], vecs[0, 1]) * 180 / torch.pi)
-    w, h = 2 * 2 * vals.clamp(min=0).sqrt()  # ±2 standard deviations
-    ax.add_patch(patches.Ellipse((float(mean[0]), float(mean[1])), float(h), float(w), angle=angle,
-                                 color=color, alpha=alpha))
-
-
 def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
     import matplotlib
 
@@ -420,10 +360,10 @@ def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
     for k in range(model.n_states):
         c = colors[k % 10]
         for j in range(2):
-            _ellipse(axes[j], means[k, j], covs[k, j], c)
+            ellipse(axes[j], means[k, j][:2], covs[k, j][:2, :2], c, n_std=2.0)
             axes[j].plot(*means[k, j, :2].tolist(), "+", color=c)
         ms = model.hsmm.means[k, sens]
-        _ellipse(axes[2], ms, cov_all[k][sens][:, sens], c, alpha=0.15)
+        ellipse(axes[2], ms[:2], cov_all[k][sens][:, sens][:2, :2], c, alpha=0.15, n_std=2.0)
         axes[2].plot(*ms[:2].tolist(), "+", color=c)
         axes[2].annotate(str(k), ms[:2].tolist(), color=c)
     for j in range(2):
@@ -456,7 +396,7 @@ def _reproduction_figure(demos: Demos, fitted, cfg: Settings, picks, path: Path,
     fig, axes = plt.subplots(2, len(picks), figsize=(6 * len(picks), 7), gridspec_kw={"height_ratios": [2, 1]},
                              squeeze=False)
     for col, n in enumerate(picks):
-        out, x = reproduce(model, phase, demos, n, "sensory-constant", "sensory", cfg)
+        out, x = reproduce(model, phase, demos, n, mode="sensory-constant", observe="sensory", cfg=cfg)
         demo = demos.demo(n)
         ax = axes[0, col]
         # state Gaussians in the world for this situation, transparency = sensory likelihood (Fig. 9)
@@ -467,7 +407,8 @@ def _reproduction_figure(demos: Demos, fitted, cfg: Settings, picks, path: Path,
         like = model.sensory_log_emissions(demo.s[:1]).squeeze(0)
         weight = (like - like.max()).exp()
         for k in range(model.n_states):
-            _ellipse(ax, world.loc[k], world.cov[k], colors[k % 10], alpha=0.05 + 0.45 * float(weight[k]))
+            ellipse(ax, world.loc[k][:2], world.cov[k][:2, :2], colors[k % 10],
+                    alpha=0.05 + 0.45 * float(weight[k]), n_std=2.0)
         ax.plot(demo.x[:, 0], demo.x[:, 1], "k--", lw=1, label="demonstration")
         ax.plot(x[:, 0], x[:, 1], "r", lw=1.5, label="reproduction")
         ax.plot(demo.s[0, 0], demo.s[0, 1], "ko", label="hand")

@@ -58,7 +58,8 @@ from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_root, write_outputs
-from .dressing import Settings, _ellipse, path_error_cm, reproduce, rmse_cm
+from ._harness import Settings, path_error_cm, reproduce, rmse_cm
+from ._plots import ellipse
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
                             obstacle_demos, s_shape_demos, side_option)
 
@@ -172,7 +173,7 @@ def planned_messages(model, s0: torch.Tensor, horizon: int) -> torch.Tensor:
 def reproduce_one(setup: TaskSetup, model, phase, n: int, usage: Dict[str, List[int]]) -> dict:
     """Reproduce demo n in its situation; the option, errors, clearance and eq. 13 masses."""
     demo = setup.demos.demo(n)
-    out, x = reproduce(model, phase, setup.demos, n, "sensory-constant", "sensory", setup.cfg)
+    out, x = reproduce(model, phase, setup.demos, n, mode="sensory-constant", observe="sensory", cfg=setup.cfg)
     group = setup.situation[n]
     excl = exclusive_states(usage)
     others = sorted(set().union(*[set(v) for h, v in excl.items() if h != group]))
@@ -425,7 +426,7 @@ def _figure(setup: TaskSetup, res: dict, path: Path) -> None:
         ax.plot(*d.s[0].tolist(), "o", color=line_colors.get(setup.situation[n], "0.5"), ms=4)
     b0 = demos.b[0, 0]
     for k in range(model.n_states):
-        _ellipse(ax, means[k, 0] + b0, covs[k, 0], colors[k % 10], alpha=0.25)
+        ellipse(ax, (means[k, 0] + b0)[:2], covs[k, 0][:2, :2], colors[k % 10], alpha=0.25, n_std=2.0)
         ax.annotate(str(k), (means[k, 0] + b0).tolist(), color=colors[k % 10])
     ax.set(title=f"demonstrations ({', '.join(groups)}) and states (robot frame)", xlabel="x [m]", ylabel="y [m]")
     ax.set_aspect("equal", adjustable="datalim")
@@ -447,7 +448,8 @@ def _figure(setup: TaskSetup, res: dict, path: Path) -> None:
         like = model.sensory_log_emissions(d.s[:1]).squeeze(0)
         weight = (like - like.max()).exp()  # transparency: the sensory likelihood of eq. 13
         for k in range(model.n_states):
-            _ellipse(ax, world.loc[k], world.cov[k], colors[k % 10], alpha=0.05 + 0.45 * float(weight[k]))
+            ellipse(ax, world.loc[k][:2], world.cov[k][:2, :2], colors[k % 10],
+                    alpha=0.05 + 0.45 * float(weight[k]), n_std=2.0)
         ax.plot(d.x[:, 0], d.x[:, 1], "k--", lw=1, label="demonstration")
         ax.plot(r["x"][:, 0], r["x"][:, 1], "r", lw=1.5, label="reproduction")
         if setup.obstacle is not None:

@@ -55,7 +55,8 @@ from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_root, write_outputs
 from ._harness import leave_one_out, reproduce, rmse_cm, stats
-from .dressing import duration_bound, synthetic_task
+from ._harness import duration_bound
+from .dressing import synthetic_task
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "relative_time"

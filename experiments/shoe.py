@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 
 from ._common import markdown_table, parser, write_outputs
 from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
-from .dressing import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce
+from ._harness import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
 
 NAME = "shoe"
@@ -71,7 +71,7 @@ def _reproduce_situation(fitted, demos, members, spec, cfg):
     model, phase = fitted
     _, mode, observe = spec[1], spec[2], spec[3]
     T = max(int(demos.lengths[n]) for n in members)
-    return reproduce(model, phase, demos, members[0], mode, observe, cfg, n_ticks=T)[1]
+    return reproduce(model, phase, demos, members[0], mode=mode, observe=observe, cfg=cfg, n_ticks=T)[1]
 
 
 def _settings(demos, K, init, quick):
