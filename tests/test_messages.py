@@ -10,13 +10,8 @@ from torchhsmm.messages import filter_messages, forward_backward, log_likelihood
 F64 = torch.float64
 
 
-@pytest.fixture(params=["torch", "cpp"], autouse=True)
-def kernel_backend(request):
-    """Every test of this file runs on both kernel backends."""
-    if request.param == "cpp" and kernels.get_backend() != "cpp":
-        pytest.skip("the compiled kernels could not be built on this machine")
-    with kernels.use_backend(request.param):
-        yield request.param
+# every test of this file runs on both kernel backends (the fixture lives in conftest.py)
+pytestmark = pytest.mark.usefixtures("kernel_backend")
 
 
 def random_params(K, D, T, batch=(), seed=0, dtype=F64):
