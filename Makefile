@@ -28,6 +28,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/em.py
 	$(PY) benchmarks/policy.py
 	$(PY) benchmarks/robot.py
+	$(PY) benchmarks/bayes.py
+	$(PY) benchmarks/sweep.py
 
 clean:
 	rm -rf $(VENV) results benchmarks/results
