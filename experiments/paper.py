@@ -32,10 +32,10 @@ from ._common import REPO, git_commit, markdown_table
 #: (module name, what it reproduces), in the paper's order; a module not present is reported, not run
 EXPERIMENTS = [
     ("dressing", "sec. 4.1: synthetic dressing, Table 1, Fig. 7-9"),
-    ("relative_time", "sec. 2.3 / 4.2: relative-time encoding for trajectory synthesis"),
+    ("relative_time", "sec. 4.2, Fig. 13 (and Fig. 2): relative time against discrete states"),
     ("baxter_dressing", "sec. 4.2: dressing on the simulated Baxter arm, push, GMR-only and time-only baselines"),
-    ("structure", "sec. 4.2: structures learned by EM, Fig. 16-17"),
-    ("options", "sec. 4.2: periodic and discrete motion, switching on the user's behaviour"),
+    ("structure", "sec. 4.2: structures learned by EM over initialisations and regularisation, Fig. 14-17"),
+    ("options", "sec. 2, Fig. 5-6: options chosen by sensing (S shape, obstacle)"),
     ("shoe", "sec. 4.3: shoe with an obstacle, Table 2, Fig. 18-22"),
     ("priors", "Bayesian priors on the HSMM parameters"),
     ("hsmm_recovery", "EM recovers a known HSMM (a check of the learner, not in the paper)"),
