@@ -35,3 +35,20 @@ def test_clearance_is_the_distance_to_the_obstacle_edge():
     centre = torch.tensor([0.3, 0.0], dtype=F64)
     assert clearance_cm(x, centre, 0.05) == pytest.approx(7.0, rel=1e-12)
     assert clearance_cm(x, centre, 0.2) == pytest.approx(-8.0, rel=1e-12)  # a collision is negative
+
+
+def test_leave_one_out_never_trains_on_the_left_out_demo():
+    from experiments._harness import leave_one_out
+
+    seen = []
+    scores = leave_one_out([0, 1, 2, 3], [1, 3], lambda train: seen.append(train) or tuple(train),
+                           lambda fitted, n: (n, fitted))
+    assert seen == [[0, 2, 3], [0, 1, 2]]
+    assert scores == [(1, (0, 2, 3)), (3, (0, 1, 2))]
+
+
+def test_reproduce_needs_the_policy_settings():
+    from experiments._harness import reproduce
+
+    with pytest.raises(ValueError, match="reproduce needs horizon and control_weight, or cfg"):
+        reproduce(None, None, None, 0, mode="time-only", observe="sensorimotor")
