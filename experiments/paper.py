@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Sequence
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 from tqdm.auto import tqdm
 
@@ -145,6 +145,24 @@ def _machine() -> dict:
             "numpy": numpy.__version__, "torchhsmm": torchhsmm.__version__, "git_commit": git_commit()}
 
 
+def claim_list(metrics: dict) -> List[Tuple[str, bool]]:
+    """Every checked claim of an experiment: the booleans under ``claims`` and any other
+    ``claims_<variant>`` key, nested groups flattened to dotted names (``s_shape.option_correct``).
+    Numbers kept beside the claims (e.g. the R at which a variant catches up) are values, not claims."""
+    out: List[Tuple[str, bool]] = []
+
+    def walk(prefix: str, value) -> None:
+        if isinstance(value, bool):
+            out.append((prefix, value))
+        elif isinstance(value, dict):
+            for k, v in value.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+
+    for key in sorted(k for k in metrics if k == "claims" or k.startswith("claims_")):
+        walk("" if key == "claims" else key[len("claims_"):], metrics[key])
+    return out
+
+
 def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: float) -> str:
     """results/index.md from the outcomes and each experiment's metrics.json / results.md / figures."""
     metrics = {o.name: _metrics(o) for o in outcomes}
@@ -167,9 +185,9 @@ def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: f
     lines += ["## Claims", ""]
     claim_rows = []
     for o in outcomes:
-        claims = (metrics.get(o.name) or {}).get("claims")
+        claims = claim_list(metrics.get(o.name) or {})
         if claims:
-            claim_rows += [[o.name, claim, "**true**" if bool(v) else "**false**"] for claim, v in claims.items()]
+            claim_rows += [[o.name, claim, "**true**" if v else "**false**"] for claim, v in claims]
         else:
             claim_rows.append([o.name, "–", "no claims recorded" if o.status == "ok" else o.status])
     lines += [markdown_table(["experiment", "claim", "holds"], claim_rows), ""]

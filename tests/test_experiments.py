@@ -179,3 +179,13 @@ def test_paper_index_only_rebuilds_from_existing_results(tmp_path):
     outcomes = paper.main(["--index-only", "--only", "shoe,dressing", "--out", str(tmp_path)])
     assert [(o.name, o.status, o.seconds) for o in outcomes] == [("shoe", "ok", 42.0), ("dressing", "not run", None)]
     assert "| shoe | x | **true** |" in (tmp_path / "index.md").read_text()
+
+
+def test_paper_claims_are_the_booleans_flattened():
+    """Nested claim groups get dotted names; numbers kept beside the claims are not claims."""
+    from experiments.paper import claim_list
+
+    metrics = {"claims": {"a_smoother": True, "R_at_which": 0.03, "s_shape": {"option_correct": False, "n": 3}},
+               "claims_leave_one_out": {"a_smoother": False}, "rmse_cm": {"x": True}}
+    assert claim_list(metrics) == [("a_smoother", True), ("s_shape.option_correct", False),
+                                   ("leave_one_out.a_smoother", False)]
