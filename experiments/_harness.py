@@ -54,7 +54,8 @@ def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, se
     g = torch.Generator().manual_seed(seed)
     model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1] if sensory else 0,
                              cfg.max_duration, dtype=demos.x.dtype)
-    ys = [model.demo_observations(demos)[n] for n in train]
+    observations = model.demo_observations(demos)  # once, not once per training demo
+    ys = [observations[n] for n in train]
     result, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
                                          n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False,
                                          select=cfg.select if len(train) > 1 else "likelihood",  # one demo: nothing to hold out
