@@ -11,14 +11,6 @@ F64, F32 = torch.float64, torch.float32
 NINF = float("-inf")
 
 
-@pytest.fixture(params=["torch", "cpp"])
-def backend(request):
-    if request.param == "cpp" and kernels.get_backend() != "cpp":
-        pytest.skip("the compiled kernels could not be built on this machine")
-    with kernels.use_backend(request.param):
-        yield request.param
-
-
 def test_exp_bound_comes_from_finfo():
     for dtype in (F64, F32):
         bound = kernels.exp_bound(dtype)
@@ -51,7 +43,7 @@ GAP_CASES = [(gap, T) for gap in (30, 89, 150, 300) for T in (3, 100)] + [(300, 
 
 
 @pytest.mark.parametrize("gap,T", GAP_CASES)
-def test_float32_equals_float64_across_emission_gaps(backend, gap, T):
+def test_float32_equals_float64_across_emission_gaps(kernel_backend, gap, T):
     """Issue 8 §1: float32 gave NaN (0 · inf) once a state unreachable at that step emitted
     more than 88 nats above the reachable one, and a float32 table drops hypotheses 88 nats
     behind that later emissions revive. Filter, forward-backward and Viterbi, float32 vs float64."""
@@ -112,7 +104,7 @@ def _masked_fallback_cases():
 
 @pytest.mark.parametrize("case", [0, 1])
 @pytest.mark.parametrize("censored", [True, False])
-def test_masked_backward_fallback_runs_and_matches_enumeration(backend, case, censored):
+def test_masked_backward_fallback_runs_and_matches_enumeration(kernel_backend, case, censored):
     params = _masked_fallback_cases()[case]
     before = kernels.counters["masked_backward"]
     post = forward_backward(*params, censored=censored)
