@@ -16,6 +16,12 @@ from torchhsmm.data import PBDLIB_ENV_VAR, pbdlib_data_dir
 REPO = Path(__file__).resolve().parents[1]
 
 
+def pbdlib_missing(files: str = "") -> str:
+    """Why an experiment skips the recorded pbdlib demos (``files``: which ones, e.g. ``TPGMM/hmmr_plot_*``)."""
+    what = f"pbdlib recordings {files} not found" if files else "pbdlib recordings not found"
+    return f"{what} (set {PBDLIB_ENV_VAR} to the folder holding HMR/ and TPGMM/)"
+
+
 def pbdlib_root() -> Optional[Path]:
     """The pbdlib recordings for the experiments: ``$TORCHHSMM_PBDLIB_DATA`` if set, else
     ``shared/data/pbdlib`` beside the checkout (the project's layout); None when absent."""

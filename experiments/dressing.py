@@ -45,7 +45,7 @@ from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 from torchhsmm.structure import analyse, format_route
 
-from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_root, write_outputs
+from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import (FIT_WARNINGS, Settings, duration_bound, fit_variant, leave_one_out, path_error_cm, reproduce,
                        rmse_cm, stats, waiting_displacement_cm)
 from ._plots import ellipse
@@ -164,7 +164,11 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
             "waiting_displacement_loo_per_demo": test_wait,
         }
     bar.close()
-    ys_of = lambda m: [m.demo_observations(demos)[n] for n in pool]
+
+    def ys_of(m):
+        observations = m.demo_observations(demos)
+        return [observations[n] for n in pool]
+
     return {
         "protocol": protocol, "protocol_description": PROTOCOLS[protocol][1], "training_demos": pool,
         "rmse_cm": {k: {"train": v["train"], "test": v["test"]} for k, v in results.items()},
@@ -295,8 +299,7 @@ def main(argv=None) -> dict:
     root = pbdlib_root()
     if args.demos is None:
         if root is None:
-            reason = ("pbdlib recordings not found (set TORCHHSMM_PBDLIB_DATA to the folder holding HMR/ "
-                      "and TPGMM/)")
+            reason = pbdlib_missing()
             print(f"\nskipped the recorded demos: {reason}")
             metrics["pbdlib_test_wait"] = {"skipped": reason}
         else:
@@ -366,9 +369,9 @@ def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
         ellipse(axes[2], ms[:2], cov_all[k][sens][:, sens][:2, :2], c, alpha=0.15, n_std=2.0)
         axes[2].plot(*ms[:2].tolist(), "+", color=c)
         axes[2].annotate(str(k), ms[:2].tolist(), color=c)
+    observations = model.demo_observations(demos)
     for j in range(2):
-        for n in range(demos.n_demos):
-            y = model.demo_observations(demos)[n]
+        for y in observations:
             axes[j].plot(y[:, j * 2], y[:, j * 2 + 1], color="0.7", lw=0.5)
     for ax, t in zip(axes, titles):
         ax.set(title=t, xlabel="x [m]", ylabel="y [m]")

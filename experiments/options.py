@@ -57,7 +57,7 @@ from torchhsmm.online import Filter
 from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_root, write_outputs
+from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import Settings, path_error_cm, reproduce, rmse_cm
 from ._plots import ellipse
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
@@ -139,7 +139,8 @@ def fit(setup: TaskSetup, train: List[int], seed: int):
     g = torch.Generator().manual_seed(seed)
     model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1], cfg.max_duration,
                              dtype=demos.x.dtype)
-    ys = [model.demo_observations(demos)[n] for n in train]
+    observations = model.demo_observations(demos)
+    ys = [observations[n] for n in train]
     _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
                                     n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False)
     FIT_WARNINGS.extend(f"{setup.name}: {m}" for m in notes)
@@ -372,7 +373,7 @@ def main(argv=None) -> dict:
         claims_all[setup.name] = m["claims"]
         sections.append((setup.title, text))
     if pbdlib_root() is None:
-        reason = "pbdlib recordings not found (set TORCHHSMM_PBDLIB_DATA to the folder holding HMR/ and TPGMM/)"
+        reason = pbdlib_missing()
         print(f"\nskipped the recorded demos: {reason}")
         metrics["pbdlib"] = {"skipped": reason}
         sections.append(("recorded pbdlib demos", f"Skipped: {reason}."))

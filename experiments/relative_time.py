@@ -53,7 +53,7 @@ from torchhsmm.data import Demos, stack_demos
 from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_root, write_outputs
+from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import leave_one_out, reproduce, rmse_cm, stats
 from ._harness import duration_bound
 from .dressing import synthetic_task
@@ -94,7 +94,8 @@ def fit_models(demos: Demos, train: List[int], cfg: Settings, seed: int) -> dict
         g = torch.Generator().manual_seed(seed)
         model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, 0, cfg.max_duration,
                                  dtype=demos.x.dtype, velocity=velocity)
-        ys = [model.demo_observations(demos)[n] for n in train]
+        observations = model.demo_observations(demos)
+        ys = [observations[n] for n in train]
         reg = model.regularisation(cfg.reg_position, velocity=cfg.reg_velocity if velocity else None)
         _, notes = fit_collecting_notes(model, ys, reg=reg, n_restarts=cfg.restarts, init="bins", generator=g,
                                         verbose=False)
@@ -436,8 +437,7 @@ def main(argv=None) -> dict:
         print("\n--quick: the recorded S-shapes are not run")
         metrics["pbdlib_hmmr_plot"] = {"skipped": "--quick"}
     elif root is None or not (root / "TPGMM" / "hmmr_plot_0.npy").is_file():
-        reason = ("pbdlib recordings TPGMM/hmmr_plot_* not found (set TORCHHSMM_PBDLIB_DATA to the folder "
-                  "holding HMR/ and TPGMM/)")
+        reason = pbdlib_missing("TPGMM/hmmr_plot_*")
         print(f"\nskipped the recorded S-shapes: {reason}")
         metrics["pbdlib_hmmr_plot"] = {"skipped": reason}
     else:
