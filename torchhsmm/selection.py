@@ -34,8 +34,7 @@ from torch import Tensor
 
 from . import messages
 from .duration import gaussian_log_durations
-from .em import Params, pack_demos, params_from_labels, run_em
-from .gaussian import emission_log_prob
+from .em import Params, _padded_emissions, pack_demos, params_from_labels, run_em
 
 __all__ = ["SELECT_METHODS", "demo_folds", "heldout_log_likelihood", "HeldoutScores"]
 
@@ -75,7 +74,7 @@ def demo_folds(n_demos: int, folds: Optional[int] = None) -> List[List[int]]:
 def _predictive_log_prob(params: Params, demos: Sequence[Tensor], max_duration: int, censored: bool) -> Tensor:
     """log p(y_n) of every demo under every restart's parameters. Returns (R, N)."""
     packed = pack_demos(demos)
-    log_emit = emission_log_prob(packed.X, params.means, params.scale_tril)[..., packed.index, :]  # (R, N, T, K)
+    log_emit = _padded_emissions(packed, params.means, params.scale_tril)  # (R, N, T, K)
     log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
     R = params.log_init.shape[0]
     out = messages.filter_messages(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
