@@ -92,8 +92,9 @@ def test_bad_input():
         f.predict(5)
     with pytest.raises(ValueError, match=r"y has shape \(2,\); expected \(3,\)"):
         f.step(torch.zeros(2, dtype=F64))
-    with pytest.raises(ValueError, match=r"y contains NaN"):
-        f.step(torch.tensor([0.0, float("nan"), 0.0], dtype=F64))
+    # NaN marks a missing entry in the online filter (tests/test_missing.py); inf is an error
+    with pytest.raises(ValueError, match=r"y contains inf at entries \[1\]"):
+        f.step(torch.tensor([0.0, float("inf"), 0.0], dtype=F64))
     f.step(torch.zeros(3, dtype=F64))
     with pytest.raises(ValueError, match=r"horizon must be an int >= 1; got 0"):
         f.predict(0)

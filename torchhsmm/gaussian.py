@@ -21,6 +21,8 @@ __all__ = [
     "affine_transform",
     "condition",
     "emission_log_prob",
+    "marginal",
+    "masked_emission_log_prob",
     "mvn_log_prob",
     "product",
 ]
@@ -57,6 +59,75 @@ def emission_log_prob(X: torch.Tensor, means: torch.Tensor, scale_tril: torch.Te
     n = X.shape[-1]
     out = -0.5 * (white.pow(2).sum(-2) + n * math.log(2 * math.pi)) - half_logdet.unsqueeze(-1)
     return out.transpose(-1, -2)
+
+
+def _check_observed(observed, n: int, name: str = "observed") -> torch.Tensor:
+    """A boolean mask (..., n) over the event dimensions, or a clear error naming it."""
+    if not isinstance(observed, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.bool tensor of shape (..., {n}); got {type(observed).__name__}")
+    if observed.dtype != torch.bool:
+        raise TypeError(f"{name} must be a torch.bool tensor (True = observed); got dtype {observed.dtype}")
+    if observed.dim() < 1 or observed.shape[-1] != n:
+        raise ValueError(f"{name} has shape {tuple(observed.shape)}; expected (..., {n}), one flag per dimension")
+    return observed
+
+
+def marginal(loc: torch.Tensor, scale_tril: torch.Tensor, observed: torch.Tensor):
+    """Marginal of ``N(loc, L Lᵀ)`` over the dimensions where ``observed`` is True.
+
+    The marginal covariance is ``Σ_oo = L_o L_oᵀ`` with ``L_o`` the observed rows of L; its
+    Cholesky factor is ``Rᵀ`` from the QR decomposition ``L_oᵀ = Q R`` (signs fixed so that the
+    diagonal is positive). No inverse, and Σ_oo is never formed, so the factor is as accurate as
+    L itself (forming Σ_oo and factorising it again would square its condition number). When the
+    observed dimensions are the leading ones, the result is L's leading block (up to rounding).
+
+    Shapes:
+        loc (..., n); scale_tril (..., n, n); observed (n,) bool with m ≥ 1 True entries.
+        Returns (loc_o (..., m), scale_tril_o (..., m, m)).
+    """
+    n = scale_tril.shape[-1]
+    observed = _check_observed(observed, n)
+    if observed.dim() != 1:
+        raise ValueError(f"observed has shape {tuple(observed.shape)}; expected ({n},): one pattern per call")
+    idx = observed.nonzero().flatten()
+    if idx.numel() == 0:
+        raise ValueError("observed has no True entry; the marginal of no dimension is not a Gaussian")
+    if idx.numel() == n:
+        return loc, scale_tril
+    rows = scale_tril.index_select(-2, idx)  # (..., m, n): Σ_oo = rows rowsᵀ
+    r = torch.linalg.qr(rows.mT, mode="reduced")[1]  # (..., m, m) upper; 'reduced' keeps autograd
+    sign = torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))
+    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
+    return loc.index_select(-1, idx), (r * sign.unsqueeze(-1)).mT
+
+
+def masked_emission_log_prob(X: torch.Tensor, means: torch.Tensor, scale_tril: torch.Tensor,
+                             observed: torch.Tensor) -> torch.Tensor:
+    """:func:`emission_log_prob` of points with missing entries: per point, the marginal density
+    of its observed dimensions (:func:`marginal`); a point with nothing observed contributes 0.
+
+    The points are grouped by mask pattern (dropouts repeat the same few patterns), one marginal
+    and one :func:`emission_log_prob` call per pattern. The entries of X where ``observed`` is
+    False are never read (they may be NaN).
+
+    Shapes: X (M, n); means (..., K, n); scale_tril (..., K, n, n); observed (M, n) bool
+    → (..., M, K).
+    """
+    M, n = X.shape
+    observed = _check_observed(observed, n)
+    if observed.shape != X.shape:
+        raise ValueError(f"observed has shape {tuple(observed.shape)}; expected {tuple(X.shape)} like X")
+    batch = torch.broadcast_shapes(means.shape[:-1], scale_tril.shape[:-2])  # (..., K)
+    out = X.new_zeros(*batch[:-1], M, batch[-1])
+    patterns, inverse = torch.unique(observed, dim=0, return_inverse=True)
+    for p, pattern in enumerate(patterns):
+        if not bool(pattern.any()):
+            continue  # nothing observed: log-density 0, the step carries durations only
+        rows = (inverse == p).nonzero().flatten()
+        loc_o, tril_o = marginal(means, scale_tril, pattern)
+        values = emission_log_prob(X.index_select(0, rows)[:, pattern], loc_o, tril_o)
+        out = out.index_copy(-2, rows, values)
+    return out
 
 
 class Gaussian(NamedTuple):

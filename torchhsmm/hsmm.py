@@ -16,13 +16,14 @@ from torch import Tensor, nn
 from . import messages
 from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
 from .em import FitResult, Params, pack_demos, params_from_labels, run_em
-from .gaussian import emission_log_prob
+from .gaussian import emission_log_prob, marginal, masked_emission_log_prob
 from .init import INIT_METHODS, initial_labels
 from .selection import SELECT_METHODS, demo_folds, heldout_log_likelihood
 
 __all__ = ["HSMM"]
 
 PROCEDURES = ("hsmm", "hmm-then-count")
+MISSING = ("error", "marginalise")  # what log_emissions / log_prob / posterior / viterbi do with NaN entries
 
 
 def _check_groups(groups, n_dims: int) -> Dict[str, List[int]]:
@@ -137,9 +138,14 @@ class HSMM(nn.Module):
     def marginal(self, dims: Sequence[int]):
         """Means (K, m) and Cholesky factors (K, m, m) of the emissions restricted to ``dims``."""
         dims = self._check_dims(dims)
-        idx = torch.tensor(dims)
-        cov = self.covariances[:, idx[:, None], idx[None, :]]
-        return self.means[:, idx], torch.linalg.cholesky(cov)
+        observed = torch.zeros(self.n_dims, dtype=torch.bool)
+        observed[dims] = True
+        means, L = marginal(self.means, self.scale_tril, observed)  # dims in increasing order
+        order = torch.tensor(dims).argsort().argsort()  # back to the order of ``dims``
+        if bool((order == torch.arange(len(dims))).all()):
+            return means, L
+        cov = (L @ L.mT)[:, order[:, None], order[None, :]]
+        return means[:, order], torch.linalg.cholesky(cov)
 
     def _check_dims(self, dims) -> List[int]:
         dims = [int(d) for d in dims]
@@ -149,7 +155,7 @@ class HSMM(nn.Module):
 
     # ------------------------------------------------------------------ inference
 
-    def _check_x(self, x, name="x", width=None) -> Tensor:
+    def _check_x(self, x, name="x", width=None, missing: str = "error") -> Tensor:
         width = self.n_dims if width is None else width
         if not isinstance(x, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor; got {type(x).__name__}")
@@ -159,40 +165,63 @@ class HSMM(nn.Module):
             raise ValueError(f"{name} has shape {tuple(x.shape)}; expected (..., T, {width})")
         if x.shape[-2] < 1:
             raise ValueError(f"{name} has no time steps; expected T >= 1")
-        if not torch.isfinite(x).all():
-            raise ValueError(f"{name} contains NaN or inf")
+        if missing not in MISSING:
+            raise ValueError(f"missing must be one of {MISSING}; got {missing!r}")
+        if missing == "marginalise":
+            if torch.isinf(x).any():
+                raise ValueError(f"{name} contains inf; with missing='marginalise' a missing entry is NaN, "
+                                 "inf is an error")
+        elif not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or inf (for data with gaps marked by NaN pass "
+                             "missing='marginalise')")
         return x.to(self.means.dtype)
 
-    def log_emissions(self, x: Tensor, dims: Optional[Sequence[int]] = None) -> Tensor:
+    def log_emissions(self, x: Tensor, dims: Optional[Sequence[int]] = None, missing: str = "error") -> Tensor:
         """Emission log-densities (eq. 1), optionally of a subset of dimensions (eq. 13).
+
+        ``missing="error"`` (default): NaN or inf in x is an error. ``missing="marginalise"``: NaN
+        entries are missing; each step's emission is the marginal Gaussian of its observed
+        dimensions (:func:`~torchhsmm.gaussian.masked_emission_log_prob`), and a step with nothing
+        observed has log-density 0 (durations and transitions only); inf stays an error.
 
         Shapes: x (..., T, n) or (..., T, len(dims)) → (..., T, K).
         """
         if dims is None:
-            x = self._check_x(x)
+            x = self._check_x(x, missing=missing)
             means, L = self.means, self.scale_tril
         else:
             dims = self._check_dims(dims)
-            x = self._check_x(x, width=len(dims))
+            x = self._check_x(x, width=len(dims), missing=missing)
             means, L = self.marginal(dims)
         flat = x.reshape(-1, x.shape[-1])
+        if missing == "marginalise":
+            observed = ~torch.isnan(flat)
+            if not bool(observed.all()):
+                out = masked_emission_log_prob(flat, means, L, observed)
+                return out.reshape(*x.shape[:-1], self.n_states)
         return emission_log_prob(flat, means, L).reshape(*x.shape[:-1], self.n_states)
 
-    def _message_args(self, x, lengths):
-        log_emit = self.log_emissions(x)
+    def _message_args(self, x, lengths, missing="error"):
+        log_emit = self.log_emissions(x, missing=missing)
         return self.log_init, self.log_trans, self.log_duration(), log_emit, lengths
 
-    def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> Tensor:
-        """log p(x) per sequence. Shapes: x (..., T, n), lengths (...,) → (...,)."""
-        return messages.filter_messages(*self._message_args(x, lengths), censored=censored).log_likelihood
+    def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True,
+                 missing: str = "error") -> Tensor:
+        """log p(x) per sequence; ``missing="marginalise"``: NaN entries are missing (the
+        log-likelihood of the observed entries, see :meth:`log_emissions`).
+        Shapes: x (..., T, n), lengths (...,) → (...,)."""
+        return messages.filter_messages(*self._message_args(x, lengths, missing), censored=censored).log_likelihood
 
-    def posterior(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> messages.Posterior:
-        """State marginals and expected statistics given x (see :func:`messages.forward_backward`)."""
-        return messages.forward_backward(*self._message_args(x, lengths), censored=censored)
+    def posterior(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True,
+                  missing: str = "error") -> messages.Posterior:
+        """State marginals and expected statistics given x (see :func:`messages.forward_backward`;
+        ``missing`` as in :meth:`log_emissions`)."""
+        return messages.forward_backward(*self._message_args(x, lengths, missing), censored=censored)
 
-    def viterbi(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> messages.ViterbiResult:
-        """Most probable state path, (..., T) with -1 at padding."""
-        return messages.viterbi(*self._message_args(x, lengths), censored=censored)
+    def viterbi(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True,
+                missing: str = "error") -> messages.ViterbiResult:
+        """Most probable state path, (..., T) with -1 at padding (``missing`` as in :meth:`log_emissions`)."""
+        return messages.viterbi(*self._message_args(x, lengths, missing), censored=censored)
 
     @torch.no_grad()
     def sample(self, T: int, generator: Optional[torch.Generator] = None, n: Optional[int] = None):
@@ -272,14 +301,16 @@ class HSMM(nn.Module):
             if d.shape[0] == 0:
                 raise ValueError(f"demos[{i}] is empty (0 time steps)")
             if not torch.isfinite(d).all():
-                raise ValueError(f"demos[{i}] contains NaN or inf")
+                raise ValueError(f"demos[{i}] contains NaN or inf; fit needs complete demonstrations (NaN as "
+                                 "missing is for log_prob, posterior, viterbi and the online Filter)")
             out.append(d.to(self.means.dtype))
         return out
 
     def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
             max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
             procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None) -> FitResult:
+            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None,
+            missing: str = "error") -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
 
         Args:
@@ -307,6 +338,11 @@ class HSMM(nn.Module):
                 all-demo fit of the winning initialisation. Costs about ``folds − 1`` more fits.
             folds: with ``select="heldout"``: None for leave-one-demo-out, or an int k for k
                 contiguous folds over the demos.
+            missing: only "error": training needs complete demonstrations. Data with gaps is
+                taken by inference only (``missing="marginalise"`` in :meth:`log_prob`,
+                :meth:`posterior`, :meth:`viterbi`; NaN readings in :class:`~torchhsmm.online.Filter`),
+                because a correct M-step would need EM for Gaussians with missing values (conditional
+                means and covariances of the missing entries), which is not implemented.
 
         Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the selected one.
         Afterwards ``censored_only_states`` lists the states seen only censored (e.g. a waiting
@@ -315,6 +351,10 @@ class HSMM(nn.Module):
         A duration reaching beyond Dmax is warned about only when a recording is longer than Dmax
         (otherwise every segment the data can show fits in 1..Dmax).
         """
+        if missing != "error":
+            raise ValueError(f"fit takes missing='error' only; got missing={missing!r}: training on data with gaps "
+                             "would need EM for Gaussians with missing values (not implemented); "
+                             "missing='marginalise' is for log_prob, posterior and viterbi")
         demos = self._check_demos(demos)
         for name, value in (("n_restarts", n_restarts), ("max_iter", max_iter)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import kernels
+from .gaussian import _check_observed, marginal
 from .kernels import emit_step
 
 __all__ = ["Filter", "FilterStep", "PREDICT_MODES"]
@@ -114,16 +115,53 @@ class Filter:
         self.t = 0
         self.table: Optional[Tensor] = None  # (K, D) filtered residual-time table
         self._mass: Optional[Tensor] = None
+        # the last valid value of each of ``dims`` (NaN where never observed): what eq. 13 holds
         self.last_y: Optional[Tensor] = None
 
-    def _check_y(self, y, dims, name="y") -> Tensor:
+    def _check_y(self, y, dims, name="y", allow_nan=False) -> Tensor:
         if not isinstance(y, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor; got {type(y).__name__}")
         if y.shape != (len(dims),):
             raise ValueError(f"{name} has shape {tuple(y.shape)}; expected ({len(dims)},) for dims {list(dims)}")
-        if not torch.isfinite(y).all():
+        if allow_nan:
+            if bool(torch.isinf(y).any()):
+                raise ValueError(f"{name} contains inf; a missing entry is NaN, inf is an error")
+        elif not torch.isfinite(y).all():
             raise ValueError(f"{name} contains NaN or inf")
         return y.to(self.dtype)
+
+    def _marginal_dims(self, dims: Tuple[int, ...], observed) -> Tuple[int, ...]:
+        """The observed subset of ``dims`` (a key of the emission cache; its marginal added once).
+
+        Dropouts repeat a few mask patterns, so each pattern's marginal factor is computed once
+        (:func:`~torchhsmm.gaussian.marginal`) and kept; there are at most 2^len(dims) of them.
+        """
+        sub = tuple(d for d, o in zip(dims, observed) if o)
+        if sub not in self._emission:
+            means, L, _ = self._emission[dims]
+            mask = torch.tensor([bool(o) for o in observed])
+            with torch.no_grad():
+                means, L = marginal(means, L, mask)
+            half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+            self._emission[sub] = (means, L, (len(sub) * math.log(2 * math.pi), half_logdet))
+        return sub
+
+    def _masked_emission(self, y: Tensor, dims: Tuple[int, ...], observed=None) -> Tensor:
+        """(K,) log-densities of the observed entries of ``y`` (over ``dims``); 0 if none is observed.
+
+        ``observed`` None: NaN entries are missing; else a bool sequence over ``dims``.
+        """
+        if observed is None:
+            nan = torch.isnan(y)
+            if not bool(nan.any()):
+                return self.log_emission(y, dims)
+            observed = (~nan).tolist()
+        elif all(observed):
+            return self.log_emission(y, dims)
+        if not any(observed):
+            return self._zeros
+        sub = self._marginal_dims(dims, observed)
+        return self.log_emission(y[torch.tensor(list(observed))], sub)
 
     def log_emission(self, y: Tensor, dims: Tuple[int, ...]) -> Tensor:
         """(K,) emission log-densities of one observation restricted to ``dims``."""
@@ -135,27 +173,72 @@ class Filter:
         white = torch.linalg.solve_triangular(L, (y - means).unsqueeze(-1), upper=False)
         return -0.5 * (white.pow(2).sum((-2, -1)) + constant[0]) - constant[1]
 
-    @torch.no_grad()
-    def step(self, y: Optional[Tensor]) -> FilterStep:
-        """Absorb observation ``y`` (len(dims),) at the next time step.
+    def _check_observed_y(self, y, observed) -> Tuple[Tensor, Optional[Tuple[bool, ...]]]:
+        """Validate ``y`` and its mask for :meth:`step`; returns y and the mask (None: all observed)."""
+        n = len(self.dims)
+        if not isinstance(y, Tensor):
+            raise TypeError(f"y must be a torch.Tensor; got {type(y).__name__}")
+        if y.shape != (n,):
+            raise ValueError(f"y has shape {tuple(y.shape)}; expected ({n},) for dims {list(self.dims)}")
+        if observed is None:
+            if bool(torch.isinf(y).any()):
+                raise ValueError(f"y contains inf at entries {torch.isinf(y).nonzero().flatten().tolist()}; "
+                                 "a missing entry is NaN (or pass observed=), inf is an error")
+            nan = torch.isnan(y)
+            mask = None if not bool(nan.any()) else tuple((~nan).tolist())
+        else:
+            _check_observed(observed, n)
+            if observed.shape != (n,):
+                raise ValueError(f"observed has shape {tuple(observed.shape)}; expected ({n},) like y")
+            bad = observed & ~torch.isfinite(y)
+            if bool(bad.any()):
+                raise ValueError(f"y contains NaN or inf at entries {bad.nonzero().flatten().tolist()} "
+                                 "that observed marks as observed")
+            mask = None if bool(observed.all()) else tuple(observed.tolist())
+        return y.to(self.dtype), mask
 
-        ``y=None`` advances one step without an observation (durations and transitions only: the
-        time-only baseline); its log_increment is 0.
+    @torch.no_grad()
+    def step(self, y: Optional[Tensor], observed: Optional[Tensor] = None) -> FilterStep:
+        """Absorb observation ``y`` (len(dims),) at the next time step (eq. 14).
+
+        Missing readings (sensor dropout, occlusion) are marginalised: the emission of each state
+        is the marginal Gaussian of the observed dimensions (the covariance's rows and columns of
+        the missing ones dropped, :func:`~torchhsmm.gaussian.marginal`). ``observed`` (len(dims),)
+        bool marks them (True = observed; the other entries of y are not read); with
+        ``observed=None`` the NaN entries of y are the missing ones. inf is always an error.
+        With nothing observed, and with ``y=None``, the step is the duration-only propagation
+        (durations and transitions, log_increment 0: also the time-only baseline).
         Returns :class:`FilterStep` with probs (K,) and log_increment ().
         """
-        return self._step(None if y is None else self._check_y(y, self.dims))
+        if y is None:
+            if observed is not None:
+                raise ValueError("observed was given without y; pass y=None alone for a step without observation")
+            return self._step(None)
+        return self._step(*self._check_observed_y(y, observed))
 
-    def _step(self, y: Optional[Tensor]) -> FilterStep:
-        """:meth:`step` on a trusted observation (right shape, dtype and finite)."""
+    def _step(self, y: Optional[Tensor], observed: Optional[Tuple[bool, ...]] = None) -> FilterStep:
+        """:meth:`step` on a trusted observation (right shape and dtype, no inf).
+
+        ``observed``: None (the NaN entries of y, if any, are missing) or a bool tuple over dims.
+        """
         if y is None:
             le = self._zeros
         else:
-            le = self.log_emission(y, self.dims)
+            if observed is None:
+                nan = torch.isnan(y)
+                if bool(nan.any()):
+                    observed = tuple((~nan).tolist())
+            le = self._masked_emission(y, self.dims, observed if observed is not None else (True,) * len(y))
         self.table, self._mass, inc = kernels.filter_step(self.table, self._init, self._trans, self._dur, le)
         log_inc = torch.tensor(inc, dtype=self.dtype)
         self.t += 1
         if y is not None:
-            self.last_y = y
+            if observed is None:
+                self.last_y = y
+            else:  # eq. 13 holds the last valid value of each dimension through a dropout
+                seen = torch.tensor(observed)
+                held = y.new_full(y.shape, math.nan) if self.last_y is None else self.last_y
+                self.last_y = torch.where(seen, y, held)
         return FilterStep(self._mass, log_inc)
 
     @torch.no_grad()
@@ -163,7 +246,8 @@ class Filter:
         """State probabilities over the next ``horizon`` steps, from the current table.
 
         mode "sensory-constant" (eq. 13, default): the emissions of ``predict_dims`` stay those
-        of ``y`` (default: the last observation, restricted to ``predict_dims``);
+        of ``y`` (default: the last valid value of each of ``predict_dims``); NaN entries of y
+        are missing (their marginal is held; with all of them missing, durations alone);
         "transitions" (eq. 12): durations and transitions only. The table is not changed.
 
         Shapes: y (len(predict_dims),) or None; returns (horizon, K), row h-1 =
@@ -186,8 +270,8 @@ class Filter:
                     raise ValueError(f"y is required: the filter's dims {list(self.dims)} do not contain "
                                      f"predict_dims {list(self.predict_dims)}")
             else:
-                y = self._check_y(y, self.predict_dims)
-            log_factor = self.log_emission(y, self.predict_dims)
+                y = self._check_y(y, self.predict_dims, allow_nan=True)
+            log_factor = self._masked_emission(y, self.predict_dims)
         return self._predict(log_factor, horizon)
 
     def _predict(self, log_factor: Tensor, horizon: int) -> Tensor:
