@@ -244,9 +244,12 @@ def test_bad_input_errors_name_the_argument(fitted):
     singular[0] = torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=F64)
     with pytest.raises(ValueError, match=r"A\[0\] is singular or ill-conditioned"):
         policy.replan(x, v, s, singular, b)
-    for name, args in (("x", (x + float("nan"), v, s)), ("v", (x, v + float("inf"), s)), ("s", (x, v, s * float("nan")))):
+    for name, args in (("x", (x + float("nan"), v, s)), ("v", (x, v + float("inf"), s))):
         with pytest.raises(ValueError, match=rf"{name} contains NaN or inf"):
             policy.replan(*args, A, b)
+    # a NaN sensory entry is a missing reading (tests/test_missing.py); inf is an error
+    with pytest.raises(ValueError, match=r"s contains inf; a missing sensory entry is NaN"):
+        policy.replan(x, v, s * float("inf"), A, b)
     # frames validated once are checked again after an in-place change
     frames_a, frames_b = A.clone(), b.clone()
     policy.replan(x, v, s, frames_a, frames_b)

@@ -19,6 +19,7 @@ any object with ``position``, ``velocity`` and ``step(u, f_ext)`` (the Baxter ar
 
 from __future__ import annotations
 
+import math
 from typing import Callable, List, NamedTuple, Optional
 
 import torch
@@ -44,7 +45,11 @@ class Plan(NamedTuple):
     K_P, K_V (H, d, d) gains of eq. 16; feedforward (H, d): u_t = k_t − K_t x_t;
     reference (d2,) = [x̂^P; x̂^V] of the first step in eq. 16 form;
     gain (d, 2d) = [K^P K^V] of the first step, contiguous for :meth:`ReplanningPolicy.control`
-    (optional: None in plans built elsewhere).
+    (optional: None in plans built elsewhere);
+    missing_ticks: consecutive ticks, up to and including this one, whose sensory reading had a
+    missing (NaN) entry (0: the reading is complete);
+    hold: True when the reading has been missing for longer than ``max_missing_s`` and the plan
+    is the safe hold (target at the current position, K^P = 0, damping K^V only).
     """
 
     filtered: Tensor
@@ -58,6 +63,8 @@ class Plan(NamedTuple):
     feedforward: Tensor
     reference: Tensor
     gain: Optional[Tensor] = None
+    missing_ticks: int = 0
+    hold: bool = False
 
 
 class ReplanningPolicy:
@@ -74,10 +81,19 @@ class ReplanningPolicy:
         observe: what the filter sees at each tick: "sensorimotor" (robot position in every frame
             and the sensory reading, eq. 1) or "sensory" (the sensory reading alone, eq. 13).
             Ignored in "time-only" mode.
+        max_missing_s: seconds a sensory reading may stay missing (NaN entries of ``s``, e.g. an
+            occluded hand) before the policy switches to the safe hold; None: never. Until then
+            the filter marginalises the missing entries (:meth:`Filter.step
+            <torchhsmm.online.Filter.step>`) and eq. 13 holds the last valid value of each entry
+            (durations alone before any valid reading). Once the reading is complete again the
+            policy plans as usual. Not used in "time-only" mode, which ignores the reading.
+        hold_damping: c of the safe hold, u = −c v (s⁻¹ for a unit mass): no stiffness, so the
+            robot only brakes (its speed decays as e^(−c t)) and ``Plan.hold`` says so.
     """
 
     def __init__(self, model, phase: Optional[PhaseModel] = None, dt: float = 0.01, horizon: int = 100,
-                 mode: str = "sensory-constant", control_weight: float = 1e-3, observe: str = "sensorimotor"):
+                 mode: str = "sensory-constant", control_weight: float = 1e-3, observe: str = "sensorimotor",
+                 max_missing_s: Optional[float] = 1.0, hold_damping: float = 10.0):
         if mode not in POLICY_MODES:
             raise ValueError(f"mode must be one of {POLICY_MODES}; got {mode!r}")
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
@@ -91,6 +107,16 @@ class ReplanningPolicy:
             raise ValueError(f"observe must be 'sensorimotor' or 'sensory'; got {observe!r}")
         if observe == "sensory" and not model.sensory_dim and mode != "time-only":
             raise ValueError("observe='sensory' needs a model with sensory dimensions")
+        if max_missing_s is not None and not (isinstance(max_missing_s, (int, float)) and not isinstance(max_missing_s, bool)
+                                              and max_missing_s >= 0 and not math.isnan(max_missing_s)):
+            raise ValueError(f"max_missing_s must be None or a float >= 0 (seconds); got {max_missing_s!r}")
+        if not (isinstance(hold_damping, (int, float)) and not isinstance(hold_damping, bool)
+                and 0 < hold_damping < math.inf):
+            raise ValueError(f"hold_damping must be a positive finite float (1/s); got {hold_damping!r}")
+        self.max_missing_s, self.hold_damping = max_missing_s, float(hold_damping)
+        # hold once the reading has been missing for more ticks than this (None or inf: never)
+        self._max_missing_ticks = (None if max_missing_s is None or max_missing_s == math.inf
+                                   else math.floor(max_missing_s / dt + 1e-9))
         self.model, self.phase, self.dt, self.horizon, self.mode = model, phase, dt, horizon, mode
         self.observe = observe
         d = model.motor_dim
@@ -123,6 +149,8 @@ class ReplanningPolicy:
         self.filter.reset()
         self.current: Optional[int] = None
         self.elapsed = 0
+        self.missing_ticks = 0
+        self._held_s: Optional[Tensor] = None  # last valid value of each sensory entry (eq. 13)
 
     def _check(self, x, v, s, A, b):
         d, ds = self.model.motor_dim, self.model.sensory_dim
@@ -132,10 +160,13 @@ class ReplanningPolicy:
         if ds:
             if not isinstance(s, Tensor) or s.shape != (ds,):
                 raise ValueError(f"s has shape {tuple(getattr(s, 'shape', ()))}; expected ({ds},) sensory values")
-        readings = (("x", x), ("v", v), ("s", s)) if ds else (("x", x), ("v", v))
+        # a missing sensory entry is NaN (marginalised); the robot's own x and v must be readings
+        readings = (("x", x), ("v", v))
         if not bool(torch.isfinite(torch.cat([value.to(self.dtype) for _, value in readings])).all()):
             bad = next(name for name, value in readings if not bool(torch.isfinite(value).all()))
-            raise ValueError(f"{bad} contains NaN or inf")
+            raise ValueError(f"{bad} contains NaN or inf; only the sensory reading s may have missing (NaN) entries")
+        if ds and bool(torch.isinf(s).any()):
+            raise ValueError("s contains inf; a missing sensory entry is NaN, inf is an error")
         # frames are usually the same tensors tick after tick: validate them again only when changed
         if (self._validated is None or A is not self._validated[0] or b is not self._validated[2]
                 or A._version != self._validated[1] or b._version != self._validated[3]):
@@ -161,7 +192,8 @@ class ReplanningPolicy:
     def _prediction_factor(self, s: Tensor) -> Tensor:
         """(K,) sensory log-densities of eq. 13 for the reading held constant over the horizon."""
         if self._sensory_for is None or not torch.equal(s, self._sensory_for):
-            self._sensory_factor = self.filter.log_emission(s, self.filter.predict_dims)
+            # NaN entries (never observed yet): their marginal; none observed: durations alone
+            self._sensory_factor = self.filter._masked_emission(s, self.filter.predict_dims)
             self._sensory_for = s.clone()
         return self._sensory_factor
 
@@ -170,7 +202,8 @@ class ReplanningPolicy:
         """One tick: filter, predict, targets, gains (steps 1-4).
 
         Shapes: x, v (d,) robot position and velocity (world); s (ds,) sensory reading (or None
-        for a motor-only model); A (P, d, d), b (P, d) the current frames. Returns :class:`Plan`.
+        for a motor-only model), NaN entries missing (dropout: see ``max_missing_s``);
+        A (P, d, d), b (P, d) the current frames. Returns :class:`Plan`.
         ``validate=False`` skips the input checks (a trusted loop; frames are re-validated only
         when they change anyway). Runs in inference mode (less per-operation overhead than
         no_grad): the Plan's tensors are inference tensors, to be read or cloned, not modified
@@ -184,22 +217,33 @@ class ReplanningPolicy:
             s = s.to(dtype)
         else:
             s = None
+        # a dropped reading: NaN entries of s, marginalised by the filter (observed mask below)
+        s_seen = None  # bool tuple over s when an entry is missing
+        if s is not None:
+            nan = torch.isnan(s)
+            if bool(nan.any()):
+                s_seen = tuple((~nan).tolist())
+        self.missing_ticks = self.missing_ticks + 1 if s_seen is not None else 0
+        if s is not None:  # eq. 13 holds the last valid value of each entry
+            self._held_s = s if s_seen is None else torch.where(
+                ~nan, s, s.new_full(s.shape, math.nan) if self._held_s is None else self._held_s)
         # 1. filter (eq. 9-11, 14) on the observation of eq. 1: ξ_j = A_j⁻¹ (x − b_j), then s
         if self.mode == "time-only":
             step = self.filter._step(None)
         elif self.observe == "sensory":
-            step = self.filter._step(s)
-        elif self._blocks == 1:
-            xi = torch.linalg.solve(A, (x - b).unsqueeze(-1)).reshape(-1)
-            step = self.filter._step(xi if s is None else torch.cat([xi, s]))
-        else:  # [ξ_P, ξ_V] per frame: velocities rotated, not translated
-            xi = project(torch.cat([x, v.to(dtype)]).unsqueeze(0), A, b, validate=False).reshape(-1)
-            step = self.filter._step(xi if s is None else torch.cat([xi, s]))
+            step = self.filter._step(s, s_seen)
+        else:
+            if self._blocks == 1:
+                xi = torch.linalg.solve(A, (x - b).unsqueeze(-1)).reshape(-1)
+            else:  # [ξ_P, ξ_V] per frame: velocities rotated, not translated
+                xi = project(torch.cat([x, v.to(dtype)]).unsqueeze(0), A, b, validate=False).reshape(-1)
+            seen = None if s_seen is None else (True,) * xi.shape[0] + s_seen
+            step = self.filter._step(xi if s is None else torch.cat([xi, s]), seen)
         current = int(step.probs.argmax())
         self.elapsed = self.elapsed + 1 if current == self.current else 0
         self.current = current
         # 2. plan (eq. 12 or 13) and the most probable state per step
-        factor = self._prediction_factor(s) if self.mode == "sensory-constant" else self.filter._zeros
+        factor = self._prediction_factor(self._held_s) if self.mode == "sensory-constant" else self.filter._zeros
         probs = self.filter._predict(factor, self.horizon)
         states = probs.argmax(-1)
         # 3. targets: φ per step, GMR (eq. 3-4), frames and their product (eq. 5-8)
@@ -207,13 +251,32 @@ class ReplanningPolicy:
         continues = int(planned[0]) == current
         phi = torch.from_numpy(_schedule(planned, self._expected_np, self.elapsed + 1 if continues else None))
         m0, m1, cov, precision = self._frame_targets(A, b)
+        if (self.mode != "time-only" and self._max_missing_ticks is not None
+                and self.missing_ticks > self._max_missing_ticks):
+            return self._safe_hold(step.probs, probs, states, phi, cov.index_select(0, states), x)
         target = torch.addcmul(m0.index_select(0, states), m1.index_select(0, states), phi.unsqueeze(-1))
         precision = precision.index_select(0, states)
         # 4. gains (eq. 15-17) and the eq. 16 reference of the first step
         gains = self.solver.solve(target, precision, validate=False)
         reference = _first_reference(gains, target[0, : self.model.motor_dim])
         return Plan(step.probs, probs, states, phi, target, cov.index_select(0, states), gains.K_P, gains.K_V,
-                    gains.k, reference, gains.K[0].contiguous())
+                    gains.k, reference, gains.K[0].contiguous(), self.missing_ticks)
+
+    def _safe_hold(self, filtered: Tensor, probs: Tensor, states: Tensor, phi: Tensor, target_cov: Tensor,
+                   x: Tensor) -> Plan:
+        """The plan after a dropout longer than ``max_missing_s``: target at the current position
+        (zero velocity), K^P = 0 and K^V = c I (damping only), so u = −c v brakes the robot and
+        pulls it nowhere. filtered, probs, states, phi and target_cov are what the filter and the
+        prediction say meanwhile (for the record; the hold does not track them)."""
+        H, d = self.horizon, self.model.motor_dim
+        zeros = x.new_zeros(d)
+        target = (x if self._blocks == 1 else torch.cat([x, zeros.expand(self._blocks - 1, d).reshape(-1)]))
+        damping = self.hold_damping * torch.eye(d, dtype=x.dtype)
+        K_P = x.new_zeros(H, d, d)
+        K_V = damping.expand(H, d, d)
+        gain = torch.cat([K_P[0], damping], -1)
+        return Plan(filtered, probs, states, phi, target.expand(H, -1), target_cov, K_P, K_V, x.new_zeros(H, d),
+                    torch.cat([x, zeros]), gain, self.missing_ticks, True)
 
     @staticmethod
     def control(plan: Plan, x: Tensor, v: Tensor) -> Tensor:
@@ -277,7 +340,8 @@ class Rollout(NamedTuple):
 
     t (N,) seconds; x, v, u, f_ext (N, d); plan_t (M,); filtered (M, K); states (M, H);
     phi (M, H); targets (M, H, D); target_cov (M, H, D, D) (D = 2d with velocity blocks); K_P, K_V (M, d, d) first-step gains;
-    reference (M, 2d) first-step eq. 16 reference; extra: plant-specific records (dict of lists).
+    reference (M, 2d) first-step eq. 16 reference; extra: plant-specific records (dict of lists);
+    missing_ticks (M,) and hold (M,) bool: :attr:`Plan.missing_ticks` and :attr:`Plan.hold` per plan.
     """
 
     t: Tensor
@@ -295,6 +359,8 @@ class Rollout(NamedTuple):
     K_V: Tensor
     reference: Tensor
     extra: dict
+    missing_ticks: Optional[Tensor] = None
+    hold: Optional[Tensor] = None
 
 
 def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[float], Optional[Tensor]],
@@ -351,4 +417,5 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[fl
         stack([p.phi for p in plans]), stack([p.target for p in plans]), stack([p.target_cov for p in plans]),
         stack([p.K_P[0] for p in plans]), stack([p.K_V[0] for p in plans]), stack([p.reference for p in plans]),
         {k: torch.stack(v) if isinstance(v[0], Tensor) else v for k, v in extra.items()},
+        torch.tensor([p.missing_ticks for p in plans]), torch.tensor([p.hold for p in plans]),
     )
