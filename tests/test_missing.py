@@ -407,3 +407,33 @@ def test_policy_missing_arguments_are_checked(dressing):
         for _ in range(150):
             plan = policy.replan(demo.x[0], torch.zeros(2, dtype=F64), torch.full((2,), NAN, dtype=F64), demo.A, demo.b)
     assert plan.missing_ticks == 150 and not plan.hold
+
+
+def test_safe_hold_of_a_velocity_model_targets_the_position_at_rest():
+    """With [position, velocity] blocks the hold's targets are full states [x, 0] and the control
+    is still u = −c v; the plan resumes tracking (K^P > 0) once the reading is back."""
+    from experiments.tasks.dressing import synthetic_dressing
+    from torchhsmm.phase import fit_phase
+    from torchhsmm.policy import PointMass
+    from torchhsmm.sensorimotor import SensorimotorHSMM
+
+    data = synthetic_dressing(3, 2, generator=torch.Generator().manual_seed(0))
+    model = SensorimotorHSMM(5, 2, 2, 2, 300, velocity=True)
+    ys = model.demo_observations(data.demos)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="durations of states", category=RuntimeWarning)
+        model.fit(ys, reg=model.regularisation(0.01, 0.02, velocity=0.05), n_restarts=2, max_iter=20,
+                  generator=torch.Generator().manual_seed(0), verbose=False)
+    demo = data.demos.demo(0)
+    policy = ReplanningPolicy(model, fit_phase(model, ys), horizon=30, observe="sensorimotor", max_missing_s=0.05,
+                              hold_damping=4.0)
+    plant = PointMass(demo.x[0], dt=0.002)
+    out = rollout(policy, plant, 90, _dropout(demo.s[0], 0.3, 0.3), lambda t: (demo.A, demo.b), substeps=5)
+    hold = out.hold
+    assert hold.tolist() == [False] * 35 + [True] * 25 + [False] * 30  # ticks 30..34 missing and planned, 35..59 held
+    first = 35
+    x_hold = out.x[5 * first]
+    torch.testing.assert_close(out.targets[first, :, :2], x_hold.expand(30, 2), rtol=0, atol=0)
+    assert torch.equal(out.targets[first, :, 2:], torch.zeros(30, 2, dtype=F64))
+    torch.testing.assert_close(out.u[5 * first], -4.0 * out.v[5 * first], rtol=0, atol=1e-15)
+    assert float(torch.linalg.matrix_norm(out.K_P[60])) > 0  # tracking again after the dropout
