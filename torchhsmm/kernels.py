@@ -13,11 +13,15 @@ The loops over time (:func:`forward_pass`, :func:`backward_pass`, :func:`viterbi
 :func:`filter_step`, :func:`predict_steps`) have two backends. ``"torch"`` is the plain
 reference: the per-step functions above in a Python loop, differentiable, any dtype and
 device. ``"cpp"`` runs the same loops fused in compiled C++ (``csrc/kernels.cpp``), for float32
-and float64 CPU tensors without autograd; it is built at first use with
-``torch.utils.cpp_extension`` into the torch extensions cache and reused afterwards. Where no
-compiler is available, one warning is issued and the torch backend is used. Choose with
-:func:`set_backend` or the environment variable ``TORCHHSMM_KERNELS`` (``auto``, ``torch`` or
-``cpp``); tests run every brute-force check under both.
+and float64 CPU tensors without autograd. The library is compiled at first use into
+``$TORCH_EXTENSIONS_DIR/torchhsmm`` (torch's extensions cache by default) under a name that
+hashes the source, the compiler, the flags and torch's version, so a changed source never loads
+an old library; the build writes a temporary file renamed into place, under a file lock that a
+killed build cannot leave held, and gives up after ``TORCHHSMM_BUILD_TIMEOUT`` seconds (300 by
+default). Where it cannot be built, one warning (at the caller's line) is issued and the torch
+backend is used. Choose with :func:`set_backend` / :func:`use_backend` (per thread) or the
+environment variable ``TORCHHSMM_KERNELS`` (``auto``, ``torch`` or ``cpp``; ``cpp`` raises
+instead of falling back); tests run every brute-force check under both.
 
 Numerics. All dtype-dependent bounds come from :func:`exp_bound`.
 """
@@ -26,11 +30,18 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import hashlib
 import math
 import os
+import platform
 import shutil
+import subprocess
+import sys
+import tempfile
 import threading
+import time
 import warnings
+from collections.abc import MutableMapping
 from pathlib import Path
 from typing import NamedTuple, Optional
 
@@ -62,9 +73,6 @@ __all__ = [
 BACKENDS = ("auto", "torch", "cpp")
 _ENV = "TORCHHSMM_KERNELS"
 
-# how often each exact fallback ran (tests assert that they are reached)
-counters = {"masked_backward": 0}
-
 
 def exp_bound(dtype: torch.dtype) -> float:
     """Largest exponent the scaled recursions exponentiate: ``-log(finfo(dtype).tiny)``.
@@ -94,76 +102,256 @@ def work_dtype(*dtypes: torch.dtype) -> torch.dtype:
 
 # ------------------------------------------------------------------------------------ backend
 
+_BUILD_TIMEOUT_ENV = "TORCHHSMM_BUILD_TIMEOUT"
+_DEFAULT_BUILD_TIMEOUT = 300.0  # seconds: waiting for another process's build plus compiling
+# -fopenmp-simd: the reduction loops vectorise (omp simd pragmas), no OpenMP runtime
+_CFLAGS = ("-O3", "-fopenmp-simd", "-std=c++17", "-fPIC", "-shared")
+_SOURCE = Path(__file__).resolve().with_name("csrc") / "kernels.cpp"
+_PACKAGE_DIR = str(Path(__file__).resolve().parent)
+_TORCH_DIR = str(Path(torch.__file__).resolve().parent)
 
-_state = {"backend": os.environ.get(_ENV, "auto"), "lib": None, "failed": False}
+
+def _backend_from_env() -> str:
+    value = os.environ.get(_ENV, "auto")
+    if value not in BACKENDS:
+        raise ValueError(f"the environment variable {_ENV} must be one of 'auto', 'torch', 'cpp'; got {value!r}")
+    return value
+
+
+_DEFAULT_BACKEND = _backend_from_env()  # read at import: a typo fails at once instead of running as "auto"
+
+
+class _ThreadState(threading.local):
+    """The backend choice and the counters, per thread (a new thread starts from ``TORCHHSMM_KERNELS``)."""
+
+    def __init__(self):
+        self.backend = _DEFAULT_BACKEND
+        self.counters = {"masked_backward": 0}
+
+
+_local = _ThreadState()
+
+
+class _Counters(MutableMapping):
+    """How often each exact fallback ran in the calling thread (tests assert that they are reached)."""
+
+    def __getitem__(self, key):
+        return _local.counters[key]
+
+    def __setitem__(self, key, value):
+        _local.counters[key] = value
+
+    def __delitem__(self, key):
+        del _local.counters[key]
+
+    def __iter__(self):
+        return iter(_local.counters)
+
+    def __len__(self):
+        return len(_local.counters)
+
+    def __repr__(self):
+        return repr(_local.counters)
+
+
+counters = _Counters()
+
+# the compiled library is one per process: loaded once, or failed once (with the reason kept)
+_built = {"done": False, "lib": None, "error": None, "warned": False, "info": None}
 _lock = threading.Lock()
 
 
 def set_backend(name: str) -> None:
-    """Select the kernels: "auto" (compiled when it builds, else torch), "torch" or "cpp".
+    """Select the kernels of the calling thread: "auto" (compiled when it builds, else torch),
+    "torch" or "cpp".
 
-    "cpp" builds the extension now and raises RuntimeError if that fails.
+    "cpp" builds the library now and raises RuntimeError if that fails; the previous choice is
+    then kept. The choice is per thread; a new thread starts from ``TORCHHSMM_KERNELS``.
     """
     if name not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}; got {name!r}")
-    _state["backend"] = name
-    if name == "cpp" and _library() is None:
-        raise RuntimeError("the compiled kernels could not be built (see the warning above); use 'torch' or 'auto'")
+    if name == "cpp":
+        _compiled(required=True)
+    _local.backend = name
 
 
 @contextlib.contextmanager
 def use_backend(name: str):
-    """Context manager: :func:`set_backend` inside, the previous choice restored after."""
-    previous = _state["backend"]
+    """Context manager: :func:`set_backend` inside, the thread's previous choice restored on exit
+    (also when the block raises, and unchanged when ``set_backend`` itself fails)."""
+    previous = _local.backend
     set_backend(name)
     try:
         yield
     finally:
-        _state["backend"] = previous
+        _local.backend = previous
 
 
 def get_backend() -> str:
-    """The backend in use: "cpp" or "torch" (what "auto" resolved to)."""
-    if _state["backend"] == "torch":
+    """The backend the calling thread uses: "cpp" or "torch" (what "auto" resolved to).
+
+    Raises RuntimeError when the choice is "cpp" and the library cannot be built.
+    """
+    choice = _local.backend
+    if choice == "torch":
         return "torch"
-    return "cpp" if _library() is not None else "torch"
+    return "cpp" if _compiled(required=choice == "cpp") is not None else "torch"
+
+
+def _compiled(required: bool):
+    """The loaded library, or None (one warning per process, at the user's call site); with
+    ``required`` a RuntimeError instead of None."""
+    lib = _library()
+    if lib is None:
+        if required:
+            raise RuntimeError(f"{_ENV}=cpp (or set_backend('cpp')), but the compiled kernels could not be built: "
+                               f"{_built['error']}; use 'torch' or 'auto'")
+        with _lock:
+            warn, _built["warned"] = not _built["warned"], True
+        if warn:
+            _warn_at_caller(f"torchhsmm: the compiled kernels could not be built ({_built['error']}); "
+                            "using the pure-torch kernels (same results, slower)")
+    return lib
+
+
+def _warn_at_caller(message: str) -> None:
+    """A RuntimeWarning attributed to the first frame outside torchhsmm and torch (the user's line)."""
+    frame, level = sys._getframe(0), 1
+    while frame is not None and frame.f_code.co_filename.startswith((_PACKAGE_DIR, _TORCH_DIR)):
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, RuntimeWarning, stacklevel=level)
 
 
 def _library():
-    if _state["lib"] is not None or _state["failed"]:
-        return _state["lib"]
+    if _built["done"]:
+        return _built["lib"]
     with _lock:
-        if _state["lib"] is None and not _state["failed"]:
+        if not _built["done"]:
             try:
-                _state["lib"] = _build()
-            except Exception as err:  # no compiler, no ninja, a read-only cache, ...
-                _state["failed"] = True
-                warnings.warn(f"torchhsmm: the compiled kernels could not be built ({type(err).__name__}: "
-                              f"{str(err).strip().splitlines()[-1] if str(err).strip() else err}); "
-                              "using the pure-torch kernels (same results, slower)", RuntimeWarning, stacklevel=3)
-    return _state["lib"]
+                _built["lib"], _built["info"] = _build_and_load(_SOURCE, _cache_dir(), _build_timeout())
+            except Exception as err:  # no compiler, a failed or timed-out build, a read-only cache, ...
+                text = str(err).strip()
+                last = text.splitlines()[-1] if text else repr(err)
+                _built["error"] = f"{type(err).__name__}: {last}"
+            _built["done"] = True
+    return _built["lib"]
 
 
-def _build():
-    from torch.utils import cpp_extension
+def _cache_dir() -> Path:
+    """``$TORCH_EXTENSIONS_DIR/torchhsmm`` (default: torch's extensions cache)."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    if not root:
+        from torch.utils.cpp_extension import get_default_build_root
 
-    if shutil.which("ninja") is None:  # the pip package of ninja puts it next to the interpreter
+        root = get_default_build_root()
+    return Path(root) / "torchhsmm"
+
+
+def _build_timeout() -> float:
+    value = os.environ.get(_BUILD_TIMEOUT_ENV)
+    if value is None:
+        return _DEFAULT_BUILD_TIMEOUT
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = math.nan
+    if not seconds > 0:
+        raise ValueError(f"the environment variable {_BUILD_TIMEOUT_ENV} must be a number of seconds > 0; "
+                         f"got {value!r}")
+    return seconds
+
+
+def _compiler() -> str:
+    name = os.environ.get("CXX", "c++")
+    path = shutil.which(name)
+    if path is None:
+        raise RuntimeError(f"no C++ compiler: {name!r} is not on PATH (set CXX)")
+    return path
+
+
+def _library_path(source: Path, cache_dir: Path, compiler: str) -> Path:
+    """Where the library of this source is cached: the name holds a hash of the source, the
+    compiler (path and version), the flags, torch's version and the machine, so that a changed
+    source or set-up builds a new file and an old one is never loaded."""
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
+    h = hashlib.sha256()
+    for part in (source.read_bytes(), compiler.encode(), version.encode(), " ".join(_CFLAGS).encode(),
+                 torch.__version__.encode(), platform.machine().encode(), platform.system().encode()):
+        h.update(len(part).to_bytes(8, "little") + part)
+    return cache_dir / f"torchhsmm_kernels_{h.hexdigest()[:20]}.so"
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path, deadline: float, timeout: float):
+    """An exclusive ``flock`` on ``path``, waited for until ``deadline`` (time.monotonic()).
+
+    The kernel releases a flock when its holder dies, so a build killed half way (out of memory,
+    Ctrl-C, SIGKILL) leaves a file but no lock; only a live, hung builder can make us wait, and
+    then for at most the timeout (TimeoutError).
+    """
+    import fcntl
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise TimeoutError(f"another process held the build lock {path} for more than {timeout:g} s "
+                                       f"(a hung build? end it, or raise {_BUILD_TIMEOUT_ENV})") from None
+                time.sleep(0.05)
         try:
-            import ninja
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
-            os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
-        except ImportError:
-            pass
-    compiler = os.environ.get("CXX", "c++")
-    if shutil.which(compiler) is None:
-        raise RuntimeError(f"no C++ compiler: {compiler!r} is not on PATH")
-    source = Path(__file__).with_name("csrc") / "kernels.cpp"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # cpp_extension's notes on compiler versions
-        # -fopenmp-simd: the reduction loops vectorise (omp simd pragmas), no OpenMP runtime
-        path = cpp_extension.load("torchhsmm_kernels", [str(source)], extra_cflags=["-O3", "-fopenmp-simd"],
-                                  is_python_module=False, verbose=False)
-    lib = ctypes.CDLL(path)
+
+def _build_and_load(source: Path, cache_dir: Path, timeout: float):
+    """Compile ``source`` into the cache (unless there) and load it; returns (library, info).
+
+    The compiler writes into a private temporary folder and the result is renamed into place
+    (atomic on one file system), so the cache never holds a half-written library; builders of
+    the same file take turns under :func:`_file_lock`. Lock wait and compilation together stop
+    after ``timeout`` seconds. info: path, seconds waited for the lock, seconds compiling
+    (0 when the cached file was used).
+    """
+    start = time.monotonic()
+    deadline = start + timeout
+    compiler = _compiler()
+    final = _library_path(source, cache_dir, compiler)
+    waited = compiled = 0.0
+    if not final.exists():
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        with _file_lock(final.with_name(final.name + ".lock"), deadline, timeout):
+            waited = time.monotonic() - start
+            if not final.exists():  # another process may have built it while we waited
+                tmp = Path(tempfile.mkdtemp(prefix=f".{final.stem}.", dir=cache_dir))
+                try:
+                    out = tmp / final.name
+                    t0 = time.monotonic()
+                    try:
+                        run = subprocess.run([compiler, *_CFLAGS, str(source), "-o", str(out)], capture_output=True,
+                                             text=True, timeout=max(deadline - t0, 0.1))
+                    except subprocess.TimeoutExpired:
+                        raise TimeoutError(f"compiling {source.name} took more than {timeout:g} s "
+                                           f"(raise {_BUILD_TIMEOUT_ENV})") from None
+                    if run.returncode != 0:
+                        raise RuntimeError(f"{Path(compiler).name} failed on {source.name}:\n"
+                                           + "\n".join(run.stderr.strip().splitlines()[-20:]))
+                    os.replace(out, final)
+                    compiled = time.monotonic() - t0
+                finally:
+                    shutil.rmtree(tmp, ignore_errors=True)
+    lib = ctypes.CDLL(str(final))
+    _declare(lib)
+    return lib, {"path": str(final), "lock_wait_s": waited, "compile_s": compiled}
+
+
+def _declare(lib) -> None:
     i64, dbl, ptr, i32 = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p, ctypes.c_int
     for suffix in ("f64", "f32"):
         getattr(lib, f"forward_{suffix}").argtypes = [i64] * 4 + [ptr] * 5 + [dbl] + [ptr] * 6
@@ -176,7 +364,6 @@ def _build():
         getattr(lib, f"filter_step_{suffix}").restype = dbl
         getattr(lib, f"predict_{suffix}").argtypes = [ptr] * 4 + [i64, i64, i64, dbl, ptr]
         getattr(lib, f"predict_{suffix}").restype = None
-    return lib
 
 
 _SUFFIX = {torch.float64: "f64", torch.float32: "f32"}
@@ -185,7 +372,8 @@ _SUFFIX = {torch.float64: "f64", torch.float32: "f32"}
 def uses_cpp(*tensors: Tensor) -> bool:
     """Whether the compiled kernels take these tensors: backend not "torch", CPU float32/float64,
     one dtype, no autograd graph wanted."""
-    if _state["backend"] == "torch":
+    choice = _local.backend
+    if choice == "torch":
         return False
     dtype = tensors[0].dtype
     if dtype not in _SUFFIX:
@@ -195,11 +383,11 @@ def uses_cpp(*tensors: Tensor) -> bool:
             return False
         if x.requires_grad and torch.is_grad_enabled():
             return False
-    return _library() is not None
+    return _compiled(required=choice == "cpp") is not None
 
 
 def _fn(name: str, dtype: torch.dtype):
-    return getattr(_state["lib"], f"{name}_{_SUFFIX[dtype]}")
+    return getattr(_built["lib"], f"{name}_{_SUFFIX[dtype]}")
 
 
 def _ptr(x: Optional[Tensor]):

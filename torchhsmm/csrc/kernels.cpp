@@ -21,13 +21,20 @@ namespace {
 
 // Subnormal numbers (below finfo.tiny) flushed to zero while a kernel runs: they are weights
 // below the dtype's normal range, which the scaled recursions drop anyway, and arithmetic on
-// them is about a hundred times slower (Gaussian duration tails produce them). Restored after.
+// them is about a hundred times slower (Gaussian duration tails produce them). The control
+// register is per thread and shared with the caller (Python's own float arithmetic), so the
+// caller's value is restored by the destructor: on every return path, also when unwinding.
+// Every exported function below holds one for its whole body (tests/test_kernel_build.py).
 struct FlushSubnormals {
 #if defined(__SSE2__)
   unsigned int saved = _mm_getcsr();
   FlushSubnormals() { _mm_setcsr(saved | 0x8040u); }  // FTZ | DAZ
   ~FlushSubnormals() { _mm_setcsr(saved); }
+#else
+  FlushSubnormals() = default;  // no such register here: nothing changed, nothing to restore
 #endif
+  FlushSubnormals(const FlushSubnormals&) = delete;
+  FlushSubnormals& operator=(const FlushSubnormals&) = delete;
 };
 
 // The per-state factors of the emission step (emit without touching the table): factor(k) becomes
