@@ -35,11 +35,13 @@ def code_version(fn: Callable) -> str:
     import torchhsmm
 
     h = hashlib.sha256()
-    module_dir = Path(inspect.getsourcefile(fn)).parent
-    files = sorted(Path(torchhsmm.__file__).parent.rglob("*.py")) + sorted(module_dir.rglob("*.py"))
-    for f in files:
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
+    for root in (Path(torchhsmm.__file__).parent, Path(inspect.getsourcefile(fn)).parent):
+        h.update(str(root.name).encode() + b"\0")
+        for f in sorted(root.rglob("*.py")):
+            # the path inside the folder, not just the name: a file moved to a subfolder is a change
+            rel = f.relative_to(root).as_posix().encode()
+            data = f.read_bytes()
+            h.update(len(rel).to_bytes(8, "little") + rel + len(data).to_bytes(8, "little") + data)
     return h.hexdigest()[:16]
 
 

@@ -52,3 +52,48 @@ def test_reproduce_needs_the_policy_settings():
 
     with pytest.raises(ValueError, match="reproduce needs horizon and control_weight, or cfg"):
         reproduce(None, None, None, 0, mode="time-only", observe="sensorimotor")
+
+
+def _four_demos():
+    """Four distinct 1-frame demos (identity frame), 2-D motion and a 1-D reading, each with its
+    own offset so that every observation sequence says which demo it came from."""
+    from torchhsmm.data import Demos
+
+    N, T = 4, 24
+    t = torch.linspace(0, 1, T, dtype=F64)
+    x = torch.stack([torch.stack([t, 0.1 * n + 0.2 * t ** 2], -1) for n in range(N)])
+    s = torch.stack([torch.full((T, 1), 0.3 + 0.05 * n, dtype=F64) for n in range(N)])
+    A = torch.eye(2, dtype=F64).expand(N, 1, 2, 2).clone()
+    b = torch.zeros(N, 1, 2, dtype=F64)
+    return Demos(x, s, torch.full((N,), T), A, b, None, 0.01)
+
+
+@pytest.mark.parametrize("train", [[0, 2], [3, 1]])
+def test_fit_variant_fits_on_the_train_demos_only(monkeypatch, train):
+    """A leave-one-out leak (fitting on every demo whatever ``train`` says) only improves scores,
+    so the smoke tests cannot see it: the fit and the phase model must get exactly these demos."""
+    from experiments import _harness
+    from experiments._harness import Settings, fit_variant
+
+    demos = _four_demos()
+    seen = {}
+    real_fit, real_phase = _harness.fit_collecting_notes, _harness.fit_phase
+
+    def spy_fit(model, ys, **kw):
+        seen["fit"] = [y.clone() for y in ys]
+        return real_fit(model, ys, **kw)
+
+    def spy_phase(model, ys, **kw):
+        seen["phase"] = [y.clone() for y in ys]
+        return real_phase(model, ys, **kw)
+
+    monkeypatch.setattr(_harness, "fit_collecting_notes", spy_fit)
+    monkeypatch.setattr(_harness, "fit_phase", spy_phase)
+    cfg = Settings(n_states=2, max_duration=40, reg_motor=1e-3, reg_sensory=1e-3, restarts=1, control_weight=1e-4,
+                   horizon=10, init="bins")
+    model, _ = fit_variant(demos, train, True, cfg, seed=0)
+    every = model.demo_observations(demos)
+    for stage in ("fit", "phase"):
+        assert len(seen[stage]) == len(train), stage
+        for got, n in zip(seen[stage], train):
+            assert torch.equal(got, every[n]), (stage, n)

@@ -210,3 +210,28 @@ def test_bad_input():
     with pytest.raises(ValueError, match="min_p must be a probability"):
         classify_loop_and_exit(analyse(m, demos), min_p=1.5)
     assert isinstance(analyse(m, demos[0]), Structure)  # a single (T, n) tensor is one demo
+
+
+def test_an_edge_exactly_at_the_threshold_is_kept():
+    """``threshold``: an edge is a transition probability ≥ threshold, so p == threshold is in."""
+    edges = {0: {1: 0.75, 2: 0.25}, 1: {2: 1.0}, 2: {0: 1.0}}
+    m = hand_built(3, edges)
+    demos = [demo(m, [0, 1, 2, 0, 2], seed=1), demo(m, [0, 2, 0, 1, 2], seed=2)]
+    p = float(m.log_trans.exp()[0, 2])  # the stored value, exactly what analyse compares
+    assert p == pytest.approx(0.25, abs=1e-15)
+    at = {(i, j) for i, j, _ in analyse(m, demos, threshold=p).edges}
+    assert (0, 2) in at and (0, 1) in at
+    above = {(i, j) for i, j, _ in analyse(m, demos, threshold=math.nextafter(p, 1.0)).edges}
+    assert (0, 2) not in above and (0, 1) in above
+
+
+def test_per_demo_branches_with_two_demos():
+    """Two demos are enough to tell a per-demo branch: a state only one of them visits."""
+    edges = {0: {1: 0.5, 3: 0.5}, 1: {2: 1.0}, 3: {2: 1.0}, 2: {0: 1.0}}
+    m = hand_built(4, edges)
+    demos = [demo(m, [0, 1, 2, 0, 1, 2], seed=1), demo(m, [0, 3, 2, 0, 3, 2], seed=2)]
+    s = analyse(m, demos)
+    assert s.sequences == [[0, 1, 2, 0, 1, 2], [0, 3, 2, 0, 3, 2]]
+    assert s.branches == {0: [1], 1: [3]}
+    # one demo alone has no branch to speak of
+    assert analyse(m, demos[:1]).branches == {0: []}

@@ -50,9 +50,36 @@ def test_serial_caches_every_cell_and_resumes(tmp_path):
 
 def test_key_depends_on_settings_and_version():
     v = code_version(square_cell)
-    assert cell_key(square_cell, {"x": 1}, v) == cell_key(square_cell, {"x": 1}, v)
+    # the same settings in another order (JSON objects have none) are the same cell
+    assert cell_key(square_cell, {"x": 1, "seed": 0}, v) == cell_key(square_cell, {"seed": 0, "x": 1}, v)
     assert cell_key(square_cell, {"x": 1}, v) != cell_key(square_cell, {"x": 2}, v)
     assert cell_key(square_cell, {"x": 1}, v) != cell_key(square_cell, {"x": 1}, "other")
+    assert cell_key(square_cell, {"x": 1}, v) != cell_key(_expected, {"x": 1}, v)  # another function
+    # every setting counts, seeds included: a seed is what makes two cells different runs
+    for name in ("seed", "init_seed", "data_seed", "Seed"):
+        keys = {cell_key(square_cell, {"x": 1, name: k}, v) for k in (0, 1, 2)}
+        assert len(keys) == 3, name
+    assert cell_key(square_cell, {"x": 1, "seed": 0}, v) != cell_key(square_cell, {"x": 1}, v)
+
+
+def test_code_version_changes_with_a_file_beside_the_cell_module(tmp_path):
+    """A new, changed or moved source file in the folder of the cell's module is a new code version."""
+    pkg = tmp_path / "cellpkg"
+    pkg.mkdir()
+    (pkg / "cells.py").write_text("def cell(s):\n    return {'y': s['x']}\n")
+    spec = importlib.util.spec_from_file_location("cellpkg_cells", pkg / "cells.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    versions = [code_version(module.cell)]
+    (pkg / "helper.py").write_text("SCALE = 1\n")
+    versions.append(code_version(module.cell))
+    (pkg / "helper.py").write_text("SCALE = 2\n")
+    versions.append(code_version(module.cell))
+    (pkg / "sub").mkdir()
+    (pkg / "helper.py").rename(pkg / "sub" / "helper.py")
+    versions.append(code_version(module.cell))
+    assert len(set(versions)) == 4, versions
+    assert code_version(module.cell) == versions[-1]  # and nothing else moves it
 
 
 def test_process_backend_matches_serial(tmp_path):
