@@ -56,13 +56,47 @@ def _check_structure(metrics, out):
         assert abs(p["a"] + p["b"] + p["c"] - 1) < 1e-12
     assert props[0]["a"] > 0, "with the paper's largest sensory regularisation some restart finds the desired structure"
     assert metrics["a_exits_match_truth"] == 1.0  # the classifier's (a) exits are the generator's hand-over demos
-    assert set(metrics["claims"]) >= {"less_reg_more_b_then_c", "more_demos_more_a"}
-    assert all(isinstance(metrics["claims"][k], bool) for k in ("less_reg_more_b_then_c", "more_demos_more_a"))
+    from experiments.structure import claims
+
+    # the saved claims are the ones the saved proportions give (claims() itself: test_structure_claims)
+    assert metrics["claims"] == json.loads(json.dumps(claims(props)))
+    assert metrics["claims_any_part_split"] == json.loads(json.dumps(claims(metrics["proportions_any_part_split"])))
     assert (out / "proportions.png").exists() and (out / "graph_a.png").exists() and (out / "demos_states.png").exists()
     assert metrics["sweep"]["computed"] == 2 and len(list((out / "cells").glob("*.json"))) == 2
 
 
-CHECKS = {"dressing": _check_dressing, "structure": _check_structure}
+def _check_hsmm_recovery(m, out):
+    """The quick recovery run (4 states, 4 demos, 4 restarts): every true state found by exactly
+    one learned state, durations and transitions close. Measured with --seed 0: duration means
+    within 13.3 %, transition probabilities within 1e-25 (a deterministic cycle); the bounds
+    leave room for another seed, not for a wrong model (a missed state gives errors ~1)."""
+    assert m["states_matched_one_to_one"] is True
+    assert 0 <= m["duration_mean_rel_error_max"] < 0.25
+    assert 0 <= m["transition_abs_error_max"] < 0.05
+    assert m["best_restart"] in range(m["n_restarts"]) and all(m["converged"])
+
+
+def test_structure_claims():
+    """The two claims of Figs. 14-17 on proportions with known answers, each way."""
+    from experiments.structure import claims
+
+    def row(n, sigma, a, b, c):
+        return {"n_demos": n, "sigma_s": sigma, "n_inits": 10, "a": a, "b": b, "c": c}
+
+    paper_like = [row(5, 0.225, 0.6, 0.3, 0.1), row(5, 0.1, 0.3, 0.5, 0.2), row(5, 0.025, 0.0, 0.3, 0.7),
+                  row(10, 0.225, 0.9, 0.1, 0.0)]
+    got = claims(paper_like)
+    assert got["less_reg_more_b_then_c"] is True and got["more_demos_more_a"] is True
+    assert got["sigma_centroid_5_demos"]["a"] == pytest.approx((0.225 * 0.6 + 0.1 * 0.3) / 0.9)
+    reversed_ = [row(5, 0.225, 0.0, 0.3, 0.7), row(5, 0.1, 0.3, 0.5, 0.2), row(5, 0.025, 0.6, 0.3, 0.1),
+                 row(10, 0.225, 0.0, 0.2, 0.8)]
+    got = claims(reversed_)
+    assert got["less_reg_more_b_then_c"] is False and got["more_demos_more_a"] is False
+    no_a = [row(5, 0.225, 0.0, 0.5, 0.5), row(5, 0.025, 0.0, 0.2, 0.8)]  # no (a) at all: no centroid, no claim
+    assert claims(no_a)["less_reg_more_b_then_c"] is False and claims(no_a)["more_demos_more_a"] is False
+
+
+CHECKS = {"dressing": _check_dressing, "structure": _check_structure, "hsmm_recovery": _check_hsmm_recovery}
 EXTRA_ARGS = {"structure": ["--backend", "serial"]}  # the process backend is tested in test_sweep.py
 
 
@@ -110,7 +144,12 @@ def test_shoe_quick_values(tmp_path):
     assert a["min_clearance_cm"] > 0 and a["train"]["min_clearance_cm"] > 0
     assert a["train"]["waiting_displacement_cm"] < 2.0      # trained on it: the robot stays put
     assert set(m["claims"]) >= {"sensorimotor_best_test", "tp_b_better_than_tp_a_test"}
-    assert all(isinstance(v, bool) for v in m["claims"].values())
+    # the saved claims are what the saved numbers give: each the comparison its name says
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["claims"] == shoe.claims(saved)
+    test = {k: saved["relative_rmse"][k]["test"]["mean"] for k in ("sensorimotor", "tp_a", "tp_b")}
+    assert saved["claims"]["tp_b_better_than_tp_a_test"] == (test["tp_b"] < test["tp_a"])
+    assert saved["claims"]["sensorimotor_best_test"] == (test["sensorimotor"] < min(test["tp_a"], test["tp_b"]))
     names = {p.name for p in tmp_path.glob("*.png")}
     assert {"variant_a.png", "variant_b_sensorimotor.png", "variant_b_tp_b.png", "variant_b_demos.png"} <= names
 

@@ -13,6 +13,13 @@ F64 = torch.float64
 pytestmark = pytest.mark.usefixtures("kernel_backend")
 
 
+def reference_filter(*args):
+    """The offline filter on the torch backend: the plain reference, whichever backend the online
+    code under test runs on (a compiled-vs-compiled comparison would share a kernel's bug)."""
+    with kernels.use_backend("torch"):
+        return filter_messages(*args)
+
+
 def random_model(K=4, n=3, D=12, seed=0, groups=None):
     g = torch.Generator().manual_seed(seed)
     m = HSMM(K, n, D, groups=groups)
@@ -34,7 +41,7 @@ def random_model(K=4, n=3, D=12, seed=0, groups=None):
 def test_step_equals_offline_forward_at_every_t():
     m = random_model()
     _, x = m.sample(40, generator=torch.Generator().manual_seed(1))
-    offline = filter_messages(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x))
+    offline = reference_filter(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x))
     f = Filter(m)
     for t in range(40):
         out = f.step(x[t])
@@ -60,7 +67,7 @@ def test_predict_equals_forward_on_extended_sequence(mode):
     else:
         future = m.log_emissions(x[-1:, 2:], dims=[2]).expand(H, 4)
     log_emit = torch.cat([m.log_emissions(x), future])
-    ref = filter_messages(m.log_init, m.log_trans, m.log_duration(), log_emit).filtered[15:]
+    ref = reference_filter(m.log_init, m.log_trans, m.log_duration(), log_emit).filtered[15:]
     torch.testing.assert_close(pred, ref, rtol=0, atol=1e-10)
     torch.testing.assert_close(pred.sum(-1), torch.ones(H, dtype=F64))
 
@@ -73,14 +80,16 @@ def test_predict_with_explicit_sensory_reading_and_stepwise_fallback():
         f.step(x[t])
     y_s = torch.tensor([0.7], dtype=F64)
     factor = (f.log_emission(y_s, (2,)) - f.log_emission(y_s, (2,)).max()).exp()
-    torch.testing.assert_close(f.predict(20, y=y_s), f._predict_stepwise(factor, 20), rtol=0, atol=1e-10)
+    with kernels.use_backend("torch"):  # the reference in plain torch, not the compiled loop again
+        ref = f._predict_stepwise(factor, 20)
+    torch.testing.assert_close(f.predict(20, y=y_s), ref, rtol=0, atol=1e-10)
 
 
 def test_sensory_only_filter():
     m = random_model(groups={"motor": [0, 1], "sensory": [2]})
     _, x = m.sample(10, generator=torch.Generator().manual_seed(4))
     f = Filter(m, dims=[2])
-    offline = filter_messages(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x[:, 2:], dims=[2]))
+    offline = reference_filter(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x[:, 2:], dims=[2]))
     for t in range(10):
         torch.testing.assert_close(f.step(x[t, 2:]).probs, offline.filtered[t], rtol=0, atol=1e-12)
 
@@ -110,7 +119,7 @@ def _oracle(m, x, future, H):
     """Exact log-space reference: the offline forward pass over the data followed by H steps whose
     emissions are the (constant) prediction log-factors."""
     log_emit = torch.cat([m.log_emissions(x), future.expand(H, m.n_states)])
-    return filter_messages(m.log_init, m.log_trans, m.log_duration(), log_emit).filtered[x.shape[0]:]
+    return reference_filter(m.log_init, m.log_trans, m.log_duration(), log_emit).filtered[x.shape[0]:]
 
 
 @pytest.mark.parametrize("D", [6, 40])
