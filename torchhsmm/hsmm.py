@@ -18,6 +18,7 @@ from .duration import censored_only, gaussian_log_durations, warn_if_outside_sup
 from .em import FitResult, Params, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob
 from .init import INIT_METHODS, initial_labels
+from .kernels import _warn_at_caller
 from .selection import SELECT_METHODS, demo_folds, heldout_log_likelihood
 
 __all__ = ["HSMM"]
@@ -345,6 +346,11 @@ class HSMM(nn.Module):
             reg_var = self._reg_variance(1e-3 if reg is None else reg)
         if generator is None:
             generator = torch.Generator().manual_seed(0)
+        short = [i for i, d in enumerate(demos) if d.shape[0] < self.n_states]
+        if short:  # e.g. (n_dims, T) demos read as n_dims steps, or single points given as demos
+            _warn_at_caller(f"demos {short} have {[demos[i].shape[0] for i in short]} time step(s), fewer than "
+                            f"n_states = {self.n_states}: such a demo cannot pass through every state; expected "
+                            f"(T_n, {self.n_dims}) sequences, time first", UserWarning)
         packed = pack_demos(demos)
         if packed.X.shape[0] < self.n_states:
             raise ValueError(f"demos hold {packed.X.shape[0]} points in all; need at least n_states = {self.n_states}")

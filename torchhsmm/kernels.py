@@ -214,12 +214,12 @@ def _compiled(required: bool):
     return lib
 
 
-def _warn_at_caller(message: str) -> None:
-    """A RuntimeWarning attributed to the first frame outside torchhsmm and torch (the user's line)."""
+def _warn_at_caller(message: str, category=RuntimeWarning) -> None:
+    """A warning attributed to the first frame outside torchhsmm and torch (the user's line)."""
     frame, level = sys._getframe(0), 1
     while frame is not None and frame.f_code.co_filename.startswith((_PACKAGE_DIR, _TORCH_DIR)):
         frame, level = frame.f_back, level + 1
-    warnings.warn(message, RuntimeWarning, stacklevel=level)
+    warnings.warn(message, category, stacklevel=level)
 
 
 def _library():

@@ -19,6 +19,7 @@ any object with ``position``, ``velocity`` and ``step(u, f_ext)`` (the Baxter ar
 
 from __future__ import annotations
 
+import math
 from typing import Callable, List, NamedTuple, Optional
 
 import torch
@@ -26,6 +27,7 @@ from torch import Tensor
 
 from .frames import frame_gaussians_to_world, lift_frames, project, validate_frames
 from .gaussian import condition
+from .kernels import _warn_at_caller
 from .lqt import LQTGains, LQTSolver, double_integrator, tracking_reference
 from .online import Filter
 from .phase import PhaseModel, _schedule
@@ -58,6 +60,9 @@ class Plan(NamedTuple):
     feedforward: Tensor
     reference: Tensor
     gain: Optional[Tensor] = None
+
+
+FAR_READING_SD = 5.0  # a reading farther than this from every state's sensory Gaussian is warned about
 
 
 class ReplanningPolicy:
@@ -117,6 +122,15 @@ class ReplanningPolicy:
         self._validated: Optional[tuple] = None  # (A, version, b, version) last validated by _check
         self._sensory_for: Optional[Tensor] = None  # the reading the prediction factors belong to
         self._sensory_factor: Optional[Tensor] = None
+        self._sensory_whiten = None  # (mean (K, ds), inverse Cholesky factor (K, ds, ds)) of each state's reading
+        self._warned_far = False
+        if model.sensory_dim and mode != "time-only":
+            idx = torch.tensor(model.sensory_dims)
+            with torch.no_grad():
+                cov = model.hsmm.covariances[:, idx[:, None], idx[None, :]]
+                eye = torch.eye(len(idx), dtype=cov.dtype).expand_as(cov)
+                whiten = torch.linalg.solve_triangular(torch.linalg.cholesky(cov), eye, upper=False)
+            self._sensory_whiten = (model.hsmm.means.detach()[:, idx].clone(), whiten)
         self.reset()
 
     def reset(self) -> None:
@@ -126,6 +140,10 @@ class ReplanningPolicy:
 
     def _check(self, x, v, s, A, b):
         d, ds = self.model.motor_dim, self.model.sensory_dim
+        for name, value, shape in (("x", x, f"({d},) position"), ("v", v, f"({d},) velocity"),
+                                   ("s", s, f"({ds},) sensory values")):
+            if value is not None and not isinstance(value, Tensor):  # a list or an array: say so, not "shape ()"
+                raise TypeError(f"{name} is a {type(value).__name__}; expected a torch.Tensor of shape {shape}")
         for name, value in (("x", x), ("v", v)):
             if not isinstance(value, Tensor) or value.shape != (d,):
                 raise ValueError(f"{name} has shape {tuple(getattr(value, 'shape', ()))}; expected ({d},)")
@@ -143,6 +161,26 @@ class ReplanningPolicy:
             if A.shape != (self.model.n_frames, d, d):
                 raise ValueError(f"A has shape {tuple(A.shape)}; expected ({self.model.n_frames}, {d}, {d})")
             self._validated = (A, A._version, b, b._version)
+        if self._sensory_whiten is not None and not self._warned_far:
+            self._warn_if_far(s)
+
+    def _warn_if_far(self, s: Tensor) -> None:
+        """One warning per policy when a reading lies more than :data:`FAR_READING_SD` standard
+        deviations (Mahalanobis) from every state's sensory Gaussian: a reading in other units
+        (cm into a metre model) or far outside the demonstrations, which the policy extrapolates
+        without a word otherwise. A reading with a missing (NaN) entry is not judged."""
+        mean, whiten = self._sensory_whiten
+        s = s.to(mean.dtype)
+        if not bool(torch.isfinite(s).all()):
+            return
+        distance = (whiten @ (s - mean).unsqueeze(-1)).squeeze(-1).norm(dim=-1)  # (K,)
+        nearest = float(distance.min())
+        if nearest > FAR_READING_SD:
+            self._warned_far = True
+            _warn_at_caller(f"s = {[round(float(v), 4) for v in s]} lies {nearest:.1f} standard deviations from "
+                            f"the nearest state's sensory Gaussian (more than {FAR_READING_SD:g} from every state): "
+                            "far outside the demonstrations, or in other units (the model's lengths are in "
+                            "metres); the policy extrapolates from it", UserWarning)
 
     def _frame_targets(self, A: Tensor, b: Tensor):
         """Per-state world targets for these frames (eq. 5-8), recomputed only when the frames change.
@@ -258,10 +296,26 @@ def _first_reference(gains, target_position: Tensor) -> Tensor:
     return tracking_reference(first, target_position.unsqueeze(0))[0]
 
 
+def _describe(value) -> str:
+    if isinstance(value, Tensor):
+        return f"a {value.dtype} tensor of shape {tuple(value.shape)}"
+    return f"a {type(value).__name__}"
+
+
 class PointMass:
     """Unit-mass point in d dimensions, ``m ẍ = u + f_ext``, semi-implicit Euler at ``dt``."""
 
     def __init__(self, position: Tensor, velocity: Optional[Tensor] = None, dt: float = 0.002, mass: float = 1.0):
+        """position, velocity: (d,) tensors in m and m/s (velocity default zero); dt in s; mass in kg."""
+        if not isinstance(position, Tensor) or position.ndim != 1 or not position.dtype.is_floating_point:
+            raise TypeError(f"position must be a floating (d,) torch.Tensor in metres; got "
+                            f"{_describe(position)}")
+        if velocity is not None and (not isinstance(velocity, Tensor) or velocity.shape != position.shape):
+            raise TypeError(f"velocity must be a torch.Tensor of shape {tuple(position.shape)} like position; got "
+                            f"{_describe(velocity)}")
+        for name, value in (("dt", dt), ("mass", mass)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
+                raise ValueError(f"{name} must be a positive finite number; got {value!r}")
         self.position = position.clone()
         self.velocity = torch.zeros_like(position) if velocity is None else velocity.clone()
         self.dt, self.mass = dt, mass

@@ -96,6 +96,9 @@ class SensorimotorHSMM(nn.Module):
         at the ends; needs T ≥ 2).
         Returns y (..., T, P·D + ds), D = :attr:`frame_dim`.
         """
+        for name, value in (("x", x), ("s", s), ("A", A), ("b", b), ("v", v)):
+            if value is not None and not isinstance(value, Tensor):  # say so, rather than "has shape ()"
+                raise TypeError(f"{name} is a {type(value).__name__}; expected a torch.Tensor")
         if not isinstance(x, Tensor) or x.ndim < 2 or x.shape[-1] != self.motor_dim:
             raise ValueError(f"x has shape {tuple(getattr(x, 'shape', ()))}; expected (..., T, {self.motor_dim})")
         validate_frames(A, b)

@@ -128,6 +128,10 @@ def _check_demo_fields(x, s, lengths, A, b, labels, dt, name: Callable[[str], st
     if x.dim() != 3 or min(x.shape) < 1:
         raise ValueError(f"{name('x')} has shape {_shape(x)}; expected (N, Tmax, d) with N, Tmax, d >= 1")
     N, Tmax, d = x.shape
+    if A.dim() in (4, 5) and A.shape[-1] == A.shape[-2] == x.shape[1] != d:
+        # (N, d, T): x's last axis is not the frames' dimension but its middle one is; blame x, not s
+        raise ValueError(f"{name('x')} has shape {_shape(x)}; expected (N, Tmax, d) with d = {A.shape[-1]} like "
+                         f"the frames {name('A')} {_shape(A)} (time and space swapped? use x.transpose(1, 2))")
     for field, value in (("s", s), ("A", A), ("b", b)):
         if value.dtype != x.dtype:
             raise TypeError(f"{name(field)} has dtype {value.dtype}; expected {x.dtype} like {name('x')}")
