@@ -313,3 +313,14 @@ def test_a_killed_build_does_not_block_and_a_hung_one_blocks_only_until_the_time
         waited = out["total_s"] - out["import_s"]
         assert timeout <= waited < timeout + 5.0, out  # + the compiler's --version, on a busy machine
     assert not final.exists()
+
+
+@needs_compiler
+def test_a_failing_compilation_leaves_nothing_in_the_cache(tmp_path):
+    cache = tmp_path / "cache"
+    source = tmp_path / "kernels.cpp"
+    source.write_text("this is not C++\n")
+    with pytest.raises(RuntimeError, match=r"failed on kernels.cpp:\n.*error"):
+        kernels._build_and_load(source, cache, 60.0)
+    assert sorted(p.name for p in cache.iterdir()) == [kernels._library_path(source, cache, kernels._compiler()).name
+                                                       + ".lock"]  # no library, no temporary folder
