@@ -128,9 +128,11 @@ class ReplanningPolicy:
             idx = torch.tensor(model.sensory_dims)
             with torch.no_grad():
                 cov = model.hsmm.covariances[:, idx[:, None], idx[None, :]]
-                eye = torch.eye(len(idx), dtype=cov.dtype).expand_as(cov)
-                whiten = torch.linalg.solve_triangular(torch.linalg.cholesky(cov), eye, upper=False)
-            self._sensory_whiten = (model.hsmm.means.detach()[:, idx].clone(), whiten)
+                L, info = torch.linalg.cholesky_ex(cov)
+                if not bool(info.any()):  # a singular block (a hand-made model): nothing to measure against
+                    eye = torch.eye(len(idx), dtype=cov.dtype).expand_as(cov)
+                    whiten = torch.linalg.solve_triangular(L, eye, upper=False)
+                    self._sensory_whiten = (model.hsmm.means.detach()[:, idx].clone(), whiten)
         self.reset()
 
     def reset(self) -> None:
