@@ -5,6 +5,11 @@ Reproduction: the policy of :class:`torchhsmm.policy.ReplanningPolicy` plans at 
 (``dt``, 100 Hz in the paper) and its controller drives a point mass ``substeps`` times per plan
 (500 Hz for dt = 0.01 s and 5 substeps), in the situation of the demonstration: its start, its
 frames and its sensory reading (constant over the demo unless a stream is given).
+
+Timing oracle (:func:`reproduce_oracle`): the same reproduction, but the state sequence and the
+relative time φ over the horizon come from the Viterbi path of the reproduced demo under the
+model (its own timing), instead of the filter and the predicted durations. Its RMSE is the
+spatial part of the error; the gap to the normal RMSE is the timing the model gets wrong.
 """
 
 from __future__ import annotations
@@ -14,14 +19,15 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 import torch
 
 from torchhsmm.data import Demos
-from torchhsmm.phase import fit_phase
-from torchhsmm.policy import PointMass, ReplanningPolicy, Rollout, rollout
+from torchhsmm.phase import fit_phase, relative_time
+from torchhsmm.policy import Plan, PointMass, ReplanningPolicy, Rollout, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes
 
 __all__ = ["FIT_WARNINGS", "Settings", "clearance_cm", "demo_spread_cm", "duration_bound", "fit_variant", "leave_one_out",
-           "path_error_cm", "relative_rmse", "reproduce", "rmse_cm", "stats", "waiting_displacement_cm"]
+           "path_error_cm", "relative_rmse", "reproduce", "reproduce_oracle", "rmse_cm", "stats", "timing_path",
+           "waiting_displacement_cm"]
 
 
 class Settings:
@@ -66,27 +72,21 @@ def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, se
     return model, phase
 
 
-def reproduce(model, phase, demos: Demos, n: int, *, mode: str, observe: str, cfg: Optional[Settings] = None,
-              horizon: Optional[int] = None, control_weight: Optional[float] = None, n_ticks: Optional[int] = None,
-              substeps: int = 5, sensory: Optional[Callable[[float], Optional[torch.Tensor]]] = None
-              ) -> Tuple[Rollout, torch.Tensor]:
-    """Roll the policy out in the situation of demo ``n``.
-
-    ``horizon`` and ``control_weight`` default to those of ``cfg``; ``n_ticks`` planning steps
-    (default: the demo's length); ``sensory`` maps time in seconds to the reading (default: the
-    demo's first reading, held). Returns the rollout and the positions at the planning steps,
-    (n_ticks, d), to compare step by step with the demo.
-    """
+def _policy_settings(cfg: Optional[Settings], horizon: Optional[int], control_weight: Optional[float], who: str):
     if cfg is not None:
         horizon = cfg.horizon if horizon is None else horizon
         control_weight = cfg.control_weight if control_weight is None else control_weight
     if horizon is None or control_weight is None:
-        raise ValueError("reproduce needs horizon and control_weight, or cfg: a Settings holding them")
+        raise ValueError(f"{who} needs horizon and control_weight, or cfg: a Settings holding them")
+    return horizon, control_weight
+
+
+def _roll(policy: ReplanningPolicy, demos: Demos, n: int, n_ticks: Optional[int], substeps: int,
+          sensory: Optional[Callable[[float], Optional[torch.Tensor]]]) -> Tuple[Rollout, torch.Tensor]:
+    """The policy on a point mass in the situation of demo ``n`` (its start, frames and reading)."""
     demo = demos.demo(n)
-    policy = ReplanningPolicy(model, phase, dt=demos.dt, horizon=horizon, mode=mode,
-                              control_weight=control_weight, observe=observe)
     plant = PointMass(demo.x[0], dt=demos.dt / substeps)
-    s0 = demo.s[0] if model.sensory_dim else None
+    s0 = demo.s[0] if policy.model.sensory_dim else None
     ticks = demo.x.shape[0] if n_ticks is None else n_ticks
 
     def frames(t):
@@ -98,6 +98,89 @@ def reproduce(model, phase, demos: Demos, n: int, *, mode: str, observe: str, cf
     sensory = sensory or (lambda t: s0)
     out = rollout(policy, plant, ticks, sensory, frames, substeps=substeps)
     return out, out.x[::substeps]
+
+
+def reproduce(model, phase, demos: Demos, n: int, *, mode: str, observe: str, cfg: Optional[Settings] = None,
+              horizon: Optional[int] = None, control_weight: Optional[float] = None, n_ticks: Optional[int] = None,
+              substeps: int = 5, sensory: Optional[Callable[[float], Optional[torch.Tensor]]] = None
+              ) -> Tuple[Rollout, torch.Tensor]:
+    """Roll the policy out in the situation of demo ``n``.
+
+    ``horizon`` and ``control_weight`` default to those of ``cfg``; ``n_ticks`` planning steps
+    (default: the demo's length); ``sensory`` maps time in seconds to the reading (default: the
+    demo's first reading, held). Returns the rollout and the positions at the planning steps,
+    (n_ticks, d), to compare step by step with the demo.
+    """
+    horizon, control_weight = _policy_settings(cfg, horizon, control_weight, "reproduce")
+    policy = ReplanningPolicy(model, phase, dt=demos.dt, horizon=horizon, mode=mode,
+                              control_weight=control_weight, observe=observe)
+    return _roll(policy, demos, n, n_ticks, substeps, sensory)
+
+
+def timing_path(model, demos: Demos, n: int) -> torch.Tensor:
+    """The Viterbi state path (T_n,) of demo ``n`` alone under ``model`` (its own observations, eq. 1).
+
+    For a leave-one-out score, pass the fold's model: the left-out demo's path under a model that
+    never saw it.
+    """
+    demo = demos.demo(n)
+    y = model.observations(demo.x, demo.s if model.sensory_dim else None, demo.A, demo.b, dt=demos.dt)
+    return model.hsmm.viterbi(y).path
+
+
+class _TimingOraclePolicy(ReplanningPolicy):
+    """:class:`ReplanningPolicy` whose steps 1-2 follow a given state path instead of the filter.
+
+    At tick i the plan covers steps i+1 … i+H (as the prediction does): the states of ``path`` and
+    φ = :func:`~torchhsmm.phase.relative_time` of it (what :func:`~torchhsmm.phase.fit_phase`
+    fitted φ on), both held at the path's last step once it ends. Steps 3-4 (targets, gains) are
+    the policy's own (:meth:`ReplanningPolicy._plan`).
+    """
+
+    def __init__(self, model, phase, path: torch.Tensor, **kwargs):
+        super().__init__(model, phase, mode="time-only", observe="sensorimotor", **kwargs)
+        K = model.n_states
+        if not isinstance(path, torch.Tensor) or path.ndim != 1 or path.numel() == 0 or path.is_floating_point():
+            raise ValueError(f"path must be a non-empty 1-D integer tensor of states; got "
+                             f"{getattr(path, 'dtype', type(path).__name__)} of shape {tuple(getattr(path, 'shape', ()))}")
+        if int(path.min()) < 0 or int(path.max()) >= K:
+            raise ValueError(f"path must hold states in 0..{K - 1}; got values in {int(path.min())}..{int(path.max())}")
+        self._path = path.long()
+        self._phi = relative_time(self._path).to(self.dtype)
+        self._onehot = torch.nn.functional.one_hot(self._path, K).to(self.dtype)
+
+    def reset(self) -> None:
+        super().reset()
+        self._tick = 0
+
+    @torch.inference_mode()
+    def replan(self, x, v, s, A, b, validate: bool = True) -> Plan:
+        if validate:
+            self._check(x, v, s, A, b)
+        i, T = self._tick, self._path.shape[0]
+        self._tick += 1
+        steps = torch.arange(i + 1, i + 1 + self.horizon).clamp(max=T - 1)
+        self.current = int(self._path[min(i, T - 1)])
+        return self._plan(self._onehot[min(i, T - 1)], self._onehot[steps], self._path[steps], self._phi[steps],
+                          A.to(self.dtype), b.to(self.dtype))
+
+
+def reproduce_oracle(model, phase, demos: Demos, n: int, *, path: Optional[torch.Tensor] = None,
+                     cfg: Optional[Settings] = None, horizon: Optional[int] = None,
+                     control_weight: Optional[float] = None, n_ticks: Optional[int] = None, substeps: int = 5
+                     ) -> Tuple[Rollout, torch.Tensor]:
+    """The timing-oracle reproduction of demo ``n``: :func:`reproduce` with the demo's own timing.
+
+    The planned states and φ come from ``path`` (default :func:`timing_path`: the demo's Viterbi
+    path under ``model``), not from the filter and the predicted durations; targets, gains,
+    plant and situation are those of :func:`reproduce`. Only demo ``n`` is used (its situation
+    and its path). Scored by :func:`rmse_cm` against the demo, it is the error left when the
+    timing is right. Returns the rollout and the positions at the planning steps, (n_ticks, d).
+    """
+    horizon, control_weight = _policy_settings(cfg, horizon, control_weight, "reproduce_oracle")
+    path = timing_path(model, demos, n) if path is None else path
+    policy = _TimingOraclePolicy(model, phase, path, dt=demos.dt, horizon=horizon, control_weight=control_weight)
+    return _roll(policy, demos, n, n_ticks, substeps, None)
 
 
 def rmse_cm(x: torch.Tensor, ref: torch.Tensor) -> float:

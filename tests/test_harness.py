@@ -52,3 +52,73 @@ def test_reproduce_needs_the_policy_settings():
 
     with pytest.raises(ValueError, match="reproduce needs horizon and control_weight, or cfg"):
         reproduce(None, None, None, 0, mode="time-only", observe="sensorimotor")
+
+
+def _small_dressing(n_dressing=3):
+    """Three synthetic dressing demos (no waiting), cut to every 4th step, and a sensorimotor fit on them."""
+    from torchhsmm.data import Demos
+    from experiments._harness import Settings, duration_bound, fit_variant
+    from experiments.tasks.dressing import synthetic_dressing
+
+    torch.set_num_threads(1)
+    demos = synthetic_dressing(n_dressing, 0, generator=torch.Generator().manual_seed(3)).demos
+    demos = Demos(demos.x[:, ::4], demos.s[:, ::4], (demos.lengths + 3) // 4, demos.A, demos.b, demos.labels,
+                  demos.dt * 4)
+    cfg = Settings(n_states=4, max_duration=duration_bound(demos), reg_motor=0.01, reg_sensory=0.3, restarts=1,
+                   control_weight=1e-3, horizon=15)
+    return demos, cfg, fit_variant(demos, list(range(demos.n_demos)), True, cfg, seed=0)
+
+
+def test_timing_oracle_follows_the_demos_own_viterbi_runs():
+    from experiments._harness import reproduce, reproduce_oracle, timing_path
+    from torchhsmm.phase import relative_time
+
+    demos, cfg, (model, phase) = _small_dressing()
+    n = 1
+    path = timing_path(model, demos, n)
+    demo = demos.demo(n)
+    y = model.observations(demo.x, demo.s, demo.A, demo.b)
+    assert torch.equal(path, model.hsmm.viterbi(y).path)  # the demo's own Viterbi path under the model
+    assert len(set(path.tolist())) > 1  # a path with runs to follow
+    out, x = reproduce_oracle(model, phase, demos, n, cfg=cfg)
+    T, H = path.shape[0], cfg.horizon
+    assert x.shape == demo.x.shape
+    steps = (torch.arange(T)[:, None] + 1 + torch.arange(H)).clamp(max=T - 1)  # tick i plans steps i+1..i+H
+    assert torch.equal(out.states, path[steps])
+    assert torch.allclose(out.phi, relative_time(path)[steps].to(out.phi.dtype), atol=0, rtol=0)
+    assert torch.equal(out.filtered.argmax(-1), path)
+    # following the demo's timing, the training demo is reproduced closely (the model's own timing: no better)
+    oracle, normal = rmse_cm(x, demo.x), rmse_cm(reproduce(model, phase, demos, n, mode="sensory-constant",
+                                                           observe="sensory", cfg=cfg)[1], demo.x)
+    assert oracle < 3.0 and oracle <= normal + 0.5
+    # a given path is followed instead: every step in the first state, φ from that one run
+    flat = torch.full((T,), int(path[0]))
+    assert torch.equal(reproduce_oracle(model, phase, demos, n, cfg=cfg, path=flat)[0].states, flat[steps])
+
+
+def test_timing_oracle_never_uses_another_demo():
+    from torchhsmm.data import Demos
+    from experiments._harness import reproduce_oracle
+
+    demos, cfg, (model, phase) = _small_dressing()
+    x0 = reproduce_oracle(model, phase, demos, 0, cfg=cfg)[1]
+    other = demos.x.clone()
+    other[1:] += 0.2  # the other demos moved away: demo 0's oracle is unchanged
+    s = demos.s.clone()
+    s[1:] -= 0.1
+    moved = Demos(other, s, demos.lengths, demos.A, demos.b, demos.labels, demos.dt)
+    assert torch.equal(reproduce_oracle(model, phase, moved, 0, cfg=cfg)[1], x0)
+    assert not torch.equal(reproduce_oracle(model, phase, moved, 1, cfg=cfg)[1],
+                           reproduce_oracle(model, phase, demos, 1, cfg=cfg)[1])
+
+
+def test_timing_oracle_checks_its_path():
+    from experiments._harness import reproduce_oracle
+
+    demos, cfg, (model, phase) = _small_dressing()
+    with pytest.raises(ValueError, match=r"path must hold states in 0\.\.3; got values in 0\.\.7"):
+        reproduce_oracle(model, phase, demos, 0, cfg=cfg, path=torch.tensor([0, 7]))
+    with pytest.raises(ValueError, match="path must be a non-empty 1-D integer tensor"):
+        reproduce_oracle(model, phase, demos, 0, cfg=cfg, path=torch.zeros(5))
+    with pytest.raises(ValueError, match="reproduce_oracle needs horizon and control_weight, or cfg"):
+        reproduce_oracle(model, phase, demos, 0, path=torch.tensor([0, 1]))

@@ -206,13 +206,22 @@ class ReplanningPolicy:
         planned = states.numpy()
         continues = int(planned[0]) == current
         phi = torch.from_numpy(_schedule(planned, self._expected_np, self.elapsed + 1 if continues else None))
+        return self._plan(step.probs, probs, states, phi, A, b)
+
+    def _plan(self, filtered: Tensor, probs: Tensor, states: Tensor, phi: Tensor, A: Tensor, b: Tensor) -> Plan:
+        """Steps 3-4 for a given state sequence and φ: targets (eq. 3-8), gains (eq. 15-17).
+
+        Shapes: filtered (K,), probs (H, K) (recorded only); states (H,) int; phi (H,); A (P, d, d),
+        b (P, d) in the policy's dtype. Also used by a reproduction that follows a given timing
+        (the experiments' timing oracle) instead of the filter and the prediction.
+        """
         m0, m1, cov, precision = self._frame_targets(A, b)
         target = torch.addcmul(m0.index_select(0, states), m1.index_select(0, states), phi.unsqueeze(-1))
         precision = precision.index_select(0, states)
         # 4. gains (eq. 15-17) and the eq. 16 reference of the first step
         gains = self.solver.solve(target, precision, validate=False)
         reference = _first_reference(gains, target[0, : self.model.motor_dim])
-        return Plan(step.probs, probs, states, phi, target, cov.index_select(0, states), gains.K_P, gains.K_V,
+        return Plan(filtered, probs, states, phi, target, cov.index_select(0, states), gains.K_P, gains.K_V,
                     gains.k, reference, gains.K[0].contiguous())
 
     @staticmethod
