@@ -68,6 +68,9 @@ class FitResult(NamedTuple):
         then ``best`` maximises log-likelihood + log-prior and ``history`` holds that objective.
     heldout: with ``select="heldout"``, the :class:`~torchhsmm.selection.HeldoutScores` of every
         restart; None otherwise.
+    dropped: (R,) bool, True for a restart EM dropped because its log-likelihood was −inf (the
+        data impossible under its parameters, e.g. a demo that cannot end under
+        ``censored=False``); warned about, its ``log_likelihood`` is −inf and it is never selected.
     """
 
     best: int
@@ -79,6 +82,7 @@ class FitResult(NamedTuple):
     params: Params
     log_prior: Optional[Tensor] = None
     heldout: Optional[object] = None
+    dropped: Optional[Tensor] = None
 
 
 class PackedDemos(NamedTuple):
@@ -358,6 +362,8 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     With ``prior`` (HSMM procedure only) this is MAP-EM: the M-step is the prior's MAP update, no
     state is re-seeded, and the objective recorded in ``history`` is (log-likelihood + log-prior)
     per point. Convergence: ``|ΔL| ≤ tol · |L|`` for that objective per point L (relative tolerance).
+    A restart whose log-likelihood becomes −inf is dropped (a RuntimeWarning says how many and
+    why; ``FitResult.dropped``); only when every restart is dropped does EM raise.
     """
     from tqdm.auto import tqdm
 
@@ -384,6 +390,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     history: List[List[float]] = [[] for _ in range(R)]
     converged = torch.zeros(R, dtype=torch.bool)
     decreased = torch.zeros(R, dtype=torch.bool)
+    dropped = torch.zeros(R, dtype=torch.bool)
     n_iter = torch.zeros(R, dtype=torch.long)
     final_ll = torch.full((R,), float("-inf"), dtype=dtype)
     final_lp = torch.zeros(R, dtype=dtype)
@@ -399,9 +406,20 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
         else:
             post = _posterior(packed, cur, max_duration, censored)
         ll = post.log_likelihood.sum(-1)
-        if not torch.isfinite(ll).all():
-            raise ValueError("the data has zero likelihood under the current parameters (a demo longer than "
-                             f"max_duration × n_states allows?); got log-likelihood {ll.tolist()}")
+        finite = torch.isfinite(ll)
+        if not finite.all():
+            # zero likelihood under one restart's parameters: drop that restart, not the whole fit
+            dropped[active[~finite]] = True
+            final_ll[active[~finite]] = float("-inf")
+            if bool(dropped.all()):
+                raise ValueError("the data has zero likelihood under the current parameters of every restart (a demo "
+                                 "longer than max_duration × n_states allows, or one that cannot end under "
+                                 f"censored=False?); got log-likelihood {ll.tolist()}")
+            if not finite.any():
+                break
+            keep_finite = finite.nonzero().flatten()
+            post = type(post)(*(p[keep_finite] for p in post))
+            cur, ll, active = cur.index(keep_finite), ll[keep_finite], active[keep_finite]
         lp = prior.log_prob(cur) if prior is not None else torch.zeros_like(ll)
         objective = ll + lp
         done = torch.zeros(len(active), dtype=torch.bool)
@@ -440,13 +458,17 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
         active = active[sel]
     bar.close()
 
+    if dropped.any():
+        warnings.warn(f"{int(dropped.sum())} of {R} restart(s) dropped, {dropped.nonzero().flatten().tolist()}: their "
+                      "log-likelihood was -inf (the data has zero likelihood under their parameters); the fit "
+                      "selects among the others", RuntimeWarning)
     if hmm:
         state = _count_from_viterbi(packed, [state[0], state[1], state[4], state[5]], max_duration, min_dur_std)
     result_params = Params(*state)
     score = final_ll + final_lp
     best = int(score.argmax())
     return FitResult(best, final_ll, history, n_iter, converged, decreased, result_params,
-                     final_lp if prior is not None else None)
+                     final_lp if prior is not None else None, dropped=dropped)
 
 
 def _count_from_viterbi(packed: PackedDemos, state, max_duration: int, min_std: float):

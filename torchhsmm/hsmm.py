@@ -358,7 +358,8 @@ class HSMM(nn.Module):
             scores = heldout_log_likelihood(demos, labels, self.n_states, self.max_duration, reg_var, self.block_mask(),
                                             fold_sets, max_iter, tol, generator, procedure=procedure,
                                             min_duration_std=min_duration_std, censored=censored, prior=prior)
-            result = result._replace(best=int(scores.total.argmax()), heldout=scores)
+            total = scores.total.masked_fill(result.dropped, float("-inf"))  # a dropped restart is never kept
+            result = result._replace(best=int(total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))
         self.censored_only_states: List[int] = []
         seen_cut = None

@@ -119,6 +119,7 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
                             procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=False,
                             prior=prior)
         ll = _predictive_log_prob(fitted.params, [demos[n] for n in held], max_duration, censored)
+        ll = ll.masked_fill(fitted.dropped.unsqueeze(-1), float("-inf"))  # EM dropped it in this fold
         per_demo[:, held] = torch.nan_to_num(ll, nan=float("-inf"))  # a demo the fold fit cannot explain at all
     total = per_demo.sum(-1)
     n_points = sum(lengths[n] for fold in folds for n in fold)
