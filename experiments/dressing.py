@@ -23,7 +23,10 @@ Each dressing demonstration is reproduced in its own situation (hand position, f
 with the 100 Hz receding-horizon policy (relative-time GMR, minimal-intervention LQT) on a point
 mass driven at 500 Hz; the RMSE against the demonstration is reported on the training set and by
 leave-one-out (mean ± std over demos, cm). For the waiting demonstrations the table reports how
-far the robot travels from its start.
+far the robot travels from its start. Beside each RMSE, the timing oracle
+(:func:`experiments._harness.reproduce_oracle`): the same model reproducing the demo along the
+demo's own Viterbi states and φ (by leave-one-out, the left-out demo's path under the fold's
+model), so that the table separates timing from spatial error.
 
 Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz]``
 (``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`).
@@ -47,7 +50,7 @@ from torchhsmm.structure import analyse, format_route
 
 from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import (FIT_WARNINGS, Settings, duration_bound, fit_variant, leave_one_out, path_error_cm, reproduce,
-                       rmse_cm, stats, waiting_displacement_cm)
+                       reproduce_oracle, rmse_cm, stats, waiting_displacement_cm)
 from ._plots import ellipse
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
@@ -121,19 +124,28 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
                          f"{sorted(set(labels))})")
     pool = list(range(demos.n_demos)) if PROTOCOLS[protocol][0] == "all" else dressing
     loo = pool if loo is None else loo
-    fitted, loo_fits = {}, {}
+    fitted, loo_fits, oracles = {}, {}, {}
     results: Dict[str, dict] = {}
+
+    def oracle_cm(key, train, fitted_model, n):
+        """Timing-oracle RMSE of demo n (one per model, not per policy row: the oracle ignores the policy mode)."""
+        cache = (key, tuple(train), n)
+        if cache not in oracles:
+            oracles[cache] = rmse_cm(reproduce_oracle(*fitted_model, demos, n, cfg=cfg)[1], demos.demo(n).x)
+        return oracles[cache]
+
     bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: fits and reproductions", leave=False)
     for name, (sensory, mode, observe) in variants.items():
         key = "sm" if sensory else "mo"
         if key not in fitted:
             fitted[key] = fit_variant(demos, pool, sensory, cfg, seed)
         model, phase = fitted[key]
-        train_err, train_path = [], []
+        train_err, train_path, train_oracle = [], [], []
         for n in dressing:
             x = reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
             train_err.append(rmse_cm(x, demos.demo(n).x))
             train_path.append(path_error_cm(x, demos.demo(n).x))
+            train_oracle.append(oracle_cm(key, pool, fitted[key], n))
         wait_disp = [waiting_displacement_cm(reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1])
                      for n in waiting]
         bar.update(1)
@@ -144,19 +156,24 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
                 loo_fits[cache] = fit_variant(demos, train, sensory, cfg, seed)
             return loo_fits[cache]
 
-        def score(fitted_fold, n):
+        def score(fitted_fold, n, key=key):
             x = reproduce(*fitted_fold, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
             if labels[n] == "waiting":
                 return ("waiting", waiting_displacement_cm(x))
-            return ("dressing", (rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x)))
+            train = [m for m in pool if m != n]  # the fold's model: the left-out demo's path under it
+            return ("dressing", (rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x),
+                                 oracle_cm(key, train, fitted_fold, n)))
 
         scores = leave_one_out(pool, loo, fit, score, progress=lambda: bar.update(1))
         test_err = [v[0] for kind, v in scores if kind == "dressing"]
         test_path = [v[1] for kind, v in scores if kind == "dressing"]
+        test_oracle = [v[2] for kind, v in scores if kind == "dressing"]
         test_wait = [v for kind, v in scores if kind == "waiting"]
         results[name] = {
             "train": stats(train_err), "test": stats(test_err) if test_err else None,
             "path_train": stats(train_path), "path_test": stats(test_path) if test_path else None,
+            "oracle_train": stats(train_oracle), "oracle_test": stats(test_oracle) if test_oracle else None,
+            "oracle_train_per_demo": train_oracle, "oracle_test_per_demo": test_oracle,
             "train_per_demo": train_err, "test_per_demo": test_err,
             "waiting_displacement_cm": max(wait_disp) if wait_disp else None,
             "waiting_displacement_per_demo": wait_disp,
@@ -175,8 +192,13 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         "waiting_displacement_cm": {k: v["waiting_displacement_cm"] for k, v in results.items()},
         "waiting_displacement_loo_cm": {k: v["waiting_displacement_loo_cm"] for k, v in results.items()},
         "path_error_cm": {k: {"train": v["path_train"], "test": v["path_test"]} for k, v in results.items()},
+        # the same models following each demo's own Viterbi timing: the spatial part of the RMSE
+        "timing_oracle_rmse_cm": {k: {"train": v["oracle_train"], "test": v["oracle_test"]} for k, v in results.items()},
+        "loo_rmse_over_timing_oracle": {k: (v["test"]["mean"] / v["oracle_test"]["mean"] if v["test"] else None)
+                                        for k, v in results.items()},
         "per_demo": {k: {kk: v[kk] for kk in ("train_per_demo", "test_per_demo", "waiting_displacement_per_demo",
-                                               "waiting_displacement_loo_per_demo")}
+                                               "waiting_displacement_loo_per_demo", "oracle_train_per_demo",
+                                               "oracle_test_per_demo")}
                      for k, v in results.items()},
         "structure": {k: structure_summary(m, ys_of(m), pool) for k, (m, _) in fitted.items()},
         "n_states": cfg.n_states, "max_duration": cfg.max_duration, "n_restarts": cfg.restarts, "init": cfg.init,
@@ -214,18 +236,22 @@ def table(res: dict, paper: bool) -> str:
     rows = []
     for name in res["rmse_cm"]:
         r, pth = res["rmse_cm"][name], res["path_error_cm"][name]
+        o = res["timing_oracle_rmse_cm"][name]
         w, wl = res["waiting_displacement_cm"][name], res["waiting_displacement_loo_cm"][name]
-        row = [ROW_NAMES[name], _cell(r["train"]), _cell(r["test"])]
+        row = [ROW_NAMES[name], _cell(r["train"]), _cell(r["test"]), _cell(o["train"]), _cell(o["test"])]
         if paper:
             row += list(PAPER_TABLE1.get(name, ("–", "–")))
         row += ["–" if w is None else f"{w:.1f}", "–" if wl is None else f"{wl:.1f}",
                 f"{pth['train']['mean']:.2f} / " + ("–" if pth["test"] is None else f"{pth['test']['mean']:.2f}")]
         rows.append(row)
-    header = ["RMSE [cm]", "training set", "testing set (leave-one-out)"]
+    header = ["RMSE [cm]", "training set", "testing set (leave-one-out)", "timing oracle: training",
+              "timing oracle: testing"]
     if paper:
         header += ["paper: training", "paper: testing"]
     header += ["waiting: largest displacement [cm] train", "leave-one-out", "path error [cm] train / test"]
-    return f"Protocol: {res['protocol_description']}; restarts chosen by {res['select']!r}.\n\n" + markdown_table(header, rows)
+    return (f"Protocol: {res['protocol_description']}; restarts chosen by {res['select']!r}. Timing oracle: the "
+            "same model following the demo's own Viterbi states and φ (spatial error only).\n\n"
+            + markdown_table(header, rows))
 
 
 def synthetic_task(quick: bool) -> DressingTask:

@@ -58,7 +58,7 @@ from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import Settings, path_error_cm, reproduce, rmse_cm
+from ._harness import Settings, path_error_cm, reproduce, reproduce_oracle, rmse_cm
 from ._plots import ellipse
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
                             obstacle_demos, s_shape_demos, side_option)
@@ -186,6 +186,8 @@ def reproduce_one(setup: TaskSetup, model, phase, n: int, usage: Dict[str, List[
         "option_demo": setup.option(demo.x, n), "option_reproduction": setup.option(x, n),
         "final_distance_cm": 100 * float((x[-1] - demo.x[-1]).norm()),
         "rmse_cm": rmse_cm(x, demo.x), "path_error_cm": path_error_cm(x, demo.x),
+        # the same model along the demo's own Viterbi timing (a left-out demo: its path under the fold's model)
+        "timing_oracle_rmse_cm": rmse_cm(reproduce_oracle(model, phase, setup.demos, n, cfg=setup.cfg)[1], demo.x),
         "other_states": others, "own_states": own,
         "other_mass_filtered": mass(out.filtered, others), "other_mass_plan": mass(plan, others),
         "own_mass_filtered": mass(out.filtered, own) if own else None,
@@ -232,6 +234,7 @@ def summarise(rows: List[dict], setup: TaskSetup) -> dict:
                               "max": max(r["final_distance_cm"] for r in rows)},
         "reached_share": mean([float(r["final_distance_cm"] < NEAR_CM) for r in rows]),
         "rmse_cm": mean([r["rmse_cm"] for r in rows]), "path_error_cm": mean([r["path_error_cm"] for r in rows]),
+        "timing_oracle_rmse_cm": mean([r["timing_oracle_rmse_cm"] for r in rows]),
         "other_mass": {}, "own_mass": {},
     }
     for g in sorted(set(setup.situation)):
@@ -273,7 +276,7 @@ def _fmt(v, spec=".2f"):
 
 def summary_table(res: dict, setup: TaskSetup) -> str:
     header = ["set", "option correct", "final distance [cm] mean / max", f"reached (< {NEAR_CM:g} cm)",
-              "RMSE [cm]", "path error [cm]"]
+              "RMSE [cm]", "timing-oracle RMSE [cm]", "path error [cm]"]
     groups = sorted(set(setup.situation))
     header += [f"mass on others' MPs when {g} (max)" for g in groups]
     header += [f"mass on own MPs when {g} (min)" for g in groups]
@@ -284,7 +287,8 @@ def summary_table(res: dict, setup: TaskSetup) -> str:
         s = res[key]
         row = [label, f"{s['option_correct']:.0%} of {s['n']}",
                f"{s['final_distance_cm']['mean']:.2f} / {s['final_distance_cm']['max']:.2f}",
-               f"{s['reached_share']:.0%}", _fmt(s["rmse_cm"]), _fmt(s["path_error_cm"])]
+               f"{s['reached_share']:.0%}", _fmt(s["rmse_cm"]), _fmt(s["timing_oracle_rmse_cm"]),
+               _fmt(s["path_error_cm"])]
         row += [_fmt(s["other_mass"].get(g, {}).get("max"), ".3f") for g in groups]
         row += [_fmt(s["own_mass"].get(g, {}).get("min"), ".3f") for g in groups]
         if setup.obstacle is not None:
@@ -295,14 +299,14 @@ def summary_table(res: dict, setup: TaskSetup) -> str:
 
 def demo_table(rows: List[dict], setup: TaskSetup) -> str:
     header = ["demo", "situation", "option (demo → reproduction)", "final distance [cm]", "RMSE [cm]",
-              "mass on others' MPs (filter / plan)", "mass on own MPs"]
+              "timing-oracle RMSE [cm]", "mass on others' MPs (filter / plan)", "mass on own MPs"]
     if setup.obstacle is not None:
         header += ["clearance [cm] (demo)"]
     out = []
     for r in rows:
         row = [r["demo"], r["situation"], f"{r['option_demo']} → {r['option_reproduction']}" +
                ("" if r["option_correct"] else " ✗"), f"{r['final_distance_cm']:.2f}", f"{r['rmse_cm']:.2f}",
-               f"{r['other_mass_filtered']:.3f} / {r['other_mass_plan']:.3f}", _fmt(r["own_mass_filtered"], ".3f")]
+               f"{r['timing_oracle_rmse_cm']:.2f}", f"{r['other_mass_filtered']:.3f} / {r['other_mass_plan']:.3f}", _fmt(r["own_mass_filtered"], ".3f")]
         if setup.obstacle is not None:
             row += [f"{r['clearance_cm']:.1f} ({r['demo_clearance_cm']:.1f})"]
         out.append(row)

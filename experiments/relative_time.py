@@ -25,7 +25,10 @@ Measures (per reproduction, then mean ± std over demos):
   state (the first planned state), the stepwise motion of Fig. 13(b);
 * jerk: the integrated squared jerk ∫‖d³x/dt³‖² dt [m²/s⁵] of the reproduced path at the planning
   steps (third differences), the smoothness measure of the paper's claim;
-* stiffness: the mean spectral norm of the first-step position gain K^P of eq. 16 [N/m].
+* stiffness: the mean spectral norm of the first-step position gain K^P of eq. 16 [N/m];
+* at the reference R, the timing-oracle position RMSE [cm]: the same variant following the demo's
+  own Viterbi states (and φ) under its model (:func:`experiments._harness.reproduce_oracle`), the
+  spatial part of the position RMSE.
 
 The paper's claim is checked at the same control weight R (``--control-weight``, default 1e-3):
 (a) is smoother than (c), which is smoother than (b). A second table sweeps R: the paper says (a)
@@ -54,7 +57,7 @@ from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import leave_one_out, reproduce, rmse_cm, stats
+from ._harness import leave_one_out, reproduce, reproduce_oracle, rmse_cm, stats
 from ._harness import duration_bound
 from .dressing import synthetic_task
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
@@ -157,6 +160,10 @@ def reproduce_all(fitted: dict, demos: Demos, n: int, cfg: Settings, weights: Se
             out, x = reproduce(model, phase, demos, n, mode="time-only", observe="sensorimotor", horizon=cfg.horizon,
                                control_weight=R, substeps=cfg.substeps)
             scores[R][v] = measure(out, x, demo_x, demos.dt, cfg.substeps)
+            if R == cfg.control_weight:  # the timing oracle at the reference R only (the sweep is about R)
+                xo = reproduce_oracle(model, phase, demos, n, horizon=cfg.horizon, control_weight=R,
+                                      substeps=cfg.substeps)[1]
+                scores[R][v]["timing_oracle_rmse_cm"] = rmse_cm(xo, demo_x)
             if keep and R == cfg.control_weight:
                 kept[v] = out
     return (scores, kept) if keep else scores
@@ -164,7 +171,7 @@ def reproduce_all(fitted: dict, demos: Demos, n: int, cfg: Settings, weights: Se
 
 def summarise(per_demo: List[dict], weights: Sequence[float]) -> Dict[float, Dict[str, Dict[str, dict]]]:
     """{R: {variant: {measure: stats}}} from a list (over demos) of {R: {variant: measures}}."""
-    return {R: {v: {m: stats([d[R][v][m] for d in per_demo]) for m in MEASURES} for v in VARIANTS}
+    return {R: {v: {m: stats([d[R][v][m] for d in per_demo]) for m in per_demo[0][R][v]} for v in VARIANTS}
             for R in weights}
 
 
@@ -226,9 +233,10 @@ def main_table(res: dict, cfg: Settings) -> str:
     for v, (desc, _, _) in VARIANTS.items():
         for split, name in (("train", "training"), ("test", "leave-one-out")):
             r = res[split][R0][v]
-            rows.append([f"({v}) {desc}", name, _pm(r["rmse_cm"], ".2f"), _pm(r["velocity_rmse"], ".3f"),
+            rows.append([f"({v}) {desc}", name, _pm(r["rmse_cm"], ".2f"), _pm(r["timing_oracle_rmse_cm"], ".2f"),
+                         _pm(r["velocity_rmse"], ".3f"),
                          _pm(r["velocity_peak"], ".3f"), _pm(r["jerk"], ".3g"), f"{r['stiffness']['mean']:.1f}"])
-    header = ["variant", "set", "position RMSE [cm]", "velocity RMSE [m/s]", "velocity peak at a switch [m/s]",
+    header = ["variant", "set", "position RMSE [cm]", "timing-oracle RMSE [cm]", "velocity RMSE [m/s]", "velocity peak at a switch [m/s]",
               "integrated squared jerk [m²/s⁵]", "stiffness ‖K^P‖ [N/m]"]
     return markdown_table(header, rows)
 
@@ -378,9 +386,10 @@ def run_dataset(demos: Demos, cfg: Settings, seed: int, label: str):
     res = evaluate(demos, cfg, seed, label)
     out = {"claims": claims(res, cfg, "train"), "claims_leave_one_out": claims(res, cfg, "test")}
     R0 = cfg.control_weight
-    for m in MEASURES:
+    at_r0 = MEASURES + ("timing_oracle_rmse_cm",)  # the oracle is measured at the reference R only
+    for m in at_r0:
         out[m] = {v: res["train"][R0][v][m]["mean"] for v in VARIANTS}
-    out["leave_one_out"] = {m: {v: res["test"][R0][v][m]["mean"] for v in VARIANTS} for m in MEASURES}
+    out["leave_one_out"] = {m: {v: res["test"][R0][v][m]["mean"] for v in VARIANTS} for m in at_r0}
     out["by_control_weight"] = _strip(res)
     out["settings"] = {"n_states": cfg.n_states, "max_duration": cfg.max_duration, "n_restarts": cfg.restarts,
                        "horizon": cfg.horizon, "control_weight": R0, "r_sweep": list(cfg.r_sweep),

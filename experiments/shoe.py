@@ -14,13 +14,18 @@ way, three far), three demonstrations each. Three models with K = 8:
 * TP model (a): the standard task-parametrized HSMM (no sensory block), k-means initialisation;
 * TP model (b): the same with equal time-bin initialisation (left-to-right).
 
-The TP models have no sensory data: their forward variable is computed from the robot's own
-position seen in both frames, and planned with the transitions and durations (eq. 12).
+The TP models have no sensory data: as in the standard TP-HSMM (the paper's ref. [1]), their
+forward variable is driven by the durations and transitions alone ("time-only", no observation
+at reproduction). Two extra rows, labelled, keep the variant that filters the TP models on the
+robot's own position seen in both frames and plans with eq. 12 (same fitted models): feedback
+from the robot's own position is not part of the baseline the paper compares with.
 Relative RMSE (eq. 20): the time-aligned RMSE between a demonstration and the reproduction in its
 situation, divided by the mean RMSE between the demonstrations of that situation (pairs padded
 with their last point to a common length). Training set: every demo in the model; testing set:
 leave one *situation* out (all its demonstrations), so that the reproduction is tested in an
-unseen situation. The pull towards a far obstacle (Fig. 21): in the far situations, how much
+unseen situation. Beside each relative RMSE, the timing oracle
+(:func:`experiments._harness.reproduce_oracle`): each demo reproduced following its own Viterbi
+states and φ under the same model, so what is left is spatial error. The pull towards a far obstacle (Fig. 21): in the far situations, how much
 closer to the obstacle the reproduction comes than the demonstration (cm, positive = drawn
 towards it).
 
@@ -45,7 +50,7 @@ from tqdm.auto import tqdm
 
 from ._common import markdown_table, parser, write_outputs
 from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
-from ._harness import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce
+from ._harness import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce, reproduce_oracle
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
 
 NAME = "shoe"
@@ -53,12 +58,18 @@ TASK = ShoeTask()
 #: name: (uses the sensory block, initialisation, policy mode, what the filter observes)
 MODELS_B = {
     "sensorimotor": (True, "kmeans", "sensory-constant", "sensory"),
-    "tp_a": (False, "kmeans", "transitions", "sensorimotor"),
-    "tp_b": (False, "bins", "transitions", "sensorimotor"),
+    "tp_a": (False, "kmeans", "time-only", "sensorimotor"),
+    "tp_b": (False, "bins", "time-only", "sensorimotor"),
+    # not the paper's baselines: the same TP models filtered on the robot's own position (eq. 12)
+    "tp_a_robot_feedback": (False, "kmeans", "transitions", "sensorimotor"),
+    "tp_b_robot_feedback": (False, "bins", "transitions", "sensorimotor"),
 }
-ROW_NAMES = {"sensorimotor": "sensorimotor", "tp_a": "TP model (a), k-means", "tp_b": "TP model (b), time bins"}
+ROW_NAMES = {"sensorimotor": "sensorimotor", "tp_a": "TP model (a), k-means", "tp_b": "TP model (b), time bins",
+             "tp_a_robot_feedback": "extra: TP (a) filtered on the robot's position",
+             "tp_b_robot_feedback": "extra: TP (b) filtered on the robot's position"}
 PAPER_TABLE2 = {"sensorimotor": ("1.26 ± 0.45", "1.48 ± 0.47"), "tp_a": ("2.69 ± 1.96", "2.99 ± 1.65"),
-                "tp_b": ("1.35 ± 0.49", "2.23 ± 1.59")}
+                "tp_b": ("1.35 ± 0.49", "2.23 ± 1.59"), "tp_a_robot_feedback": ("—", "—"),
+                "tp_b_robot_feedback": ("—", "—")}
 REG_MOTOR, REG_SENSORY = 0.01, 0.05  # σ of eq. 19 (m): the sensory σ is about the spread of obstacle positions
 CONTROL_WEIGHT, HORIZON = 1e-3, 100
 
@@ -88,31 +99,55 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     far = [i for i in situations if int(data.side[members[i][0]]) == 0]
     tested = situations[-1:] if quick else situations
     results, paths = {}, {}
+    fits, oracles = {}, {}  # the extra rows reuse the fits (and timing oracles) of the same model
+
+    def fit(spec, cfg, train):
+        key = (spec[0], spec[1], tuple(train))
+        if key not in fits:
+            fits[key] = fit_variant(demos, train, spec[0], cfg, seed)
+        return fits[key]
+
+    def oracle(spec, cfg, train, fitted, n):
+        key = (spec[0], spec[1], tuple(train), n)
+        if key not in oracles:
+            oracles[key] = reproduce_oracle(*fitted, demos, n, cfg=cfg)[1]
+        return oracles[key]
+
+    everyone = list(range(demos.n_demos))
     for name, spec in MODELS_B.items():
         cfg = _settings(demos, 8, spec[1], quick)
-        full = fit_variant(demos, list(range(demos.n_demos)), spec[0], cfg, seed)
+        full = fit(spec, cfg, everyone)
         rel = {"train": [], "test": []}
         rmse = {"train": [], "test": []}
+        rel_oracle = {"train": [], "test": []}
+        rmse_oracle = {"train": [], "test": []}
         pull = {"train": [], "test": []}
         paths[name] = {"train": {}, "test": {}}
         for i in situations:
-            held_out = [n for n in range(demos.n_demos) if n not in members[i]]
-            splits = [("train", full)]
+            held_out = [n for n in everyone if n not in members[i]]
+            splits = [("train", everyone)]
             if i in tested:
-                splits.append(("test", fit_variant(demos, held_out, spec[0], cfg, seed)))
-            for split, fitted in splits:
+                splits.append(("test", held_out))
+            for split, train in splits:
+                fitted = fit(spec, cfg, train)
                 x = _reproduce_situation(fitted, demos, members[i], spec, cfg)
                 paths[name][split][i] = x
                 obstacle = data.obstacle[members[i][0]]
                 for n in members[i]:
                     ref = demos.demo(n).x
+                    same = [demos.demo(m).x for m in members[i]]
                     rmse[split].append(rmse_cm(x[: ref.shape[0]], ref))
-                    rel[split].append(relative_rmse(x, ref, [demos.demo(m).x for m in members[i]]))
+                    rel[split].append(relative_rmse(x, ref, same))
+                    xo = oracle(spec, cfg, train, fitted, n)  # demo n's own timing under the same model
+                    rmse_oracle[split].append(rmse_cm(xo, ref))
+                    rel_oracle[split].append(relative_rmse(xo, ref, same))
                     if i in far:  # how much closer than the demo the reproduction comes to the obstacle
                         pull[split].append(clearance_cm(ref, obstacle, 0.0) - clearance_cm(x[: ref.shape[0]], obstacle, 0.0))
             bar.update(1)
         results[name] = {"relative": {s: stats(v) for s, v in rel.items()},
                          "rmse_cm": {s: stats(v) for s, v in rmse.items()},
+                         "oracle_relative": {s: stats(v) for s, v in rel_oracle.items()},
+                         "oracle_rmse_cm": {s: stats(v) for s, v in rmse_oracle.items()},
                          "pull_far_obstacle_cm": {s: stats(v) for s, v in pull.items()},
                          "per_demo_relative": rel, "pull_per_demo": pull, "models": full}
     return {"results": results, "paths": paths, "spread_cm": spread, "members": members, "far": far}
@@ -209,6 +244,10 @@ def main(argv=None) -> dict:
         "seed": args.seed, "quick": quick, "robot": "unit point mass, 500 Hz control, 100 Hz planning",
         "relative_rmse": relative,
         "rmse_cm": {name: v["rmse_cm"] for name, v in r.items()},
+        # the same reproductions following each demo's own Viterbi timing (spatial error only)
+        "timing_oracle_relative_rmse": {name: v["oracle_relative"] for name, v in r.items()},
+        "timing_oracle_rmse_cm": {name: v["oracle_rmse_cm"] for name, v in r.items()},
+        "tp_policy_mode": {name: MODELS_B[name][2] for name in r if name.startswith("tp_")},
         "pull_far_obstacle_cm": pull,
         "demo_spread_cm": {str(i): v for i, v in res_b["spread_cm"].items()},
         "per_demo_relative_rmse": {name: v["per_demo_relative"] for name, v in r.items()},
@@ -243,10 +282,15 @@ def _fmt(s: dict) -> str:
 
 
 def _tables(m: dict) -> str:
-    rows = [[ROW_NAMES[n], _fmt(v["train"]), _fmt(v["test"]), *PAPER_TABLE2[n],
-             _fmt(m["pull_far_obstacle_cm"][n]["test"])] for n, v in m["relative_rmse"].items()]
+    oracle = m["timing_oracle_relative_rmse"]
+    rows = [[ROW_NAMES[n], _fmt(v["train"]), _fmt(v["test"]), _fmt(oracle[n]["train"]), _fmt(oracle[n]["test"]),
+             *PAPER_TABLE2[n], _fmt(m["pull_far_obstacle_cm"][n]["test"])] for n, v in m["relative_rmse"].items()]
     table2 = markdown_table(["relative RMSE (eq. 20)", "training set", "testing set (leave one situation out)",
+                             "timing oracle: training", "timing oracle: testing",
                              "paper: training", "paper: testing", "pull towards a far obstacle [cm] (test)"], rows)
+    table2 += ("\n\nTP models: the time-only forward variable (durations and transitions, the paper's [1]); the "
+               "extra rows filter them on the robot's own position (not the paper's baseline). Timing oracle: each "
+               "demo reproduced along its own Viterbi states and φ under the same model (spatial error only).")
     a = m["variant_a"]
     tr = a["train"]
     rows_a = [["leave-one-out", f"{a['side_correct']:.2f}", f"{a['min_clearance_cm']:.1f}",

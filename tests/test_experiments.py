@@ -46,6 +46,14 @@ def _check_dressing(m, out):
     assert m["rmse_cm"]["sensorimotor"]["train"]["mean"] < 5.0
     assert m["rmse_cm"]["sensorimotor"]["test"]["mean"] < 12.0
     assert m["fit_warnings"] == []  # the run fails on an EM note; none is expected here
+    # the timing oracle beside every RMSE; the rows of one model share it (it ignores the policy mode)
+    oracle = m["timing_oracle_rmse_cm"]
+    assert set(oracle) == set(m["rmse_cm"])
+    for row, o in oracle.items():
+        for split in ("train", "test"):
+            assert math.isfinite(o[split]["mean"]) and o[split]["mean"] > 0, (row, split)
+    assert oracle["sensorimotor"] == oracle["sensorimotor_robot_feedback"]
+    assert "timing oracle: training" in (out / "results.md").read_text()
     assert set(m["structure"]) == {"mo", "sm"} and "state_sequences" in m["structure"]["sm"]
 
 
@@ -104,6 +112,15 @@ def test_shoe_quick_values(tmp_path):
             assert math.isfinite(value["mean"]) and value["mean"] > 0 and value["std"] >= 0
     # the time-aligned RMSE includes timing, so a reproduction is a few demo spreads away, not tens
     assert m["relative_rmse"]["sensorimotor"]["train"]["mean"] < 10
+    # Table 2's TP baselines plan on durations and transitions alone; the robot-feedback variant is an extra row
+    assert m["tp_policy_mode"] == {"tp_a": "time-only", "tp_b": "time-only", "tp_a_robot_feedback": "transitions",
+                                   "tp_b_robot_feedback": "transitions"}
+    for model in m["relative_rmse"]:
+        for split in ("train", "test"):
+            oracle = m["timing_oracle_relative_rmse"][model][split]["mean"]
+            assert math.isfinite(oracle) and oracle > 0
+    # same fitted model, same timing oracle: the extra rows differ from the baselines only in the policy
+    assert m["timing_oracle_relative_rmse"]["tp_b"] == m["timing_oracle_relative_rmse"]["tp_b_robot_feedback"]
     a = m["variant_a"]
     assert 0.0 <= a["side_correct"] <= 1.0
     assert a["train"]["side_correct"] == 1.0

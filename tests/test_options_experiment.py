@@ -84,12 +84,14 @@ def test_quick_run_values_and_clean_pbdlib_skip(tmp_path, monkeypatch):
         assert (tmp_path / m["figure"]).exists()
         for row in m["train_per_demo"] + m["leave_one_out_per_demo"]:
             assert math.isfinite(row["final_distance_cm"]) and math.isfinite(row["rmse_cm"])
+            assert math.isfinite(row["timing_oracle_rmse_cm"]) and row["timing_oracle_rmse_cm"] > 0
             assert 0 <= row["other_mass_filtered"] <= 1 and 0 <= row["other_mass_plan"] <= 1
         # the direction of the paper's claims on the training set, where quick mode is enough
         tr = m["claims_training"]
         assert tr["option_correct"] and all(v for k, v in tr.items() if k.startswith("fewer_primitives"))
         assert all(v for k, v in tr.items() if k.startswith("extra_primitives_activated"))
         assert m["train"]["option_correct"] == 1.0
+        assert "timing_oracle_rmse_cm" in m["train"] and "timing-oracle RMSE [cm]" in (tmp_path / "results.md").read_text()
         # the robot ends near the target (start-target distances are 20-60 cm; quick mode plans at 50 Hz)
         assert m["train"]["final_distance_cm"]["mean"] < 5.0
     assert metrics["s_shape"]["claims_training"]["unused_primitives_low_when_close"]

@@ -39,7 +39,7 @@ def test_quick_run_measures_and_claims(tmp_path):
     metrics = rt.main(["--quick", "--out", str(tmp_path), "--seed", "0"])
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["seed"] == 0 and (tmp_path / "results.md").exists() and (tmp_path / "fig13_dressing.png").exists()
-    for key in ("jerk", "velocity_peak", "rmse_cm", "velocity_rmse"):
+    for key in ("jerk", "velocity_peak", "rmse_cm", "velocity_rmse", "timing_oracle_rmse_cm"):
         for v in "abc":
             assert math.isfinite(saved[key][v]) and saved[key][v] >= 0, (key, v)
             assert math.isfinite(saved["leave_one_out"][key][v]), (key, v)
