@@ -82,3 +82,55 @@ def fit_collecting_notes(model, ys, **fit_kwargs):
         else:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return result, notes
+
+
+_RELATIONS = {"<": ("below", lambda a, b: a < b), "<=": ("at most", lambda a, b: a <= b),
+              ">": ("above", lambda a, b: a > b), ">=": ("at least", lambda a, b: a >= b)}
+
+
+class ClaimCheck:
+    """An experiment's claims, each computed from its numbers, with a readable name and a reason.
+
+    ``holds`` maps a claim's key to its boolean (what ``metrics.json["claims"]`` always held);
+    ``names`` and ``reasons`` map the same keys to a readable name and to one sentence, built from
+    the numbers the claim compares, that says why it holds or not. :meth:`record` writes them into
+    metrics.json: ``claims`` (or ``claims_<group>``) as before, and two flat mappings
+    ``claim_names`` and ``claim_reasons`` keyed by the claim's dotted name as the index lists it
+    (:func:`experiments.paper.claim_list`: ``<group>.<within>.<key>``), which ``results/index.md``
+    shows beside each claim.
+    """
+
+    def __init__(self):
+        self.holds: dict = {}
+        self.names: dict = {}
+        self.reasons: dict = {}
+
+    def check(self, key: str, name: str, holds: bool, reason: str) -> bool:
+        """A claim whose ``reason`` the caller built from the numbers (e.g. several comparisons)."""
+        self.holds[key], self.names[key], self.reasons[key] = bool(holds), name, reason
+        return bool(holds)
+
+    def compare(self, key: str, name: str, a_label: str, a, relation: str, b_label: str, b, fmt: str = ".2f",
+                unit: str = "") -> bool:
+        """The claim ``a <relation> b`` (relation one of < <= > >=); the reason quotes both numbers."""
+        word, test = _RELATIONS[relation]
+        if a is None or b is None:
+            missing = a_label if a is None else b_label
+            return self.check(key, name, False, f"{missing} was not measured, so {a_label} cannot be {word} {b_label}.")
+        holds = bool(test(a, b))
+        return self.check(key, name, holds, f"{a_label} is {a:{fmt}}{unit}, {'' if holds else 'not '}{word} "
+                                            f"{b_label} ({b:{fmt}}{unit}).")
+
+    def record(self, metrics: dict, group: str = "claims", within: Optional[str] = None,
+               extra: Optional[dict] = None) -> None:
+        """Write the claims into ``metrics`` (``metrics[group]``, or ``metrics[group][within]``), with
+        ``extra`` values kept beside the booleans, and the names and reasons under their dotted keys."""
+        holds = {**self.holds, **(extra or {})}
+        prefix = "" if group == "claims" else group[len("claims_"):] + "."
+        if within is None:
+            metrics[group] = holds
+        else:
+            metrics.setdefault(group, {})[within] = holds
+            prefix += within + "."
+        metrics.setdefault("claim_names", {}).update({prefix + k: v for k, v in self.names.items()})
+        metrics.setdefault("claim_reasons", {}).update({prefix + k: v for k, v in self.reasons.items()})

@@ -57,7 +57,7 @@ from torchhsmm.online import Filter
 from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
+from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import Settings, path_error_cm, reproduce, reproduce_oracle, rmse_cm
 from ._plots import ellipse
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
@@ -253,20 +253,44 @@ def summarise(rows: List[dict], setup: TaskSetup) -> dict:
     return out
 
 
-def claims(summary: dict, usage: Dict[str, List[int]], setup: TaskSetup) -> dict:
-    """The paper's statements as booleans computed from the numbers (criteria: module constants)."""
-    c = {"option_correct": summary["option_correct"] >= SHARE, "target_reached": summary["reached_share"] >= SHARE}
+def claims(summary: dict, usage: Dict[str, List[int]], setup: TaskSetup) -> ClaimCheck:
+    """The paper's statements as booleans computed from the numbers (criteria: module constants), with reasons."""
+    c = ClaimCheck()
+    n = summary["n"]
+    c.compare("option_correct", "the reproduction takes the demonstration's option",
+              f"the share of the {n} reproductions taking the demo's option", summary["option_correct"], ">=",
+              "the criterion", SHARE)
+    c.compare("target_reached", f"the reproduction ends within {NEAR_CM:g} cm of the demo's end",
+              f"the share of the {n} reproductions ending within {NEAR_CM:g} cm (largest final distance "
+              f"{summary['final_distance_cm']['max']:.2f} cm)", summary["reached_share"], ">=", "the criterion", SHARE)
     if setup.basic is not None:
         b, e = setup.basic, setup.extended
-        c[f"fewer_primitives_when_{b}"] = len(usage.get(b, [])) < len(usage.get(e, []))
+        nb, ne = len(usage.get(b, [])), len(usage.get(e, []))
+        c.compare(f"fewer_primitives_when_{b}", f"fewer primitives are used when {b} than when {e}",
+                  f"the number of primitives used when {b}", nb, "<", f"the number used when {e}", ne, fmt="d")
         if b in summary["other_mass"]:
-            c[f"unused_primitives_low_when_{b}"] = summary["other_mass"][b]["low_share"] >= SHARE
+            c.compare(f"unused_primitives_low_when_{b}", f"primitives unused when {b} keep a low probability",
+                      f"the share of reproductions when {b} keeping others' primitives below {LOW_MASS} (largest "
+                      f"mass {summary['other_mass'][b]['max']:.3f})", summary["other_mass"][b]["low_share"], ">=",
+                      "the criterion", SHARE)
         if e in summary["own_mass"]:
-            c[f"extra_primitives_activated_when_{e}"] = summary["own_mass"][e]["active_share"] >= SHARE
+            c.compare(f"extra_primitives_activated_when_{e}", f"the extra primitives are activated when {e}",
+                      f"the share of reproductions when {e} putting more than {ACTIVE_MASS} on their own primitives "
+                      f"(smallest mass {summary['own_mass'][e]['min']:.3f})", summary["own_mass"][e]["active_share"],
+                      ">=", "the criterion", SHARE)
+    elif not summary["other_mass"]:  # symmetric options, but no situation has primitives only the others use
+        c.check("other_option_primitives_low", "each side keeps the other side's primitives at a low probability",
+                True, "no situation has primitives that only the other situations use")
     else:  # symmetric options: each side keeps the other side's primitives low
-        c["other_option_primitives_low"] = all(v["low_share"] >= SHARE for v in summary["other_mass"].values())
+        worst = min(summary["other_mass"], key=lambda g: summary["other_mass"][g]["low_share"])
+        c.compare("other_option_primitives_low", "each side keeps the other side's primitives at a low probability",
+                  f"the smallest share, over the situations ({worst}), of reproductions keeping the other side's "
+                  f"primitives below {LOW_MASS}", summary["other_mass"][worst]["low_share"], ">=", "the criterion", SHARE)
     if setup.obstacle is not None:
-        c["no_collision"] = summary["clearance_cm"]["no_collision_share"] >= SHARE
+        c.compare("no_collision", "no collision with the obstacle",
+                  f"the share of reproductions clear of the obstacle (smallest clearance "
+                  f"{summary['clearance_cm']['min']:.1f} cm)", summary["clearance_cm"]["no_collision_share"], ">=",
+                  "the criterion", SHARE)
     return c
 
 
@@ -324,8 +348,8 @@ def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = 
     res["train_summary"] = summarise(res["train"], setup)
     res["test_summary"] = summarise(res["test"], setup)
     usage = res["usage"]
-    cl = claims(res["test_summary"], usage, setup)
-    cl_train = claims(res["train_summary"], usage, setup)
+    checked = claims(res["test_summary"], usage, setup)
+    cl, cl_train = checked.holds, claims(res["train_summary"], usage, setup).holds
     text = summary_table(res, setup)
     text += "\n\nPrimitives used per situation (training model, Viterbi): " + "; ".join(
         f"{g}: {v}" for g, v in usage.items())
@@ -344,7 +368,8 @@ def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = 
         "states_used": usage, "exclusive_states": exclusive_states(usage),
         "train": res["train_summary"], "leave_one_out": res["test_summary"],
         "train_per_demo": _public(res["train"]), "leave_one_out_per_demo": _public(res["test"]),
-        "claims": cl, "claims_training": cl_train, "figure": figure, "seconds": time.time() - t0,
+        "claims": cl, "claims_training": cl_train, "claim_names": checked.names, "claim_reasons": checked.reasons,
+        "figure": figure, "seconds": time.time() - t0,
     }
     return metrics, text
 
@@ -391,6 +416,9 @@ def main(argv=None) -> dict:
         if quick:
             sections.append(("pbdlib HMR/test_options", "Skipped in --quick."))
     metrics["claims"] = claims_all
+    # the index's dotted names: <data set>.<claim>
+    metrics["claim_names"] = {f"{g}.{k}": v for g in claims_all for k, v in metrics[g]["claim_names"].items()}
+    metrics["claim_reasons"] = {f"{g}.{k}": v for g in claims_all for k, v in metrics[g]["claim_reasons"].items()}
     metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
     metrics["seconds"] = time.time() - t0
     body = CRITERIA + "\n\n" + "\n\n".join(f"## {t}\n\n{s}" for t, s in sections)

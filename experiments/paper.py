@@ -2,10 +2,20 @@
 
 Runs each experiment of :data:`EXPERIMENTS` in its own process (``python -m experiments.<name>``,
 full settings unless ``--quick``) with a progress bar over the experiments, then writes
-``<out>/index.md``: the paper's numbers beside ours (:data:`PAPER_TABLES`, read from each
-experiment's ``metrics.json``), every claim an experiment checked (its ``metrics.json["claims"]``)
-as true or false, each experiment's own tables (``results.md``), links to every figure, the run
-time of each experiment, and the machine and versions. An experiment whose module is not there is
+``<out>/index.md``. It opens with a summary: how many claims hold and how many are false (per
+experiment), the headline tables (the paper's numbers beside ours, with the timing-oracle RMSE,
+:data:`PAPER_TABLES`, read from each experiment's ``metrics.json``), and for each false claim one
+sentence that says why. Then every claim an experiment checked (its ``metrics.json["claims"]``)
+with its readable name, each experiment's own tables (``results.md``), links to every figure, the
+run time of each experiment, and the machine and versions.
+
+Claims, names and reasons come from each experiment's ``metrics.json`` (written by
+:class:`experiments._common.ClaimCheck`): ``claims`` and ``claims_<group>`` hold the booleans
+(nested groups allowed, numbers beside them ignored); ``claim_names`` and ``claim_reasons`` map a
+claim's dotted name as :func:`claim_list` gives it (``<group>.<key>``, e.g.
+``leave_one_out.a_smoother_than_c`` or ``s_shape.option_correct``) to a readable name and to one
+sentence built from the experiment's numbers. A false claim without a reason is flagged in the
+index. An experiment whose module is not there is
 reported as missing; one that fails is reported with its exit code and the tail of its log
 (``<out>/<name>/log.txt``); neither stops the others.
 
@@ -43,28 +53,34 @@ EXPERIMENTS = [
 
 
 class PaperRow(NamedTuple):
-    """One row of a paper table: our value is metrics[key path] as mean ± std (or a single number)."""
+    """One row of a paper table: our value is metrics[key path] as mean ± std (or a single number);
+    ``oracle``: the dotted path of the same reproductions' timing-oracle RMSE, shown beside it."""
 
     label: str
     paper: str
     key: str  # dotted path into metrics.json to a {"mean", "std"} dict or a number
+    oracle: Optional[str] = None
 
 
 #: tables of the paper with their numbers; (title, experiment, column names, rows per column)
 PAPER_TABLES = [
     ("Table 1: RMSE [cm], synthetic dressing (option a)", "dressing", ("training set", "testing set"), [
-        [PaperRow("only motor", "1.37 ± 0.21", "rmse_cm.only_motor.train"),
-         PaperRow("only motor", "1.51 ± 0.16", "rmse_cm.only_motor.test")],
-        [PaperRow("sensorimotor", "1.26 ± 0.31", "rmse_cm.sensorimotor.train"),
-         PaperRow("sensorimotor", "1.48 ± 0.21", "rmse_cm.sensorimotor.test")],
+        [PaperRow("only motor", "1.37 ± 0.21", "rmse_cm.only_motor.train", "timing_oracle_rmse_cm.only_motor.train"),
+         PaperRow("only motor", "1.51 ± 0.16", "rmse_cm.only_motor.test", "timing_oracle_rmse_cm.only_motor.test")],
+        [PaperRow("sensorimotor", "1.26 ± 0.31", "rmse_cm.sensorimotor.train",
+                  "timing_oracle_rmse_cm.sensorimotor.train"),
+         PaperRow("sensorimotor", "1.48 ± 0.21", "rmse_cm.sensorimotor.test",
+                  "timing_oracle_rmse_cm.sensorimotor.test")],
     ]),
     ("Table 2: relative RMSE (eq. 20), shoe variant (b)", "shoe", ("training set", "testing set"), [
-        [PaperRow("sensorimotor", "1.26 ± 0.45", "relative_rmse.sensorimotor.train"),
-         PaperRow("sensorimotor", "1.48 ± 0.47", "relative_rmse.sensorimotor.test")],
-        [PaperRow("TP model (a)", "2.69 ± 1.96", "relative_rmse.tp_a.train"),
-         PaperRow("TP model (a)", "2.99 ± 1.65", "relative_rmse.tp_a.test")],
-        [PaperRow("TP model (b)", "1.35 ± 0.49", "relative_rmse.tp_b.train"),
-         PaperRow("TP model (b)", "2.23 ± 1.59", "relative_rmse.tp_b.test")],
+        [PaperRow("sensorimotor", "1.26 ± 0.45", "relative_rmse.sensorimotor.train",
+                  "timing_oracle_relative_rmse.sensorimotor.train"),
+         PaperRow("sensorimotor", "1.48 ± 0.47", "relative_rmse.sensorimotor.test",
+                  "timing_oracle_relative_rmse.sensorimotor.test")],
+        [PaperRow("TP model (a)", "2.69 ± 1.96", "relative_rmse.tp_a.train", "timing_oracle_relative_rmse.tp_a.train"),
+         PaperRow("TP model (a)", "2.99 ± 1.65", "relative_rmse.tp_a.test", "timing_oracle_relative_rmse.tp_a.test")],
+        [PaperRow("TP model (b)", "1.35 ± 0.49", "relative_rmse.tp_b.train", "timing_oracle_relative_rmse.tp_b.train"),
+         PaperRow("TP model (b)", "2.23 ± 1.59", "relative_rmse.tp_b.test", "timing_oracle_relative_rmse.tp_b.test")],
     ]),
 ]
 
@@ -163,34 +179,92 @@ def claim_list(metrics: dict) -> List[Tuple[str, bool]]:
     return out
 
 
-def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: float) -> str:
-    """results/index.md from the outcomes and each experiment's metrics.json / results.md / figures."""
-    metrics = {o.name: _metrics(o) for o in outcomes}
-    lines = [f"# Results{' (quick mode: small settings, not the paper protocol)' if quick else ''}", ""]
-    lines += ["## Experiments", "", markdown_table(
-        ["experiment", "reproduces", "status", "run time [s]"],
-        [[f"[{o.name}]({o.name}/results.md)" if o.status == "ok" else o.name, dict(EXPERIMENTS).get(o.name, ""),
-          o.status, "–" if o.seconds is None else f"{o.seconds:.0f}"] for o in outcomes]), ""]
-    lines += ["## The paper's tables beside ours", ""]
+NO_REASON = "no reason recorded: the experiment's metrics.json has no claim_reasons entry for this claim"
+
+
+class Claim(NamedTuple):
+    """One checked claim of one experiment, as the index shows it."""
+
+    experiment: str
+    key: str     # dotted name (:func:`claim_list`)
+    holds: bool
+    name: str    # readable name from metrics.json["claim_names"], or the key
+    reason: Optional[str]  # metrics.json["claim_reasons"], None when the experiment recorded none
+
+
+def claims_of(name: str, metrics: dict) -> List[Claim]:
+    """The claims of one experiment with their names and reasons (module docstring: the format)."""
+    names, reasons = metrics.get("claim_names") or {}, metrics.get("claim_reasons") or {}
+    return [Claim(name, key, holds, names.get(key, key), reasons.get(key)) for key, holds in claim_list(metrics)]
+
+
+def _paper_tables(metrics: dict, outcomes: Sequence[Outcome]) -> List[str]:
+    lines = []
     for title, name, columns, rows in PAPER_TABLES:
         m = metrics.get(name)
         if name not in metrics:
             title += f" ({name} not run)"
         elif m is None:
             title += f" ({name}: {next(o.status for o in outcomes if o.name == name)})"
-        header = ["", *[f"paper: {c}" for c in columns], *[f"ours: {c}" for c in columns]]
-        body = [[row[0].label, *[r.paper for r in row], *[_format(None if m is None else _lookup(m, r.key))
-                                                          for r in row]] for row in rows]
+        header = ["", *[f"paper: {c}" for c in columns], *[f"ours: {c}" for c in columns],
+                  *[f"ours, timing oracle: {c}" for c in columns]]
+        look = lambda key: _format(None if m is None or key is None else _lookup(m, key))  # noqa: E731
+        body = [[row[0].label, *[r.paper for r in row], *[look(r.key) for r in row], *[look(r.oracle) for r in row]]
+                for row in rows]
         lines += [f"### {title}", "", markdown_table(header, body), ""]
+    lines += ["Timing oracle: the same model reproducing each demo along the demo's own Viterbi states and φ "
+              "(its spatial error; the gap to our value is timing).", ""]
+    return lines
+
+
+def _summary(outcomes: Sequence[Outcome], claims: List[Claim]) -> List[str]:
+    n_true = sum(c.holds for c in claims)
+    ran = [o.name for o in outcomes if o.status == "ok"]
+    other = [f"{o.name}: {o.status}" for o in outcomes if o.status != "ok"]
+    lines = ["## Summary", "",
+             f"**{n_true} of {len(claims)} claims hold, {len(claims) - n_true} are false**, over {len(ran)} of "
+             f"{len(outcomes)} experiments run" + (f" ({'; '.join(other)})" if other else "") + ".", ""]
+    rows = []
+    for o in outcomes:
+        mine = [c for c in claims if c.experiment == o.name]
+        rows.append([o.name, len(mine), sum(c.holds for c in mine), sum(not c.holds for c in mine)])
+    lines += [markdown_table(["experiment", "claims", "true", "false"], rows), ""]
+    return lines
+
+
+def _false_claims(claims: List[Claim]) -> List[str]:
+    false = [c for c in claims if not c.holds]
+    if not false:
+        return ["### Why the false claims are false", "", "Every checked claim holds.", ""]
+    lines = ["### Why the false claims are false", ""]
+    lines += [f"- **{c.experiment}**, {c.name} (`{c.key}`): {c.reason or NO_REASON}" for c in false]
+    return lines + [""]
+
+
+def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: float) -> str:
+    """results/index.md from the outcomes and each experiment's metrics.json / results.md / figures."""
+    metrics = {o.name: _metrics(o) for o in outcomes}
+    claims = [c for o in outcomes for c in claims_of(o.name, metrics.get(o.name) or {})]
+    lines = [f"# Results{' (quick mode: small settings, not the paper protocol)' if quick else ''}", ""]
+    lines += _summary(outcomes, claims)
+    lines += ["### The paper's tables beside ours", ""]
+    lines += [line.replace("### ", "#### ", 1) if line.startswith("### ") else line
+              for line in _paper_tables(metrics, outcomes)]
+    lines += _false_claims(claims)
+    lines += ["## Experiments", "", markdown_table(
+        ["experiment", "reproduces", "status", "run time [s]"],
+        [[f"[{o.name}]({o.name}/results.md)" if o.status == "ok" else o.name, dict(EXPERIMENTS).get(o.name, ""),
+          o.status, "–" if o.seconds is None else f"{o.seconds:.0f}"] for o in outcomes]), ""]
     lines += ["## Claims", ""]
     claim_rows = []
     for o in outcomes:
-        claims = claim_list(metrics.get(o.name) or {})
-        if claims:
-            claim_rows += [[o.name, claim, "**true**" if v else "**false**"] for claim, v in claims]
+        mine = [c for c in claims if c.experiment == o.name]
+        if mine:
+            claim_rows += [[o.name, c.key, "" if c.name == c.key else c.name, "**true**" if c.holds else "**false**",
+                            "" if c.holds else (c.reason or NO_REASON)] for c in mine]
         else:
-            claim_rows.append([o.name, "–", "no claims recorded" if o.status == "ok" else o.status])
-    lines += [markdown_table(["experiment", "claim", "holds"], claim_rows), ""]
+            claim_rows.append([o.name, "–", "", "no claims recorded" if o.status == "ok" else o.status, ""])
+    lines += [markdown_table(["experiment", "claim", "name", "holds", "why (false claims)"], claim_rows), ""]
     lines += ["## Each experiment's tables", ""]
     for o in outcomes:
         lines += [f"### {o.name}", ""]
@@ -215,6 +289,9 @@ def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: f
     (root / "index.md").write_text(text)
     (root / "index.json").write_text(json.dumps(
         {"quick": quick, "seconds": seconds, "machine": machine,
+         "claims": {"total": len(claims), "true": sum(c.holds for c in claims),
+                    "false": [{"experiment": c.experiment, "claim": c.key, "name": c.name, "why": c.reason}
+                              for c in claims if not c.holds]},
          "experiments": {o.name: {"status": o.status, "seconds": o.seconds,
                                   "claims": (metrics.get(o.name) or {}).get("claims")} for o in outcomes}},
         indent=2))

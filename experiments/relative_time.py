@@ -46,7 +46,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -56,7 +56,7 @@ from torchhsmm.data import Demos, stack_demos
 from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
+from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import leave_one_out, reproduce, reproduce_oracle, rmse_cm, stats
 from ._harness import duration_bound
 from .dressing import synthetic_task
@@ -199,8 +199,12 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, label: str) -> dict:
 # ------------------------------------------------------------------ claims and tables
 
 
-def claims(res: dict, cfg: Settings, split: str) -> dict:
-    """The paper's claims from the measured numbers of one split ("train" or "test")."""
+def claims(res: dict, cfg: Settings, split: str) -> Tuple[dict, ClaimCheck]:
+    """The paper's claims from the measured numbers of one split ("train" or "test").
+
+    Returns the booleans with the numbers kept beside them (as metrics.json holds them) and the
+    :class:`~experiments._common.ClaimCheck` with each claim's name and reason.
+    """
     R0 = cfg.control_weight
     jerk = {R: {v: res[split][R][v]["jerk"]["mean"] for v in VARIANTS} for R in cfg.r_sweep}
     stiff = {R: {v: res[split][R][v]["stiffness"]["mean"] for v in VARIANTS} for R in cfg.r_sweep}
@@ -209,17 +213,34 @@ def claims(res: dict, cfg: Settings, split: str) -> dict:
     R_b = min(reach) if reach else None
     a_spread = max(jerk[R]["a"] for R in cfg.r_sweep) / min(jerk[R]["a"] for R in cfg.r_sweep)
     b_spread = max(jerk[R]["b"] for R in cfg.r_sweep) / min(jerk[R]["b"] for R in cfg.r_sweep)
-    return {
-        "a_smoother_than_c": jerk[R0]["a"] < jerk[R0]["c"],
-        "c_smoother_than_b": jerk[R0]["c"] < jerk[R0]["b"],
-        "a_smoother_than_b_at_every_R": all(jerk[R]["a"] < jerk[R]["b"] for R in cfg.r_sweep),
-        "b_needs_large_R": R_b is None or (R_b > R0 and stiff[R_b]["b"] < stiff[R0]["a"]),
+    c = ClaimCheck()
+    unit = " m²/s⁵"
+    c.compare("a_smoother_than_c", "Fig. 13: relative-time GMR (a) is smoother than discrete states with velocity (c)",
+              f"(a)'s integrated squared jerk at R = {R0:g}", jerk[R0]["a"], "<", "(c)'s", jerk[R0]["c"], ".3g", unit)
+    c.compare("c_smoother_than_b", "Fig. 13: discrete states with velocity (c) are smoother than without (b)",
+              f"(c)'s integrated squared jerk at R = {R0:g}", jerk[R0]["c"], "<", "(b)'s", jerk[R0]["b"], ".3g", unit)
+    worse = [R for R in cfg.r_sweep if not jerk[R]["a"] < jerk[R]["b"]]
+    c.check("a_smoother_than_b_at_every_R", "(a) is smoother than (b) at every control weight R", not worse,
+            f"(a)'s jerk is below (b)'s at every R of the sweep ({', '.join(f'{R:g}' for R in cfg.r_sweep)})" if not worse
+            else f"at R = {worse[0]:g}, (a)'s jerk {jerk[worse[0]]['a']:.3g}{unit} is not below (b)'s "
+                 f"{jerk[worse[0]]['b']:.3g}{unit}.")
+    needs = R_b is None or (R_b > R0 and stiff[R_b]["b"] < stiff[R0]["a"])
+    if R_b is None:
+        why = (f"(b) never gets as smooth as (a) at R = {R0:g} (jerk {jerk[R0]['a']:.3g}{unit}) within the sweep "
+               f"up to R = {max(cfg.r_sweep):g}.")
+    else:
+        why = (f"(b) gets as smooth as (a) at R = {R0:g} from R = {R_b:g} on, where its stiffness is "
+               f"{stiff[R_b]['b']:.1f} N/m against (a)'s {stiff[R0]['a']:.1f} N/m"
+               + ("." if needs else ": not a larger R with a more compliant robot."))
+    c.check("b_needs_large_R", "(b) needs a large R (a compliant robot) to be as smooth as (a)", needs, why)
+    values = {
         "R_at_which_b_as_smooth_as_a": R_b,
         "stiffness_b_there": None if R_b is None else stiff[R_b]["b"],
         "stiffness_a_at_reference_R": stiff[R0]["a"],
         "jerk_ratio_over_R_sweep": {"a": a_spread, "b": b_spread},
         "control_weight": R0,
     }
+    return {**c.holds, **values}, c
 
 
 def _pm(s: dict, fmt: str) -> str:
@@ -384,7 +405,10 @@ def _strip(res: dict) -> dict:
 
 def run_dataset(demos: Demos, cfg: Settings, seed: int, label: str):
     res = evaluate(demos, cfg, seed, label)
-    out = {"claims": claims(res, cfg, "train"), "claims_leave_one_out": claims(res, cfg, "test")}
+    out: dict = {}
+    for group, split in (("claims", "train"), ("claims_leave_one_out", "test")):
+        values, checked = claims(res, cfg, split)
+        checked.record(out, group, extra=values)
     R0 = cfg.control_weight
     at_r0 = MEASURES + ("timing_oracle_rmse_cm",)  # the oracle is measured at the reference R only
     for m in at_r0:

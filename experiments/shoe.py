@@ -48,7 +48,7 @@ from typing import Dict, List
 import torch
 from tqdm.auto import tqdm
 
-from ._common import markdown_table, parser, write_outputs
+from ._common import ClaimCheck, markdown_table, parser, write_outputs
 from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
 from ._harness import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce, reproduce_oracle
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
@@ -202,19 +202,27 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
 # ------------------------------------------------------------------ main
 
 
-def claims(m: dict) -> dict:
-    """The paper's claims checked on the numbers of metrics.json (Table 2, Fig. 21, Fig. 20)."""
+def claims(m: dict) -> ClaimCheck:
+    """The paper's claims checked on the numbers of metrics.json (Table 2, Fig. 21, Fig. 20), each with its reason."""
     test = {name: m["relative_rmse"][name]["test"]["mean"] for name in ("sensorimotor", "tp_a", "tp_b")}
     pull = {name: m["pull_far_obstacle_cm"][name]["test"]["mean"] for name in ("sensorimotor", "tp_b")}
-    return {
-        "sensorimotor_best_test": test["sensorimotor"] < min(test["tp_a"], test["tp_b"]),
-        "tp_b_better_than_tp_a_test": test["tp_b"] < test["tp_a"],
-        # Fig. 21: on average the left-to-right model comes closer to a far obstacle than the demos; Fig. 22: ours does not
-        "tp_b_drawn_to_far_obstacle": pull["tp_b"] > 0,
-        "sensorimotor_not_drawn_to_far_obstacle": pull["sensorimotor"] <= 0,
-        "variant_a_no_collision_test": m["variant_a"]["min_clearance_cm"] > 0,
-    }
-
+    best_tp = min(("tp_a", "tp_b"), key=lambda n: test[n])
+    c = ClaimCheck()
+    c.compare("sensorimotor_best_test", "Table 2: the sensorimotor model has the lowest testing error",
+              "the sensorimotor testing relative RMSE", test["sensorimotor"], "<",
+              f"the better TP baseline's, {ROW_NAMES[best_tp]}", test[best_tp])
+    c.compare("tp_b_better_than_tp_a_test", "Table 2: TP (b), time bins, tests better than TP (a), k-means",
+              "TP (b)'s testing relative RMSE", test["tp_b"], "<", "TP (a)'s", test["tp_a"])
+    # Fig. 21: on average the left-to-right model comes closer to a far obstacle than the demos; Fig. 22: ours does not
+    c.compare("tp_b_drawn_to_far_obstacle", "Fig. 21: TP (b) is drawn towards a far obstacle",
+              "TP (b)'s mean pull towards a far obstacle (testing)", pull["tp_b"], ">", "zero", 0.0, unit=" cm")
+    c.compare("sensorimotor_not_drawn_to_far_obstacle", "Fig. 22: the sensorimotor model is not drawn to a far obstacle",
+              "the sensorimotor model's mean pull towards a far obstacle (testing)", pull["sensorimotor"], "<=",
+              "zero", 0.0, unit=" cm")
+    c.compare("variant_a_no_collision_test", "Fig. 20: no collision with the obstacle by leave-one-out (variant a)",
+              "the smallest clearance to the obstacle by leave-one-out", m["variant_a"]["min_clearance_cm"], ">",
+              "zero", 0.0, fmt=".1f", unit=" cm")
+    return c
 
 
 def main(argv=None) -> dict:
@@ -265,7 +273,7 @@ def main(argv=None) -> dict:
         "horizon": HORIZON, "n_restarts": 2 if quick else 10,
         "pull_far_obstacle_per_demo_cm": {name: v["pull_per_demo"] for name, v in r.items()},
     }
-    metrics["claims"] = claims(metrics)
+    claims(metrics).record(metrics)
     text = _tables(metrics)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -302,7 +310,8 @@ def _tables(m: dict) -> str:
     table_a = markdown_table(["variant (a), K = 7", "side correct (fraction)", "min clearance [cm]",
                               "waiting displacement [cm]", "max final distance to foot [cm]", "wrong-side demos"],
                              rows_a)
-    claims = markdown_table(["claim", "holds"], [[k, v] for k, v in m["claims"].items()])
+    claims = markdown_table(["claim", "", "holds", "why"], [[k, m["claim_names"][k], v, m["claim_reasons"][k]]
+                                                           for k, v in m["claims"].items()])
     return (f"## Table 2 — variant (b)\n\n{table2}\n\n## Variant (a)\n\n{table_a}\n\n"
             f"The paper reports one ambiguous case in variant (a) (the reproduction went round the other side); "
             f"here: {a['wrong_side_feet_m'] or 'none'} (feet of the wrong-side demos, m).\n\n## Claims\n\n{claims}")

@@ -40,7 +40,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
 import torch
 
@@ -48,7 +48,7 @@ from torchhsmm.em import Params
 from torchhsmm.structure import analyse, classify_loop_and_exit, format_route
 
 from . import _sweep
-from ._common import fit_collecting_notes, markdown_table, parser, write_outputs
+from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, write_outputs
 from .tasks.structure import observations, regularisation, structure_demos, structure_model
 
 NAME = "structure"
@@ -134,16 +134,31 @@ def _centroid(rows: List[dict], label: str):
     return sum(r["sigma_s"] * r[label] for r in rows) / mass if mass > 0 else None
 
 
-def claims(props: List[dict]) -> dict:
-    """The paper's two claims as booleans computed from the proportions (module docstring)."""
+def claims(props: List[dict]) -> Tuple[dict, ClaimCheck]:
+    """The paper's two claims computed from the proportions (module docstring).
+
+    Returns the booleans with the numbers kept beside them (as metrics.json holds them) and the
+    :class:`~experiments._common.ClaimCheck` with each claim's name and reason.
+    """
     five = [p for p in props if p["n_demos"] == 5]
     cent = {c: _centroid(five, c) for c in "abc"}
     ordered = all(v is not None for v in cent.values()) and cent["a"] > cent["b"] > cent["c"]
     mean_a = {n: sum(p["a"] for p in props if p["n_demos"] == n) / max(1, sum(p["n_demos"] == n for p in props))
               for n in sorted({p["n_demos"] for p in props})}
     more = len(mean_a) > 1 and all(mean_a[n] > mean_a[5] for n in mean_a if n != 5)
-    return {"less_reg_more_b_then_c": bool(ordered), "more_demos_more_a": bool(more),
-            "sigma_centroid_5_demos": cent, "mean_a_by_n_demos": {str(n): v for n, v in mean_a.items()}}
+    c = ClaimCheck()
+    absent = [k for k, v in cent.items() if v is None]
+    c.check("less_reg_more_b_then_c", "Fig. 16: less sensory regularisation gives (b), then (c), more often",
+            bool(ordered),
+            f"class ({absent[0]}) never occurs with 5 demos, so the σ_S centroids cannot be ordered." if absent else
+            f"with 5 demos the σ_S centroids of classes (a), (b), (c) are {cent['a']:.3g}, {cent['b']:.3g}, "
+            f"{cent['c']:.3g}: {'' if ordered else 'not '}decreasing.")
+    others = ", ".join(f"{mean_a[n]:.2f} with {n}" for n in mean_a if n != 5)
+    c.check("more_demos_more_a", "Fig. 17: more demonstrations give the shared structure (a) more often", bool(more),
+            f"the mean share of class (a) is {mean_a.get(5, float('nan')):.2f} with 5 demos against "
+            f"{others or 'no other number of demos'}: {'' if more else 'not '}larger with more demos.")
+    values = {"sigma_centroid_5_demos": cent, "mean_a_by_n_demos": {str(n): v for n, v in mean_a.items()}}
+    return {**c.holds, **values}, c
 
 
 def main(argv=None) -> dict:
@@ -157,9 +172,9 @@ def main(argv=None) -> dict:
                                       workers=args.workers, address=args.address, desc="structure cells")
     wall = time.perf_counter() - t0
     props = proportions(cells, results)
-    cl = claims(props)
+    cl, checked = claims(props)
     props_any = proportions(cells, results, "class_any_part")
-    cl_any = claims(props_any)
+    cl_any, checked_any = claims(props_any)
     restarts = [x for res in results for x in res["restarts"]]
     a_runs = [x for x in restarts if x["class"] == "a"]
     metrics = {
@@ -173,6 +188,8 @@ def main(argv=None) -> dict:
         "sweep": {"cells": len(cells), "cached": stats["cached"], "computed": stats["computed"],
                   "wall_seconds": wall, "backend": args.backend, "workers": args.workers},
     }
+    checked.record(metrics, "claims", extra=cl)  # the names and reasons beside the booleans
+    checked_any.record(metrics, "claims_any_part_split", extra=cl_any)
     rows = [[p_["n_demos"], f"{p_['sigma_s']:.3f}", p_["n_inits"], f"{p_['a']:.2f}", f"{p_['b']:.2f}", f"{p_['c']:.2f}",
              f"{q['b']:.2f}", f"{q['c']:.2f}"] for p_, q in zip(props, props_any)]
     table = markdown_table(["demos", "σ_s (m)", "inits", "(a)", "(b) hand-over split", "(c)",

@@ -66,6 +66,8 @@ def _check_structure(metrics, out):
     assert metrics["a_exits_match_truth"] == 1.0  # the classifier's (a) exits are the generator's hand-over demos
     assert set(metrics["claims"]) >= {"less_reg_more_b_then_c", "more_demos_more_a"}
     assert all(isinstance(metrics["claims"][k], bool) for k in ("less_reg_more_b_then_c", "more_demos_more_a"))
+    assert_reasons_from_numbers(metrics)
+    assert set(metrics["claim_reasons"]) >= {"any_part_split.less_reg_more_b_then_c", "more_demos_more_a"}
     assert (out / "proportions.png").exists() and (out / "graph_a.png").exists() and (out / "demos_states.png").exists()
     assert metrics["sweep"]["computed"] == 2 and len(list((out / "cells").glob("*.json"))) == 2
 
@@ -128,6 +130,11 @@ def test_shoe_quick_values(tmp_path):
     assert a["train"]["waiting_displacement_cm"] < 2.0      # trained on it: the robot stays put
     assert set(m["claims"]) >= {"sensorimotor_best_test", "tp_b_better_than_tp_a_test"}
     assert all(isinstance(v, bool) for v in m["claims"].values())
+    assert_reasons_from_numbers(m)
+    # the reason quotes the numbers the claim compares
+    test = {k: m["relative_rmse"][k]["test"]["mean"] for k in ("sensorimotor", "tp_a", "tp_b")}
+    assert f"{test['tp_b']:.2f}" in m["claim_reasons"]["tp_b_better_than_tp_a_test"]
+    assert f"{test['tp_a']:.2f}" in m["claim_reasons"]["tp_b_better_than_tp_a_test"]
     names = {p.name for p in tmp_path.glob("*.png")}
     assert {"variant_a.png", "variant_b_sensorimotor.png", "variant_b_tp_b.png", "variant_b_demos.png"} <= names
 
@@ -156,15 +163,28 @@ def test_paper_index_puts_the_paper_beside_ours_and_checks_claims(tmp_path):
     out = tmp_path / "shoe"
     out.mkdir()
     rel = {m: {"train": {"mean": 1.5, "std": 0.25}, "test": {"mean": 2.0, "std": 0.5}} for m in ("sensorimotor", "tp_a")}
-    metrics = {"relative_rmse": rel, "claims": {"sensorimotor_best_test": True, "tp_b_better_than_tp_a_test": False}}
+    oracle = {"sensorimotor": {"train": {"mean": 1.25, "std": 0.5}, "test": {"mean": 1.75, "std": 0.5}}}
+    metrics = {"relative_rmse": rel, "timing_oracle_relative_rmse": oracle,
+               "claims": {"sensorimotor_best_test": True, "tp_b_better_than_tp_a_test": False, "other": False},
+               "claim_names": {"tp_b_better_than_tp_a_test": "TP (b) tests better"},
+               "claim_reasons": {"tp_b_better_than_tp_a_test": "TP (b)'s 3.1 is not below TP (a)'s 2.0."}}
     (out / "metrics.json").write_text(json.dumps(metrics))
     (out / "results.md").write_text("# Shoe\n\n| a | b |\n|---|---|\n| 1 | 2 |\n")
     text = paper.write_index([paper.Outcome("shoe", "ok", 12.0, out)], tmp_path, quick=True, seconds=12.0)
-    assert "| sensorimotor | 1.26 ± 0.45 | 1.48 ± 0.47 | 1.50 ± 0.25 | 2.00 ± 0.50 |" in text
-    assert "| TP model (b) | 1.35 ± 0.49 | 2.23 ± 1.59 | – | – |" in text  # absent from metrics: not invented
-    assert "| shoe | sensorimotor_best_test | **true** |" in text
-    assert "| shoe | tp_b_better_than_tp_a_test | **false** |" in text
+    assert "| sensorimotor | 1.26 ± 0.45 | 1.48 ± 0.47 | 1.50 ± 0.25 | 2.00 ± 0.50 | 1.25 ± 0.50 | 1.75 ± 0.50 |" in text
+    assert "| TP model (b) | 1.35 ± 0.49 | 2.23 ± 1.59 | – | – | – | – |" in text  # absent from metrics: not invented
+    assert "| shoe | sensorimotor_best_test |  | **true** |  |" in text
+    assert ("| shoe | tp_b_better_than_tp_a_test | TP (b) tests better | **false** | TP (b)'s 3.1 is not below "
+            "TP (a)'s 2.0. |") in text
+    assert f"| shoe | other |  | **false** | {paper.NO_REASON} |" in text  # a false claim without a reason is flagged
+    # the summary opens the index: counts, the headline tables, then why each false claim is false
+    assert text.index("## Summary") < text.index("Table 2: relative RMSE") < text.index("## Experiments")
+    assert "**1 of 3 claims hold, 2 are false**" in text
+    assert "| shoe | 3 | 1 | 2 |" in text
+    assert "- **shoe**, TP (b) tests better (`tp_b_better_than_tp_a_test`): TP (b)'s 3.1 is not below" in text
     assert "dressing not run" in text
+    saved = json.loads((tmp_path / "index.json").read_text())
+    assert saved["claims"]["total"] == 3 and saved["claims"]["true"] == 1
 
 
 def test_baxter_dressing_quick_values(tmp_path):
@@ -195,7 +215,48 @@ def test_paper_index_only_rebuilds_from_existing_results(tmp_path):
     (tmp_path / "shoe" / "metrics.json").write_text(json.dumps({"seconds": 42.0, "claims": {"x": True}}))
     outcomes = paper.main(["--index-only", "--only", "shoe,dressing", "--out", str(tmp_path)])
     assert [(o.name, o.status, o.seconds) for o in outcomes] == [("shoe", "ok", 42.0), ("dressing", "not run", None)]
-    assert "| shoe | x | **true** |" in (tmp_path / "index.md").read_text()
+    assert "| shoe | x |  | **true** |  |" in (tmp_path / "index.md").read_text()
+
+
+def assert_reasons_from_numbers(metrics):
+    """Every claim of a quick run has a readable name and a reason, and a false claim's reason quotes a number."""
+    import re
+
+    from experiments.paper import claims_of
+
+    claims = claims_of("x", metrics)
+    assert claims, "the experiment recorded no claims"
+    for c in claims:
+        assert c.name != c.key and c.reason, c.key
+        if not c.holds:
+            assert re.search(r"\d", c.reason), (c.key, c.reason)
+
+
+def test_shoe_claim_reasons_are_computed_from_the_metrics():
+    """The sentence changes with the numbers it is built from (not typed in), and agrees with the boolean."""
+    from experiments import shoe
+
+    def metrics(sm_test, tp_a_test, tp_b_test, pull_tp_b, clearance):
+        rel = {k: {"test": {"mean": v, "std": 0.0}} for k, v in
+               (("sensorimotor", sm_test), ("tp_a", tp_a_test), ("tp_b", tp_b_test))}
+        pull = {"sensorimotor": {"test": {"mean": -1.0}}, "tp_b": {"test": {"mean": pull_tp_b}}}
+        return {"relative_rmse": rel, "pull_far_obstacle_cm": pull, "variant_a": {"min_clearance_cm": clearance}}
+
+    a = shoe.claims(metrics(3.86, 6.25, 3.0, -0.13, 5.0))
+    assert not a.holds["sensorimotor_best_test"] and a.holds["tp_b_better_than_tp_a_test"]
+    assert a.reasons["sensorimotor_best_test"] == ("the sensorimotor testing relative RMSE is 3.86, not below the "
+                                                   "better TP baseline's, TP model (b), time bins (3.00).")
+    assert a.reasons["tp_b_drawn_to_far_obstacle"] == ("TP (b)'s mean pull towards a far obstacle (testing) is "
+                                                       "-0.13 cm, not above zero (0.00 cm).")
+    b = shoe.claims(metrics(1.5, 2.5, 2.75, 0.5, -1.25))
+    assert b.holds["sensorimotor_best_test"] and not b.holds["tp_b_better_than_tp_a_test"]
+    assert "1.50" in b.reasons["sensorimotor_best_test"] and "TP model (a)" in b.reasons["sensorimotor_best_test"]
+    assert b.reasons["variant_a_no_collision_test"].startswith("the smallest clearance to the obstacle by "
+                                                               "leave-one-out is -1.2 cm, not above zero")
+    recorded = {}
+    b.record(recorded, "claims_leave_one_out", within="s_shape")
+    assert recorded["claims_leave_one_out"]["s_shape"] == b.holds
+    assert set(recorded["claim_reasons"]) == {f"leave_one_out.s_shape.{k}" for k in b.holds}
 
 
 def test_paper_claims_are_the_booleans_flattened():

@@ -97,3 +97,7 @@ def test_quick_run_values_and_clean_pbdlib_skip(tmp_path, monkeypatch):
     assert metrics["s_shape"]["claims_training"]["unused_primitives_low_when_close"]
     assert metrics["obstacle"]["claims_training"]["no_collision"]
     assert set(metrics["claims"]) == {"s_shape", "obstacle"}
+    from test_experiments import assert_reasons_from_numbers
+
+    assert_reasons_from_numbers(saved)
+    assert "s_shape.option_correct" in saved["claim_reasons"]

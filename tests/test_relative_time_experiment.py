@@ -47,6 +47,11 @@ def test_quick_run_measures_and_claims(tmp_path):
     # the claims are the comparisons of the reported numbers
     assert claims["a_smoother_than_c"] == (jerk["a"] < jerk["c"])
     assert claims["c_smoother_than_b"] == (jerk["c"] < jerk["b"])
+    from test_experiments import assert_reasons_from_numbers
+
+    assert_reasons_from_numbers(saved)
+    assert f"{jerk['a']:.3g}" in saved["claim_reasons"]["a_smoother_than_c"]
+    assert "leave_one_out.b_needs_large_R" in saved["claim_reasons"]
     # the stepwise motion of (b) shows even in quick mode: far jerkier, with speed peaks at state switches
     assert claims["c_smoother_than_b"] and jerk["b"] > 3 * jerk["a"]
     assert claims["a_smoother_than_c"]
