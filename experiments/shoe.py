@@ -310,7 +310,7 @@ def _tables(m: dict) -> str:
     table_a = markdown_table(["variant (a), K = 7", "side correct (fraction)", "min clearance [cm]",
                               "waiting displacement [cm]", "max final distance to foot [cm]", "wrong-side demos"],
                              rows_a)
-    claims = markdown_table(["claim", "", "holds", "why"], [[k, m["claim_names"][k], v, m["claim_reasons"][k]]
+    claims = markdown_table(["claim", "name", "holds", "why"], [[k, m["claim_names"][k], v, m["claim_reasons"][k]]
                                                            for k, v in m["claims"].items()])
     return (f"## Table 2 — variant (b)\n\n{table2}\n\n## Variant (a)\n\n{table_a}\n\n"
             f"The paper reports one ambiguous case in variant (a) (the reproduction went round the other side); "
