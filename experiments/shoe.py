@@ -14,13 +14,18 @@ way, three far), three demonstrations each. Three models with K = 8:
 * TP model (a): the standard task-parametrized HSMM (no sensory block), k-means initialisation;
 * TP model (b): the same with equal time-bin initialisation (left-to-right).
 
-The TP models have no sensory data: their forward variable is computed from the robot's own
-position seen in both frames, and planned with the transitions and durations (eq. 12).
+The TP models have no sensory data: as in the standard TP-HSMM (the paper's ref. [1]), their
+forward variable is driven by the durations and transitions alone ("time-only", no observation
+at reproduction). Two extra rows, labelled, keep the variant that filters the TP models on the
+robot's own position seen in both frames and plans with eq. 12 (same fitted models): feedback
+from the robot's own position is not part of the baseline the paper compares with.
 Relative RMSE (eq. 20): the time-aligned RMSE between a demonstration and the reproduction in its
 situation, divided by the mean RMSE between the demonstrations of that situation (pairs padded
 with their last point to a common length). Training set: every demo in the model; testing set:
 leave one *situation* out (all its demonstrations), so that the reproduction is tested in an
-unseen situation. The pull towards a far obstacle (Fig. 21): in the far situations, how much
+unseen situation. Beside each relative RMSE, the timing oracle
+(:func:`experiments._harness.reproduce_oracle`): each demo reproduced following its own Viterbi
+states and φ under the same model, so what is left is spatial error. The pull towards a far obstacle (Fig. 21): in the far situations, how much
 closer to the obstacle the reproduction comes than the demonstration (cm, positive = drawn
 towards it).
 
@@ -43,9 +48,9 @@ from typing import Dict, List
 import torch
 from tqdm.auto import tqdm
 
-from ._common import markdown_table, parser, write_outputs
+from ._common import ClaimCheck, markdown_table, parser, write_outputs
 from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
-from ._harness import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce
+from ._harness import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce, reproduce_oracle
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
 
 NAME = "shoe"
@@ -53,12 +58,18 @@ TASK = ShoeTask()
 #: name: (uses the sensory block, initialisation, policy mode, what the filter observes)
 MODELS_B = {
     "sensorimotor": (True, "kmeans", "sensory-constant", "sensory"),
-    "tp_a": (False, "kmeans", "transitions", "sensorimotor"),
-    "tp_b": (False, "bins", "transitions", "sensorimotor"),
+    "tp_a": (False, "kmeans", "time-only", "sensorimotor"),
+    "tp_b": (False, "bins", "time-only", "sensorimotor"),
+    # not the paper's baselines: the same TP models filtered on the robot's own position (eq. 12)
+    "tp_a_robot_feedback": (False, "kmeans", "transitions", "sensorimotor"),
+    "tp_b_robot_feedback": (False, "bins", "transitions", "sensorimotor"),
 }
-ROW_NAMES = {"sensorimotor": "sensorimotor", "tp_a": "TP model (a), k-means", "tp_b": "TP model (b), time bins"}
+ROW_NAMES = {"sensorimotor": "sensorimotor", "tp_a": "TP model (a), k-means", "tp_b": "TP model (b), time bins",
+             "tp_a_robot_feedback": "extra: TP (a) filtered on the robot's position",
+             "tp_b_robot_feedback": "extra: TP (b) filtered on the robot's position"}
 PAPER_TABLE2 = {"sensorimotor": ("1.26 ± 0.45", "1.48 ± 0.47"), "tp_a": ("2.69 ± 1.96", "2.99 ± 1.65"),
-                "tp_b": ("1.35 ± 0.49", "2.23 ± 1.59")}
+                "tp_b": ("1.35 ± 0.49", "2.23 ± 1.59"), "tp_a_robot_feedback": ("—", "—"),
+                "tp_b_robot_feedback": ("—", "—")}
 REG_MOTOR, REG_SENSORY = 0.01, 0.05  # σ of eq. 19 (m): the sensory σ is about the spread of obstacle positions
 CONTROL_WEIGHT, HORIZON = 1e-3, 100
 
@@ -88,31 +99,55 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     far = [i for i in situations if int(data.side[members[i][0]]) == 0]
     tested = situations[-1:] if quick else situations
     results, paths = {}, {}
+    fits, oracles = {}, {}  # the extra rows reuse the fits (and timing oracles) of the same model
+
+    def fit(spec, cfg, train):
+        key = (spec[0], spec[1], tuple(train))
+        if key not in fits:
+            fits[key] = fit_variant(demos, train, spec[0], cfg, seed)
+        return fits[key]
+
+    def oracle(spec, cfg, train, fitted, n):
+        key = (spec[0], spec[1], tuple(train), n)
+        if key not in oracles:
+            oracles[key] = reproduce_oracle(*fitted, demos, n, cfg=cfg)[1]
+        return oracles[key]
+
+    everyone = list(range(demos.n_demos))
     for name, spec in MODELS_B.items():
         cfg = _settings(demos, 8, spec[1], quick)
-        full = fit_variant(demos, list(range(demos.n_demos)), spec[0], cfg, seed)
+        full = fit(spec, cfg, everyone)
         rel = {"train": [], "test": []}
         rmse = {"train": [], "test": []}
+        rel_oracle = {"train": [], "test": []}
+        rmse_oracle = {"train": [], "test": []}
         pull = {"train": [], "test": []}
         paths[name] = {"train": {}, "test": {}}
         for i in situations:
-            held_out = [n for n in range(demos.n_demos) if n not in members[i]]
-            splits = [("train", full)]
+            held_out = [n for n in everyone if n not in members[i]]
+            splits = [("train", everyone)]
             if i in tested:
-                splits.append(("test", fit_variant(demos, held_out, spec[0], cfg, seed)))
-            for split, fitted in splits:
+                splits.append(("test", held_out))
+            for split, train in splits:
+                fitted = fit(spec, cfg, train)
                 x = _reproduce_situation(fitted, demos, members[i], spec, cfg)
                 paths[name][split][i] = x
                 obstacle = data.obstacle[members[i][0]]
                 for n in members[i]:
                     ref = demos.demo(n).x
+                    same = [demos.demo(m).x for m in members[i]]
                     rmse[split].append(rmse_cm(x[: ref.shape[0]], ref))
-                    rel[split].append(relative_rmse(x, ref, [demos.demo(m).x for m in members[i]]))
+                    rel[split].append(relative_rmse(x, ref, same))
+                    xo = oracle(spec, cfg, train, fitted, n)  # demo n's own timing under the same model
+                    rmse_oracle[split].append(rmse_cm(xo, ref))
+                    rel_oracle[split].append(relative_rmse(xo, ref, same))
                     if i in far:  # how much closer than the demo the reproduction comes to the obstacle
                         pull[split].append(clearance_cm(ref, obstacle, 0.0) - clearance_cm(x[: ref.shape[0]], obstacle, 0.0))
             bar.update(1)
         results[name] = {"relative": {s: stats(v) for s, v in rel.items()},
                          "rmse_cm": {s: stats(v) for s, v in rmse.items()},
+                         "oracle_relative": {s: stats(v) for s, v in rel_oracle.items()},
+                         "oracle_rmse_cm": {s: stats(v) for s, v in rmse_oracle.items()},
                          "pull_far_obstacle_cm": {s: stats(v) for s, v in pull.items()},
                          "per_demo_relative": rel, "pull_per_demo": pull, "models": full}
     return {"results": results, "paths": paths, "spread_cm": spread, "members": members, "far": far}
@@ -167,19 +202,27 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
 # ------------------------------------------------------------------ main
 
 
-def claims(m: dict) -> dict:
-    """The paper's claims checked on the numbers of metrics.json (Table 2, Fig. 21, Fig. 20)."""
+def claims(m: dict) -> ClaimCheck:
+    """The paper's claims checked on the numbers of metrics.json (Table 2, Fig. 21, Fig. 20), each with its reason."""
     test = {name: m["relative_rmse"][name]["test"]["mean"] for name in ("sensorimotor", "tp_a", "tp_b")}
     pull = {name: m["pull_far_obstacle_cm"][name]["test"]["mean"] for name in ("sensorimotor", "tp_b")}
-    return {
-        "sensorimotor_best_test": test["sensorimotor"] < min(test["tp_a"], test["tp_b"]),
-        "tp_b_better_than_tp_a_test": test["tp_b"] < test["tp_a"],
-        # Fig. 21: on average the left-to-right model comes closer to a far obstacle than the demos; Fig. 22: ours does not
-        "tp_b_drawn_to_far_obstacle": pull["tp_b"] > 0,
-        "sensorimotor_not_drawn_to_far_obstacle": pull["sensorimotor"] <= 0,
-        "variant_a_no_collision_test": m["variant_a"]["min_clearance_cm"] > 0,
-    }
-
+    best_tp = min(("tp_a", "tp_b"), key=lambda n: test[n])
+    c = ClaimCheck()
+    c.compare("sensorimotor_best_test", "Table 2: the sensorimotor model has the lowest testing error",
+              "the sensorimotor testing relative RMSE", test["sensorimotor"], "<",
+              f"the better TP baseline's, {ROW_NAMES[best_tp]}", test[best_tp])
+    c.compare("tp_b_better_than_tp_a_test", "Table 2: TP (b), time bins, tests better than TP (a), k-means",
+              "TP (b)'s testing relative RMSE", test["tp_b"], "<", "TP (a)'s", test["tp_a"])
+    # Fig. 21: on average the left-to-right model comes closer to a far obstacle than the demos; Fig. 22: ours does not
+    c.compare("tp_b_drawn_to_far_obstacle", "Fig. 21: TP (b) is drawn towards a far obstacle",
+              "TP (b)'s mean pull towards a far obstacle (testing)", pull["tp_b"], ">", "zero", 0.0, unit=" cm")
+    c.compare("sensorimotor_not_drawn_to_far_obstacle", "Fig. 22: the sensorimotor model is not drawn to a far obstacle",
+              "the sensorimotor model's mean pull towards a far obstacle (testing)", pull["sensorimotor"], "<=",
+              "zero", 0.0, unit=" cm")
+    c.compare("variant_a_no_collision_test", "Fig. 20: no collision with the obstacle by leave-one-out (variant a)",
+              "the smallest clearance to the obstacle by leave-one-out", m["variant_a"]["min_clearance_cm"], ">",
+              "zero", 0.0, fmt=".1f", unit=" cm")
+    return c
 
 
 def main(argv=None) -> dict:
@@ -209,6 +252,10 @@ def main(argv=None) -> dict:
         "seed": args.seed, "quick": quick, "robot": "unit point mass, 500 Hz control, 100 Hz planning",
         "relative_rmse": relative,
         "rmse_cm": {name: v["rmse_cm"] for name, v in r.items()},
+        # the same reproductions following each demo's own Viterbi timing (spatial error only)
+        "timing_oracle_relative_rmse": {name: v["oracle_relative"] for name, v in r.items()},
+        "timing_oracle_rmse_cm": {name: v["oracle_rmse_cm"] for name, v in r.items()},
+        "tp_policy_mode": {name: MODELS_B[name][2] for name in r if name.startswith("tp_")},
         "pull_far_obstacle_cm": pull,
         "demo_spread_cm": {str(i): v for i, v in res_b["spread_cm"].items()},
         "per_demo_relative_rmse": {name: v["per_demo_relative"] for name, v in r.items()},
@@ -226,7 +273,7 @@ def main(argv=None) -> dict:
         "horizon": HORIZON, "n_restarts": 2 if quick else 10,
         "pull_far_obstacle_per_demo_cm": {name: v["pull_per_demo"] for name, v in r.items()},
     }
-    metrics["claims"] = claims(metrics)
+    claims(metrics).record(metrics)
     text = _tables(metrics)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -243,10 +290,15 @@ def _fmt(s: dict) -> str:
 
 
 def _tables(m: dict) -> str:
-    rows = [[ROW_NAMES[n], _fmt(v["train"]), _fmt(v["test"]), *PAPER_TABLE2[n],
-             _fmt(m["pull_far_obstacle_cm"][n]["test"])] for n, v in m["relative_rmse"].items()]
+    oracle = m["timing_oracle_relative_rmse"]
+    rows = [[ROW_NAMES[n], _fmt(v["train"]), _fmt(v["test"]), _fmt(oracle[n]["train"]), _fmt(oracle[n]["test"]),
+             *PAPER_TABLE2[n], _fmt(m["pull_far_obstacle_cm"][n]["test"])] for n, v in m["relative_rmse"].items()]
     table2 = markdown_table(["relative RMSE (eq. 20)", "training set", "testing set (leave one situation out)",
+                             "timing oracle: training", "timing oracle: testing",
                              "paper: training", "paper: testing", "pull towards a far obstacle [cm] (test)"], rows)
+    table2 += ("\n\nTP models: the time-only forward variable (durations and transitions, the paper's [1]); the "
+               "extra rows filter them on the robot's own position (not the paper's baseline). Timing oracle: each "
+               "demo reproduced along its own Viterbi states and φ under the same model (spatial error only).")
     a = m["variant_a"]
     tr = a["train"]
     rows_a = [["leave-one-out", f"{a['side_correct']:.2f}", f"{a['min_clearance_cm']:.1f}",
@@ -258,7 +310,8 @@ def _tables(m: dict) -> str:
     table_a = markdown_table(["variant (a), K = 7", "side correct (fraction)", "min clearance [cm]",
                               "waiting displacement [cm]", "max final distance to foot [cm]", "wrong-side demos"],
                              rows_a)
-    claims = markdown_table(["claim", "holds"], [[k, v] for k, v in m["claims"].items()])
+    claims = markdown_table(["claim", "name", "holds", "why"], [[k, m["claim_names"][k], v, m["claim_reasons"][k]]
+                                                           for k, v in m["claims"].items()])
     return (f"## Table 2 — variant (b)\n\n{table2}\n\n## Variant (a)\n\n{table_a}\n\n"
             f"The paper reports one ambiguous case in variant (a) (the reproduction went round the other side); "
             f"here: {a['wrong_side_feet_m'] or 'none'} (feet of the wrong-side demos, m).\n\n## Claims\n\n{claims}")

@@ -46,6 +46,14 @@ def _check_dressing(m, out):
     assert m["rmse_cm"]["sensorimotor"]["train"]["mean"] < 5.0
     assert m["rmse_cm"]["sensorimotor"]["test"]["mean"] < 12.0
     assert m["fit_warnings"] == []  # the run fails on an EM note; none is expected here
+    # the timing oracle beside every RMSE; the rows of one model share it (it ignores the policy mode)
+    oracle = m["timing_oracle_rmse_cm"]
+    assert set(oracle) == set(m["rmse_cm"])
+    for row, o in oracle.items():
+        for split in ("train", "test"):
+            assert math.isfinite(o[split]["mean"]) and o[split]["mean"] > 0, (row, split)
+    assert oracle["sensorimotor"] == oracle["sensorimotor_robot_feedback"]
+    assert "timing oracle: training" in (out / "results.md").read_text()
     assert set(m["structure"]) == {"mo", "sm"} and "state_sequences" in m["structure"]["sm"]
 
 
@@ -59,8 +67,11 @@ def _check_structure(metrics, out):
     from experiments.structure import claims
 
     # the saved claims are the ones the saved proportions give (claims() itself: test_structure_claims)
-    assert metrics["claims"] == json.loads(json.dumps(claims(props)))
-    assert metrics["claims_any_part_split"] == json.loads(json.dumps(claims(metrics["proportions_any_part_split"])))
+    assert metrics["claims"] == json.loads(json.dumps(claims(props)[0]))
+    assert metrics["claims_any_part_split"] == json.loads(json.dumps(claims(metrics["proportions_any_part_split"])[0]))
+    assert set(metrics["claims"]) >= {"less_reg_more_b_then_c", "more_demos_more_a"}
+    assert_reasons_from_numbers(metrics)
+    assert set(metrics["claim_reasons"]) >= {"any_part_split.less_reg_more_b_then_c", "more_demos_more_a"}
     assert (out / "proportions.png").exists() and (out / "graph_a.png").exists() and (out / "demos_states.png").exists()
     assert metrics["sweep"]["computed"] == 2 and len(list((out / "cells").glob("*.json"))) == 2
 
@@ -138,6 +149,15 @@ def test_shoe_quick_values(tmp_path):
             assert math.isfinite(value["mean"]) and value["mean"] > 0 and value["std"] >= 0
     # the time-aligned RMSE includes timing, so a reproduction is a few demo spreads away, not tens
     assert m["relative_rmse"]["sensorimotor"]["train"]["mean"] < 10
+    # Table 2's TP baselines plan on durations and transitions alone; the robot-feedback variant is an extra row
+    assert m["tp_policy_mode"] == {"tp_a": "time-only", "tp_b": "time-only", "tp_a_robot_feedback": "transitions",
+                                   "tp_b_robot_feedback": "transitions"}
+    for model in m["relative_rmse"]:
+        for split in ("train", "test"):
+            oracle = m["timing_oracle_relative_rmse"][model][split]["mean"]
+            assert math.isfinite(oracle) and oracle > 0
+    # same fitted model, same timing oracle: the extra rows differ from the baselines only in the policy
+    assert m["timing_oracle_relative_rmse"]["tp_b"] == m["timing_oracle_relative_rmse"]["tp_b_robot_feedback"]
     a = m["variant_a"]
     assert 0.0 <= a["side_correct"] <= 1.0
     assert a["train"]["side_correct"] == 1.0
@@ -146,10 +166,15 @@ def test_shoe_quick_values(tmp_path):
     assert set(m["claims"]) >= {"sensorimotor_best_test", "tp_b_better_than_tp_a_test"}
     # the saved claims are what the saved numbers give: each the comparison its name says
     saved = json.loads((tmp_path / "metrics.json").read_text())
-    assert saved["claims"] == shoe.claims(saved)
+    assert saved["claims"] == shoe.claims(saved).holds
     test = {k: saved["relative_rmse"][k]["test"]["mean"] for k in ("sensorimotor", "tp_a", "tp_b")}
     assert saved["claims"]["tp_b_better_than_tp_a_test"] == (test["tp_b"] < test["tp_a"])
     assert saved["claims"]["sensorimotor_best_test"] == (test["sensorimotor"] < min(test["tp_a"], test["tp_b"]))
+    assert_reasons_from_numbers(m)
+    # the reason quotes the numbers the claim compares
+    test = {k: m["relative_rmse"][k]["test"]["mean"] for k in ("sensorimotor", "tp_a", "tp_b")}
+    assert f"{test['tp_b']:.2f}" in m["claim_reasons"]["tp_b_better_than_tp_a_test"]
+    assert f"{test['tp_a']:.2f}" in m["claim_reasons"]["tp_b_better_than_tp_a_test"]
     names = {p.name for p in tmp_path.glob("*.png")}
     assert {"variant_a.png", "variant_b_sensorimotor.png", "variant_b_tp_b.png", "variant_b_demos.png"} <= names
 
@@ -178,15 +203,28 @@ def test_paper_index_puts_the_paper_beside_ours_and_checks_claims(tmp_path):
     out = tmp_path / "shoe"
     out.mkdir()
     rel = {m: {"train": {"mean": 1.5, "std": 0.25}, "test": {"mean": 2.0, "std": 0.5}} for m in ("sensorimotor", "tp_a")}
-    metrics = {"relative_rmse": rel, "claims": {"sensorimotor_best_test": True, "tp_b_better_than_tp_a_test": False}}
+    oracle = {"sensorimotor": {"train": {"mean": 1.25, "std": 0.5}, "test": {"mean": 1.75, "std": 0.5}}}
+    metrics = {"relative_rmse": rel, "timing_oracle_relative_rmse": oracle,
+               "claims": {"sensorimotor_best_test": True, "tp_b_better_than_tp_a_test": False, "other": False},
+               "claim_names": {"tp_b_better_than_tp_a_test": "TP (b) tests better"},
+               "claim_reasons": {"tp_b_better_than_tp_a_test": "TP (b)'s 3.1 is not below TP (a)'s 2.0."}}
     (out / "metrics.json").write_text(json.dumps(metrics))
     (out / "results.md").write_text("# Shoe\n\n| a | b |\n|---|---|\n| 1 | 2 |\n")
     text = paper.write_index([paper.Outcome("shoe", "ok", 12.0, out)], tmp_path, quick=True, seconds=12.0)
-    assert "| sensorimotor | 1.26 ± 0.45 | 1.48 ± 0.47 | 1.50 ± 0.25 | 2.00 ± 0.50 |" in text
-    assert "| TP model (b) | 1.35 ± 0.49 | 2.23 ± 1.59 | – | – |" in text  # absent from metrics: not invented
-    assert "| shoe | sensorimotor_best_test | **true** |" in text
-    assert "| shoe | tp_b_better_than_tp_a_test | **false** |" in text
+    assert "| sensorimotor | 1.26 ± 0.45 | 1.48 ± 0.47 | 1.50 ± 0.25 | 2.00 ± 0.50 | 1.25 ± 0.50 | 1.75 ± 0.50 |" in text
+    assert "| TP model (b) | 1.35 ± 0.49 | 2.23 ± 1.59 | – | – | – | – |" in text  # absent from metrics: not invented
+    assert "| shoe | sensorimotor_best_test |  | **true** |  |" in text
+    assert ("| shoe | tp_b_better_than_tp_a_test | TP (b) tests better | **false** | TP (b)'s 3.1 is not below "
+            "TP (a)'s 2.0. |") in text
+    assert f"| shoe | other |  | **false** | {paper.NO_REASON} |" in text  # a false claim without a reason is flagged
+    # the summary opens the index: counts, the headline tables, then why each false claim is false
+    assert text.index("## Summary") < text.index("Table 2: relative RMSE") < text.index("## Experiments")
+    assert "**1 of 3 claims hold, 2 are false**" in text
+    assert "| shoe | 3 | 1 | 2 |" in text
+    assert "- **shoe**, TP (b) tests better (`tp_b_better_than_tp_a_test`): TP (b)'s 3.1 is not below" in text
     assert "dressing not run" in text
+    saved = json.loads((tmp_path / "index.json").read_text())
+    assert saved["claims"]["total"] == 3 and saved["claims"]["true"] == 1
 
 
 def test_baxter_dressing_quick_values(tmp_path):
@@ -217,7 +255,48 @@ def test_paper_index_only_rebuilds_from_existing_results(tmp_path):
     (tmp_path / "shoe" / "metrics.json").write_text(json.dumps({"seconds": 42.0, "claims": {"x": True}}))
     outcomes = paper.main(["--index-only", "--only", "shoe,dressing", "--out", str(tmp_path)])
     assert [(o.name, o.status, o.seconds) for o in outcomes] == [("shoe", "ok", 42.0), ("dressing", "not run", None)]
-    assert "| shoe | x | **true** |" in (tmp_path / "index.md").read_text()
+    assert "| shoe | x |  | **true** |  |" in (tmp_path / "index.md").read_text()
+
+
+def assert_reasons_from_numbers(metrics):
+    """Every claim of a quick run has a readable name and a reason, and a false claim's reason quotes a number."""
+    import re
+
+    from experiments.paper import claims_of
+
+    claims = claims_of("x", metrics)
+    assert claims, "the experiment recorded no claims"
+    for c in claims:
+        assert c.name != c.key and c.reason, c.key
+        if not c.holds:
+            assert re.search(r"\d", c.reason), (c.key, c.reason)
+
+
+def test_shoe_claim_reasons_are_computed_from_the_metrics():
+    """The sentence changes with the numbers it is built from (not typed in), and agrees with the boolean."""
+    from experiments import shoe
+
+    def metrics(sm_test, tp_a_test, tp_b_test, pull_tp_b, clearance):
+        rel = {k: {"test": {"mean": v, "std": 0.0}} for k, v in
+               (("sensorimotor", sm_test), ("tp_a", tp_a_test), ("tp_b", tp_b_test))}
+        pull = {"sensorimotor": {"test": {"mean": -1.0}}, "tp_b": {"test": {"mean": pull_tp_b}}}
+        return {"relative_rmse": rel, "pull_far_obstacle_cm": pull, "variant_a": {"min_clearance_cm": clearance}}
+
+    a = shoe.claims(metrics(3.86, 6.25, 3.0, -0.13, 5.0))
+    assert not a.holds["sensorimotor_best_test"] and a.holds["tp_b_better_than_tp_a_test"]
+    assert a.reasons["sensorimotor_best_test"] == ("the sensorimotor testing relative RMSE is 3.86, not below the "
+                                                   "better TP baseline's, TP model (b), time bins (3.00).")
+    assert a.reasons["tp_b_drawn_to_far_obstacle"] == ("TP (b)'s mean pull towards a far obstacle (testing) is "
+                                                       "-0.13 cm, not above zero (0.00 cm).")
+    b = shoe.claims(metrics(1.5, 2.5, 2.75, 0.5, -1.25))
+    assert b.holds["sensorimotor_best_test"] and not b.holds["tp_b_better_than_tp_a_test"]
+    assert "1.50" in b.reasons["sensorimotor_best_test"] and "TP model (a)" in b.reasons["sensorimotor_best_test"]
+    assert b.reasons["variant_a_no_collision_test"].startswith("the smallest clearance to the obstacle by "
+                                                               "leave-one-out is -1.2 cm, not above zero")
+    recorded = {}
+    b.record(recorded, "claims_leave_one_out", within="s_shape")
+    assert recorded["claims_leave_one_out"]["s_shape"] == b.holds
+    assert set(recorded["claim_reasons"]) == {f"leave_one_out.s_shape.{k}" for k in b.holds}
 
 
 def test_paper_claims_are_the_booleans_flattened():

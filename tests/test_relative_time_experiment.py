@@ -39,7 +39,7 @@ def test_quick_run_measures_and_claims(tmp_path):
     metrics = rt.main(["--quick", "--out", str(tmp_path), "--seed", "0"])
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["seed"] == 0 and (tmp_path / "results.md").exists() and (tmp_path / "fig13_dressing.png").exists()
-    for key in ("jerk", "velocity_peak", "rmse_cm", "velocity_rmse"):
+    for key in ("jerk", "velocity_peak", "rmse_cm", "velocity_rmse", "timing_oracle_rmse_cm"):
         for v in "abc":
             assert math.isfinite(saved[key][v]) and saved[key][v] >= 0, (key, v)
             assert math.isfinite(saved["leave_one_out"][key][v]), (key, v)
@@ -47,6 +47,11 @@ def test_quick_run_measures_and_claims(tmp_path):
     # the claims are the comparisons of the reported numbers
     assert claims["a_smoother_than_c"] == (jerk["a"] < jerk["c"])
     assert claims["c_smoother_than_b"] == (jerk["c"] < jerk["b"])
+    from test_experiments import assert_reasons_from_numbers
+
+    assert_reasons_from_numbers(saved)
+    assert f"{jerk['a']:.3g}" in saved["claim_reasons"]["a_smoother_than_c"]
+    assert "leave_one_out.b_needs_large_R" in saved["claim_reasons"]
     # the stepwise motion of (b) shows even in quick mode: far jerkier, with speed peaks at state switches
     assert claims["c_smoother_than_b"] and jerk["b"] > 3 * jerk["a"]
     assert claims["a_smoother_than_c"]
