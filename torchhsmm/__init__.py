@@ -4,5 +4,6 @@ __version__ = "0.1.0"
 
 from .hsmm import HSMM  # noqa: E402
 from .online import Filter  # noqa: E402
+from .skill import Skill  # noqa: E402
 
-__all__ = ["HSMM", "Filter", "__version__"]
+__all__ = ["HSMM", "Filter", "Skill", "__version__"]

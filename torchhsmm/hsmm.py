@@ -49,6 +49,14 @@ def _check_groups(groups, n_dims: int) -> Dict[str, List[int]]:
     return out
 
 
+def _dtype(name) -> torch.dtype:
+    """A floating torch dtype from its name in a config ("float64", "float32", ...)."""
+    dtype = getattr(torch, name, None) if isinstance(name, str) else None
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(f"config['dtype'] must name a floating torch dtype such as 'float64'; got {name!r}")
+    return dtype
+
+
 class HSMM(nn.Module):
     """Hidden semi-Markov model with Gaussian durations and Gaussian emissions.
 
@@ -97,6 +105,34 @@ class HSMM(nn.Module):
         self.register_buffer("dur_std", torch.full((K,), max(1.0, max_duration / 8), dtype=dtype))
         self.register_buffer("means", torch.zeros(K, n, dtype=dtype))
         self.register_buffer("scale_tril", torch.eye(n, dtype=dtype).expand(K, n, n).clone())
+
+    # ------------------------------------------------------------------ configuration
+
+    def config(self) -> dict:
+        """What rebuilds this model's structure, as JSON-able values (:meth:`from_config`).
+
+        The constructor arguments (``dtype`` by name), ``groups``, the covariance layout and the
+        ``censored_only_states`` found by :meth:`fit`; the parameters are the buffers
+        (``state_dict()``). ``HSMM.from_config(m.config())`` + ``load_state_dict(m.state_dict())``
+        gives back the model exactly (:class:`torchhsmm.skill.Skill` saves it so).
+        """
+        return {"n_states": self.n_states, "n_dims": self.n_dims, "max_duration": self.max_duration,
+                "groups": {name: list(dims) for name, dims in self.groups.items()} or None,
+                "covariance": self.covariance, "dtype": str(self.means.dtype).removeprefix("torch."),
+                "censored_only_states": list(self.censored_only_states)}
+
+    @classmethod
+    def from_config(cls, config: Mapping) -> "HSMM":
+        """A model with the structure of :meth:`config` (parameters at their initial values)."""
+        config = dict(config)
+        censored = config.pop("censored_only_states", [])
+        config["dtype"] = _dtype(config.get("dtype", "float64"))
+        try:
+            model = cls(**config)
+        except TypeError as err:
+            raise ValueError(f"config does not describe an HSMM ({err}); got keys {sorted(config)}") from None
+        model.censored_only_states = [int(k) for k in censored]
+        return model
 
     # ------------------------------------------------------------------ parameters
 

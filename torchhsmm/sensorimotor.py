@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from .em import FitResult
 from .frames import project, validate_frames
-from .hsmm import HSMM
+from .hsmm import HSMM, _dtype
 
 __all__ = ["SensorimotorHSMM"]
 
@@ -58,6 +58,31 @@ class SensorimotorHSMM(nn.Module):
             groups["sensory"] = list(range(start, start + sensory_dim))
         self.hsmm = HSMM(n_states, n_frames * D + sensory_dim, max_duration, groups=groups,
                          covariance="block", dtype=dtype)
+
+    def config(self) -> dict:
+        """What rebuilds this model's structure, as JSON-able values (:meth:`from_config`).
+
+        The constructor arguments (``dtype`` by name) and the ``censored_only_states`` found by
+        :meth:`fit`; the frame/sensory groups and the block covariance follow from them. The
+        parameters are the buffers (``state_dict()``).
+        """
+        return {"n_states": self.n_states, "n_frames": self.n_frames, "motor_dim": self.motor_dim,
+                "sensory_dim": self.sensory_dim, "max_duration": self.hsmm.max_duration,
+                "dtype": str(self.hsmm.means.dtype).removeprefix("torch."), "velocity": self.velocity,
+                "censored_only_states": list(self.hsmm.censored_only_states)}
+
+    @classmethod
+    def from_config(cls, config: Mapping) -> "SensorimotorHSMM":
+        """A model with the structure of :meth:`config` (parameters at their initial values)."""
+        config = dict(config)
+        censored = config.pop("censored_only_states", [])
+        config["dtype"] = _dtype(config.get("dtype", "float64"))
+        try:
+            model = cls(**config)
+        except TypeError as err:
+            raise ValueError(f"config does not describe a SensorimotorHSMM ({err}); got keys {sorted(config)}") from None
+        model.hsmm.censored_only_states = [int(k) for k in censored]
+        return model
 
     @property
     def n_states(self) -> int:

@@ -207,13 +207,21 @@ def stack_demos(
     *,
     labels: Sequence[str] | None = None,
     dt: float = DEFAULT_DT,
+    length_unit: str = "m",
 ) -> Demos:
     """Pad ragged demonstrations into a validated :class:`Demos` (edge padding with the last row).
+
+    ``length_unit`` ("m", "cm" or "mm") is the unit of the lengths ``x``, ``s`` and ``b`` given
+    (the sensory data are positions, as in the ``.npz`` format of :mod:`torchhsmm.data.npz`); the
+    returned Demos are in metres, so that the library's metre settings (σ of eq. 19) apply.
 
     Shapes:
         x: N tensors (T_n, d); s: N tensors (T_n, ds); A: (N, P, d, d); b: (N, P, d) (constant frames).
         Returns Demos with x: (N, max T_n, d), s: (N, max T_n, ds), lengths: (N,).
     """
+    from .npz import _check_length_unit  # the unit table lives with the file format
+
+    scale = _check_length_unit(length_unit)
     if isinstance(x, torch.Tensor) or isinstance(s, torch.Tensor):
         raise TypeError("x and s must be sequences of (T_n, ·) tensors, one per demo; for padded tensors build Demos")
     if len(x) == 0:
@@ -232,5 +240,8 @@ def stack_demos(
     lengths = torch.tensor([len(xn) for xn in x], dtype=torch.int64)
     Tmax = int(lengths.max())
     demos = Demos(_pad_last(x, Tmax), _pad_last(s, Tmax), lengths, A, b, None if labels is None else list(labels), dt)
-    return validate_demos(demos)
+    validate_demos(demos)
+    if scale != 1.0:
+        demos = demos._replace(x=demos.x * scale, s=demos.s * scale, b=demos.b * scale)
+    return demos
 
