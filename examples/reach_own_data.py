@@ -80,9 +80,10 @@ def main(quick: bool = False, out: Path = Path("reach_own_data"), seed: int = 0,
     out.mkdir(parents=True, exist_ok=True)
     path = skill.save(out / "skill.pt")
     loaded = Skill.load(path)
-    y = loaded.model.demo_observations(demos)[0]  # (T_0, 2·2 + 2): [ξ frame 1, ξ frame 2, s], m
-    same = bool(torch.equal(skill.model.hsmm.log_prob(y), loaded.model.hsmm.log_prob(y)))
-    print(f"saved {path.name} ({path.stat().st_size} bytes); log p(demo 0) after load identical: {same}")
+    log_p = loaded.log_prob(demos)  # (N,) log-likelihood of each demo, nats
+    same = bool(torch.equal(skill.log_prob(demos), log_p))
+    print(f"saved {path.name} ({path.stat().st_size} bytes); log p(demos) after load identical: {same} "
+          f"({log_p.sum() / demos.lengths.sum():.2f} nats per step)")
 
     # 4. a situation not in the data: target at (70, −5) cm facing 30° away from the demos' range
     #    (frames in metres: A (2, 2, 2), b (2, 2); start (2,) m; sensory reading (2,) m)
@@ -122,15 +123,14 @@ def _figure(skill: Skill, demos, run, A_new, b_new, target, path: Path) -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.8), gridspec_kw={"width_ratios": [1, 1, 1.2]})
     # (a) each state's Gaussian in the target frame (frame 2), cm, over the demos seen from it
     means, covs = model.frame_gaussians()  # (K, P, 2) m, (K, P, 2, 2) m²
-    ys = model.demo_observations(demos)
+    ys = skill.observations(demos)  # N tensors (T_n, 6): [ξ frame 1, ξ frame 2, s], m
     for y in ys:
         axes[0].plot(100 * y[:, 2], 100 * y[:, 3], color="0.75", lw=0.6)
     plot.gaussians(axes[0], 100 * means[:, 1], 1e4 * covs[:, 1], colors=colors)
     axes[0].set(title="states in the target frame (±2σ)", xlabel="ξ1 [cm]", ylabel="ξ2 [cm]")
     axes[0].set_aspect("equal", adjustable="datalim")
     # (b) Viterbi state sequence of each demo, with the colour key
-    paths = [model.hsmm.viterbi(y).path for y in ys]
-    plot.state_sequences(axes[1], paths, dt=demos.dt, n_states=model.n_states, colors=colors,
+    plot.state_sequences(axes[1], skill.state_sequences(demos), dt=demos.dt, n_states=model.n_states, colors=colors,
                          names=[f"demo {n}" for n in range(demos.n_demos)])
     axes[1].set_title("state sequences (Viterbi)")
     # (c) the new situation: states mapped to the world by its frames, reproduction, demos in grey

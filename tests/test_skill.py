@@ -88,9 +88,11 @@ def test_round_trip_is_bit_identical(skill, demos, tmp_path, kernel_backend):
         assert torch.equal(getattr(loaded.phase, f), getattr(skill.phase, f)), f
     ys = skill.model.demo_observations(demos)
     for y in ys:
-        assert torch.equal(skill.model.hsmm.log_prob(y), loaded.model.hsmm.log_prob(y))
+        assert torch.equal(skill.hsmm.log_prob(y), loaded.hsmm.log_prob(y))
+    assert torch.equal(skill.log_prob(demos), loaded.log_prob(demos)) and skill.log_prob(demos).shape == (3,)
+    assert all(torch.equal(a, b) for a, b in zip(skill.state_sequences(demos), loaded.state_sequences(demos)))
     # filter steps
-    f1, f2 = Filter(skill.model.hsmm), Filter(loaded.model.hsmm)
+    f1, f2 = Filter(skill.hsmm), Filter(loaded.hsmm)
     for t in range(ys[0].shape[0]):
         a, b = f1.step(ys[0][t]), f2.step(ys[0][t])
         assert torch.equal(a.probs, b.probs) and torch.equal(a.log_increment, b.log_increment)
@@ -134,9 +136,9 @@ def test_float32_model_round_trip(demos, tmp_path):
     d32 = demos._replace(x=demos.x.float(), s=demos.s.float(), A=demos.A.float(), b=demos.b.float())
     skill = Skill.fit(d32, n_states=2, n_restarts=1, max_iter=5, seed=0)
     loaded = Skill.load(skill.save(tmp_path / "f32.pt"))
-    assert loaded.model.hsmm.means.dtype == torch.float32
+    assert loaded.hsmm.means.dtype == torch.float32
     y = skill.model.demo_observations(d32)[0]
-    assert torch.equal(skill.model.hsmm.log_prob(y), loaded.model.hsmm.log_prob(y))
+    assert torch.equal(skill.hsmm.log_prob(y), loaded.hsmm.log_prob(y))
 
 
 def test_unknown_version_and_foreign_files(skill, tmp_path):
@@ -164,7 +166,7 @@ def test_unknown_version_and_foreign_files(skill, tmp_path):
     with pytest.raises(ValueError, match=r"phase field\(s\) \['extra_field'\] unknown"):
         Skill.load(tmp_path / "extra.pt")
     raw = torch.load(path, weights_only=True)
-    raw["model"]["state"].pop("hsmm.means")
+    raw["model"]["state"].pop(next(k for k in raw["model"]["state"] if k.endswith("means")))
     torch.save(raw, tmp_path / "short.pt")
     with pytest.raises(ValueError, match="saved buffers do not fit a SensorimotorHSMM"):
         Skill.load(tmp_path / "short.pt")

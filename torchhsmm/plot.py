@@ -117,7 +117,7 @@ def state_sequences(ax, paths, dt: Optional[float] = None, n_states: Optional[in
     ax.set_xlabel("t [s]" if dt is not None else "step")
     ax.set_xlim(0, max(p[p >= 0].size for p in paths) * scale)
     if key:
-        state_key(ax, n_states, colors, loc="upper center", bbox_to_anchor=(0.5, -0.25), frameon=False)
+        state_key(ax, n_states, colors, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False, ncol=1)
     return ax
 
 

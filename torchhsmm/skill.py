@@ -234,6 +234,27 @@ class Skill:
         skill.fit_result = result
         return skill
 
+    # ------------------------------------------------------------------ the model on data
+
+    @property
+    def hsmm(self) -> HSMM:
+        """The :class:`~torchhsmm.hsmm.HSMM` holding the parameters (the model itself for a plain HSMM)."""
+        return _hsmm(self.model)
+
+    def observations(self, demos) -> list:
+        """The model's observation sequences of a :class:`~torchhsmm.data.Demos` (eq. 1), each (T_n, n)."""
+        if isinstance(self.model, SensorimotorHSMM):
+            return self.model.demo_observations(demos)
+        return [demos.demo(n).x for n in range(demos.n_demos)]
+
+    def log_prob(self, demos) -> Tensor:
+        """log p(demo) of each demonstration under the model (forward pass, censored end). Shape (N,)."""
+        return torch.stack([self.hsmm.log_prob(y) for y in self.observations(demos)])
+
+    def state_sequences(self, demos) -> list:
+        """Each demonstration's most probable state sequence (Viterbi), a list of (T_n,) int tensors."""
+        return [self.hsmm.viterbi(y).path for y in self.observations(demos)]
+
     # ------------------------------------------------------------------ reproduction
 
     @property
@@ -369,7 +390,7 @@ class Skill:
 
     def __repr__(self) -> str:
         m = self.model
-        h = _hsmm(m)
+        h = self.hsmm
         if isinstance(m, SensorimotorHSMM):
             what = (f"SensorimotorHSMM(K={m.n_states}, frames={m.n_frames}, d={m.motor_dim}, "
                     f"sensory={m.sensory_dim}, velocity={m.velocity}, Dmax={h.max_duration})")
