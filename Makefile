@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench paper clean
+.PHONY: run test bench paper docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ test: $(STAMP)
 paper: $(STAMP)
 	$(PY) -m experiments.paper
 
+# API reference from the docstrings (pdoc, the `docs` extra; also in `test`) into docs/ (git-ignored)
+docs: $(STAMP)
+	$(PY) tools/build_docs.py docs
+
 bench: $(STAMP)
 	$(PY) benchmarks/em.py
 	$(PY) benchmarks/policy.py
@@ -32,4 +36,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/sweep.py
 
 clean:
-	rm -rf $(VENV) results benchmarks/results
+	rm -rf $(VENV) results benchmarks/results docs
