@@ -85,7 +85,7 @@ def main(quick: bool = False, out: Path = Path("reach_own_data"), seed: int = 0,
     print(f"saved {path.name} ({path.stat().st_size} bytes); log p(demos) after load identical: {same} "
           f"({log_p.sum() / demos.lengths.sum():.2f} nats per step)")
 
-    # 4. a situation not in the data: target at (70, −5) cm facing 30° away from the demos' range
+    # 4. a situation not in the data: target at (70, −5) cm, its frame turned to 120°, 20° beyond the demos' 140-220°
     #    (frames in metres: A (2, 2, 2), b (2, 2); start (2,) m; sensory reading (2,) m)
     target = torch.tensor([0.70, -0.05], dtype=torch.float64)
     angle = math.radians(180 - 60)
@@ -96,17 +96,24 @@ def main(quick: bool = False, out: Path = Path("reach_own_data"), seed: int = 0,
     n_steps = int(demos.lengths.max())
     run = loaded.reproduce(start, A_new, b_new, s=target, n_steps=n_steps, horizon=50)
     x = run.x[::5]  # (n_steps, 2) m, positions at the 100 Hz planning ticks (controller at 500 Hz)
-    final_cm = 100 * float((x[-1] - target).norm())
+    to_target = 100 * (x - target).norm(dim=-1)  # (n_steps,) cm
+    closest = int(to_target.argmin())
+    final_cm = float(to_target[-1])
     approach = target + R @ torch.tensor([0.12, 0.0], dtype=torch.float64)
     via_cm = 100 * float((x - approach).norm(dim=-1).min())
-    print(f"new situation: final distance to the target {final_cm:.2f} cm; closest pass to the approach point "
-          f"12 cm in front of it {via_cm:.2f} cm; states visited {sorted(set(run.states[:, 0].tolist()))}")
+    # the final distance is reported apart from the closest one: the last state has no end (the
+    # demos stop while holding), so its transition row points back to earlier states and after
+    # its expected duration the plan may step back towards them
+    print(f"new situation (target at 70, -5 cm, outside the demos' 25-55 × 10-40 cm): closest to the target "
+          f"{float(to_target[closest]):.2f} cm at {closest * demos.dt:.2f} s, {final_cm:.2f} cm at the end "
+          f"({(n_steps - 1) * demos.dt:.2f} s); closest pass to the approach point 12 cm in front of it "
+          f"{via_cm:.2f} cm; first planned state per tick {list(dict.fromkeys(run.states[:, 0].tolist()))}")
 
     if plot:
         figure = _figure(loaded, demos, run, A_new, b_new, target, out / "reach.png")
         print(f"figure: {figure}")
     return {"skill_file": str(path), "identical_after_load": same, "final_distance_cm": final_cm,
-            "approach_distance_cm": via_cm}
+            "closest_distance_cm": float(to_target[closest]), "approach_distance_cm": via_cm}
 
 
 def _figure(skill: Skill, demos, run, A_new, b_new, target, path: Path) -> Path:

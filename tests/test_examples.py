@@ -26,6 +26,6 @@ def test_reach_own_data(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert result["identical_after_load"] is True
     assert (tmp_path / "skill.pt").is_file() and (tmp_path / "reach.png").is_file()
-    # the new situation (target outside the demos' range): reached within 3 cm, via the approach point
-    assert result["final_distance_cm"] < 3.0 and result["approach_distance_cm"] < 3.0
+    # the new situation (target outside the demos' range): reached within 2 cm, via the approach point
+    assert result["closest_distance_cm"] < 2.0 and result["approach_distance_cm"] < 3.0
     assert "Skill(SensorimotorHSMM(K=4" in printed and "metres after conversion" in printed
