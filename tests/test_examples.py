@@ -29,3 +29,20 @@ def test_reach_own_data(tmp_path, capsys):
     # the new situation (target outside the demos' range): reached within 2 cm, via the approach point
     assert result["closest_distance_cm"] < 2.0 and result["approach_distance_cm"] < 3.0
     assert "Skill(SensorimotorHSMM(K=4" in printed and "metres after conversion" in printed
+
+
+def test_readme_library_section_runs(tmp_path, monkeypatch, capsys):
+    """The README's library code block is the example with every name defined: it runs as written."""
+    pytest.importorskip("matplotlib")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    text = (REPO / "README.md").read_text()
+    section = text[text.index("## The library"):]
+    code = section[section.index("```python") + len("```python"):]
+    code = code[: code.index("```")]
+    monkeypatch.chdir(tmp_path)  # the block saves reach_skill.pt in the working folder
+    monkeypatch.syspath_prepend(str(REPO))  # for `from examples.reach_own_data import record_demos`
+    exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
+    assert (tmp_path / "reach_skill.pt").is_file()
+    assert "Skill(SensorimotorHSMM(K=6" in capsys.readouterr().out
