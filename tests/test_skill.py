@@ -212,3 +212,14 @@ def test_repr_is_a_summary(skill):
     assert text.startswith("Skill(SensorimotorHSMM(K=3, frames=2, d=2, sensory=2")
     assert "seed 3" in text and "sha256:" in text and "tensor(" not in text
     assert len(text) < 800
+
+
+def test_velocity_skill_round_trip(demos, tmp_path):
+    skill = Skill.fit(demos, n_states=3, velocity=True, n_restarts=1, max_iter=10, seed=1)
+    assert skill.settings.reg_velocity == 0.05 and skill.phase.loc.shape == (3, 2, 5)  # [φ, ξ_P, ξ_V]
+    loaded = Skill.load(skill.save(tmp_path / "v.pt"))
+    assert loaded.model.velocity and torch.equal(loaded.log_prob(demos), skill.log_prob(demos))
+    demo = demos.demo(0)
+    r1 = skill.reproduce(demo.x[0], demo.A, demo.b, s=demo.s[0], n_steps=10, horizon=15)
+    r2 = loaded.reproduce(demo.x[0], demo.A, demo.b, s=demo.s[0], n_steps=10, horizon=15)
+    assert torch.equal(r1.x, r2.x) and torch.equal(r1.targets, r2.targets)
