@@ -111,6 +111,10 @@ def test_bad_inputs_name_the_argument(fitted, data, tmp_path):
         main(["reproduce", str(tmp_path / "nope.pt"), "--situation", str(bad)])
     with pytest.raises(SystemExit):
         main(["fit", str(data)])  # --states is required
+    with pytest.raises(SystemExit, match="n_states must be an int >= 1; got 0 .*flags: --states"):
+        main(["fit", str(data), "--states", "0", "--out", str(tmp_path / "c")])
+    with pytest.raises(SystemExit, match=r"error: .*missing\.npz"):
+        main(["fit", str(tmp_path / "missing.npz"), "--states", "2", "--out", str(tmp_path / "d")])
 
 
 def test_module_entry_point_help():

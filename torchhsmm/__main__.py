@@ -93,7 +93,11 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
         marker = out / RUN_FILE
         if not marker.is_file():
             raise SystemExit(f"error: --out {out} is not empty and holds no run of this command; choose another --out")
-        run = json.loads(marker.read_text())
+        try:
+            run = json.loads(marker.read_text())
+        except ValueError:
+            raise SystemExit(f"error: --out {out}/{RUN_FILE} is not a run record of this command; choose another "
+                             "--out") from None
         if not overwrite:
             raise SystemExit(f"error: --out {out} holds the results of another run ({run.get('command')} of "
                              f"{run.get('input')}, {run.get('created')}); pass --overwrite to replace them or "
@@ -160,14 +164,20 @@ def fit(args) -> dict:
     from .data import load_demos_npz
     from .skill import Skill
 
-    demos = load_demos_npz(args.data)
+    try:
+        demos = load_demos_npz(args.data)
+    except (OSError, ValueError, TypeError) as err:  # the loader's messages name the file and the array
+        raise SystemExit(f"error: {err}") from None
     out = args.out or Path(f"{args.data.stem}_skill")
     _prepare_out(out, args.overwrite)
     t0 = time.time()
-    skill = Skill.fit(demos, args.states, sensory=not args.motor_only, velocity=args.velocity,
-                      max_duration=args.max_duration, reg_motor=args.sigma_motor, reg_sensory=args.sigma_sensory,
-                      reg_velocity=args.sigma_velocity, reg_phase=args.sigma_phase, n_restarts=args.restarts,
-                      init=args.init, select=args.select, seed=args.seed)
+    try:
+        skill = Skill.fit(demos, args.states, sensory=not args.motor_only, velocity=args.velocity,
+                          max_duration=args.max_duration, reg_motor=args.sigma_motor, reg_sensory=args.sigma_sensory,
+                          reg_velocity=args.sigma_velocity, reg_phase=args.sigma_phase, n_restarts=args.restarts,
+                          init=args.init, select=args.select, seed=args.seed)
+    except ValueError as err:  # settings that do not fit the data, e.g. more states than points
+        raise SystemExit(f"error: {err} (flags: --states, --sigma-*, --restarts, --max-duration)") from None
     files = [skill.save(out / "skill.pt").name]
     labels = demos.labels or ["(no label)"] * demos.n_demos
     print(f"{args.data}: {demos.n_demos} demonstrations, {demos.dim}-D motion, {demos.s.shape[-1]} sensory "

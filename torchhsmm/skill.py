@@ -383,7 +383,11 @@ class Skill:
                 phase = PhaseModel(**fields)
             except TypeError as err:
                 raise ValueError(f"path {str(path)!r}: phase model incomplete ({err})") from None
-        settings = None if payload["settings"] is None else FitSettings(**payload["settings"])
+        try:
+            settings = None if payload["settings"] is None else FitSettings(**payload["settings"])
+        except TypeError as err:
+            raise ValueError(f"path {str(path)!r}: fit settings do not match this torchhsmm's FitSettings "
+                             f"({err})") from None
         return cls(model, phase, settings, payload["provenance"])
 
     # ------------------------------------------------------------------ display
