@@ -139,7 +139,7 @@ def test_weakened_prior_tends_to_the_ml_m_step():
     for eps in (1e-2, 1e-4, 1e-6):
         mp = m_step(stats, params, prior=weakened(model, eps))
         errors.append(max(float((a.exp() - b.exp()).abs().max()) if i < 2 else float((a - b).abs().max())
-                          for i, (a, b) in enumerate(zip(mp, ml))))
+                          for i, (a, b) in enumerate(zip(mp, ml)) if a is not None))
     # first order in eps: every 100-fold weakening brings the MAP step 100-fold closer to ML
     assert errors[1] < errors[0] / 50 and errors[2] < errors[1] / 50 and errors[2] < 1e-3, errors
 
@@ -383,14 +383,15 @@ def test_relabel_undoes_a_known_permutation():
     ref = model.params()
     S = 4
     g = torch.Generator().manual_seed(0)
-    samples = Params(*(t.expand(S, *t.shape).clone() for t in ref))
+    samples = Params(*(None if t is None else t.expand(S, *t.shape).clone() for t in ref))
     samples = samples._replace(means=samples.means + 0.05 * torch.randn(samples.means.shape, generator=g, dtype=F64))
     perm = torch.tensor([2, 0, 1])
     shuffled = Params(samples.log_init[:, perm], samples.log_trans[:, perm][:, :, perm], samples.dur_mean[:, perm],
-                      samples.dur_std[:, perm], samples.means[:, perm], samples.scale_tril[:, perm])
+                      samples.dur_std[:, perm], samples.means[:, perm], samples.scale_tril[:, perm],
+                      None if samples.log_end is None else samples.log_end[:, perm])
     back = relabel(shuffled, ref)
     for a, b in zip(back, samples):
-        assert torch.equal(a, b)
+        assert (a is None and b is None) or torch.equal(a, b)
 
 
 def test_sites_round_trip_the_parameters():
@@ -398,7 +399,7 @@ def test_sites_round_trip_the_parameters():
     bh = BayesianHSMM(model, prior)
     again = bh.params_from_sites(bh.sites_from_params(model.params()))
     for a, b in zip(again, model.params()):
-        torch.testing.assert_close(a, b)
+        torch.testing.assert_close(a, b)  # the end event (fixed, not a site) comes back as it was
     with pytest.raises(ValueError, match=r"latent must be a subset of"):
         BayesianHSMM(model, prior, latent=("weights",))
 
@@ -456,7 +457,7 @@ def test_nuts_matches_an_exact_grid_posterior():
     grid = torch.linspace(-1.0, 1.0, 101, dtype=F64)
     m0, m1 = torch.meshgrid(grid - 1.5, grid + 1.5, indexing="ij")
     means = torch.stack([m0, m1], -1).reshape(-1, 2, 1)
-    p = Params(*(t.expand(means.shape[0], *t.shape) for t in model.params()))._replace(means=means)
+    p = Params(*(None if t is None else t.expand(means.shape[0], *t.shape) for t in model.params()))._replace(means=means)
     loglik = sum(HSMMDistribution(p, D).log_prob(x) for x in demos)
     loc, kappa = prior.niw["all"].loc, prior.niw["all"].kappa
     sd = model.scale_tril[:, 0, 0] / kappa.sqrt()

@@ -25,7 +25,7 @@ def test_one_em_iteration_is_m_step_of_e_step():
     manual = m_step(stats, start, reg_var, None, 1.0)
     res = run_em(packed, start, model.max_duration, reg_var, None, 2, 1e-300, g, verbose=False)
     for a, b in zip(manual, res.params):
-        assert torch.equal(a, b)
+        assert (a is None and b is None) or torch.equal(a, b)
     # the history's second value is the log-likelihood of the M-step's parameters
     again = e_step(packed, manual, model.max_duration)
     for r in range(2):

@@ -81,11 +81,13 @@ def test_em_log_likelihood_never_decreases():
 
 
 def test_collapsed_state_is_reseeded_with_a_warning():
-    # time bins cut across the loop of this model, and a state loses its weight (seen here)
+    # time bins cut across the loop of this model, and a state loses its weight (seen here,
+    # without the end event, which takes EM elsewhere)
     demos = sample_demos(left_to_right_model(K=3), n=4)
     with pytest.warns(RuntimeWarning, match=r"lost their weight, as \(restart, state\): \[\(\d, \d\).*re-seeded"):
         res = HSMM(3, 2, 60).fit(demos, n_restarts=3, init="bins", reg=0.0, max_iter=30, tol=1e-10,
-                                 generator=torch.Generator().manual_seed(2), verbose=False)
+                                 generator=torch.Generator().manual_seed(2), verbose=False,
+                                 end=False)  # the EM path seen without an end event
     assert torch.isfinite(res.log_likelihood).all()
 
 

@@ -16,6 +16,15 @@ Two procedures:
   transitions. Unlike the reference library, runs are never merged across demos, the last
   (censored) run of a demo is not counted as a complete duration, and transitions are normalised
   per row.
+
+End event (both procedures, ``Params.log_end``; see :mod:`torchhsmm.messages`). Each state has a
+probability ``p_end[k]`` that the skill ends when a segment of ``k`` ends, instead of switching
+(HTK's exit state). Each demo's recording ends in its last segment: the E-step counts that as one
+end, spread over the states by the last step's marginal ``e_k``; the M-step is exact,
+``p_end[k] = e_k / (e_k + Σ_j n_kj)`` with ``n_kj`` the expected switches, and the transition row
+keeps its normalisation among switches. A state the demos end in and never leave gets
+``p_end = 1``: a reproduction stays there (absorbing) instead of following a transition row the
+data never showed. ``log_end=None`` is the model without an end event.
 """
 
 from __future__ import annotations
@@ -29,17 +38,19 @@ from torch import Tensor
 
 from .duration import duration_moments, gaussian_log_durations
 from .gaussian import emission_log_prob
-from .messages import forward_backward, hmm_forward_backward, hmm_viterbi
+from .messages import forward_backward, hmm_forward_backward, hmm_viterbi, last_marginals
 
 __all__ = ["Params", "FitResult", "PackedDemos", "Stats", "pack_demos", "gaussian_stats", "tikhonov_covariance",
-           "gaussian_m_step", "e_step", "summarise", "m_step", "run_em", "params_from_labels"]
+           "gaussian_m_step", "e_step", "summarise", "m_step", "end_m_step", "run_em", "params_from_labels"]
 
 
 class Params(NamedTuple):
     """HSMM parameters; every field may carry leading (restart) dimensions.
 
-    log_init (..., K); log_trans (..., K, K) (from, to) with a -inf diagonal; dur_mean,
-    dur_std (..., K) in steps; means (..., K, n); scale_tril (..., K, n, n) Cholesky factors.
+    log_init (..., K); log_trans (..., K, K) (from, to) with a -inf diagonal, normalised among
+    switches; dur_mean, dur_std (..., K) in steps; means (..., K, n); scale_tril (..., K, n, n)
+    Cholesky factors; log_end (..., K) log end probabilities (module docstring), or None for a
+    model without an end event.
     """
 
     log_init: Tensor
@@ -48,9 +59,10 @@ class Params(NamedTuple):
     dur_std: Tensor
     means: Tensor
     scale_tril: Tensor
+    log_end: Optional[Tensor] = None
 
     def index(self, idx) -> "Params":
-        return Params(*(p[idx] for p in self))
+        return Params(*(None if p is None else p[idx] for p in self))
 
 
 class FitResult(NamedTuple):
@@ -204,13 +216,39 @@ def _moments_from_runs(durs, cut, default_mean: float, min_std: float, dtype):
     return torch.stack(mean), torch.stack(std)
 
 
+def _last_counts(paths: Sequence[Tensor], K: int, dtype) -> Tensor:
+    """(K,) number of label sequences ending in each state."""
+    last = torch.stack([p[-1] for p in paths])
+    return torch.bincount(last, minlength=K).to(dtype)
+
+
+def _end_log_prob(ends: Tensor, switches: Tensor, fallback: Optional[Tensor]) -> Tensor:
+    """log p_end = log e / (e + n) from end counts e and switch counts n (..., K); where both are
+    zero (a state never visited) the fallback (or log 0.5 when None)."""
+    total = ends + switches
+    value = (ends / total.clamp_min(torch.finfo(ends.dtype).tiny)).log()
+    if fallback is None:
+        fallback = torch.full_like(value, -math.log(2.0))
+    return torch.where(total > 0, value, fallback)
+
+
+def end_m_step(stats: "Stats", prev: Params) -> Optional[Tensor]:
+    """M-step of the end event: ``log p_end = log e / (e + Σ_j n_kj)`` (module docstring), or None
+    for a model without one. A state neither ended in nor left keeps ``prev.log_end``."""
+    if prev.log_end is None or stats.ends is None:
+        return None
+    return _end_log_prob(stats.ends, stats.trans.sum(-1), prev.log_end)
+
+
 def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Optional[Tensor], block_mask,
-                       min_std: float, prior=None) -> Params:
+                       min_std: float, prior=None, end: bool = False) -> Params:
     """Initial parameters of every restart from hard labels (R, M).
 
     Emissions from the labelled points (M-step with one-hot weights: eq. 19 with ``reg_var``, or
     the MAP update of ``prior``, whose mode also fills an empty cluster), durations and
     transitions from the label runs of each demo, with one pseudo-count per off-diagonal entry.
+    With ``end``, end probabilities from the demos' last labels with one pseudo-count per state
+    (so that EM can still move an end to a state the initial labels never end in).
     """
     X, lengths = packed.X, packed.lengths
     dtype = X.dtype
@@ -231,7 +269,7 @@ def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Opt
     splits = torch.cumsum(lengths, 0)[:-1].tolist()
     default_mean = float(lengths.double().mean()) / K
     offdiag = ~torch.eye(K, dtype=torch.bool)
-    log_init, log_trans, dmean, dstd = [], [], [], []
+    log_init, log_trans, dmean, dstd, log_end = [], [], [], [], []
     for r in range(R):
         paths = torch.tensor_split(labels[r], splits)
         durs, cut, trans, first = _duration_and_transition_counts(paths, K, dtype, count_last=False)
@@ -239,10 +277,12 @@ def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Opt
         dmean.append(m)
         dstd.append(s)
         trans = trans + offdiag.to(dtype)
+        if end:
+            log_end.append(_end_log_prob(_last_counts(paths, K, dtype) + 1, trans.sum(-1), None))
         log_trans.append(_row_log_normalise(trans * offdiag, _offdiag_uniform(K, (), dtype)).masked_fill(~offdiag, float("-inf")))
         log_init.append(((first + 1) / (first + 1).sum()).log())
     params = Params(torch.stack(log_init), torch.stack(log_trans), torch.stack(dmean), torch.stack(dstd), means,
-                    scale_tril)
+                    scale_tril, torch.stack(log_end) if end else None)
     return prior.apply_masks(params) if prior is not None else params
 
 
@@ -281,7 +321,8 @@ class Stats(NamedTuple):
     log_likelihood (R,) total log p(demos); weight (R, K) N_k = Σ_t γ_tk; mean (R, K, n) weighted
     means x̄_k; cov (R, K, n, n) weighted covariances S_k / N_k (full, unregularised); init (R, K)
     expected first states; trans (R, K, K) expected switches (from, to); durations (R, K, Dmax)
-    expected segment counts per duration, or None for the HMM procedure.
+    expected segment counts per duration, or None for the HMM procedure; ends (R, K) expected
+    number of demos ending in each state (the last step's marginals), the end event's statistic.
     """
 
     log_likelihood: Tensor
@@ -291,6 +332,7 @@ class Stats(NamedTuple):
     init: Tensor
     trans: Tensor
     durations: Optional[Tensor]
+    ends: Optional[Tensor] = None
 
     def index(self, idx) -> "Stats":
         return Stats(*(None if p is None else p[idx] for p in self))
@@ -300,8 +342,9 @@ def _posterior(packed: PackedDemos, params: Params, max_duration: int, censored:
     log_emit = _padded_emissions(packed, params.means, params.scale_tril)
     log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
     R = params.log_init.shape[0]
+    log_end = None if params.log_end is None else params.log_end[:, None]
     return forward_backward(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
-                            lengths=packed.lengths.expand(R, -1), censored=censored)
+                            lengths=packed.lengths.expand(R, -1), censored=censored, log_end=log_end)
 
 
 def summarise(packed: PackedDemos, post) -> Stats:
@@ -309,8 +352,9 @@ def summarise(packed: PackedDemos, post) -> Stats:
     gamma = post.state_marginals
     Nk, mean, cov = gaussian_stats(packed.X, _flat_weights(packed, gamma))
     durations = getattr(post, "expected_durations", None)
+    ends = last_marginals(gamma, packed.lengths.expand(gamma.shape[:2])).sum(1)
     return Stats(post.log_likelihood.sum(-1), Nk, mean, cov, gamma[:, :, 0, :].sum(1),
-                 post.expected_transitions.sum(1), None if durations is None else durations.sum(1))
+                 post.expected_transitions.sum(1), None if durations is None else durations.sum(1), ends)
 
 
 def e_step(packed: PackedDemos, params: Params, max_duration: int, censored: bool = True) -> Stats:
@@ -327,6 +371,7 @@ def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_m
     (R restarts) supplies what the statistics cannot decide: the transition row of a state that was
     never left and the duration of a state never visited (Tikhonov only; a prior decides those by its
     mode). ``reseed(means, cov, N_k) -> (means, cov)`` may replace collapsed states (Tikhonov only).
+    With ``prev.log_end`` set, the end probabilities are re-estimated too (:func:`end_m_step`).
     """
     if prior is not None:
         if reg_var is not None:
@@ -341,13 +386,13 @@ def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_m
     log_init = (stats.init / stats.init.sum(-1, keepdim=True)).log()
     log_trans = _row_log_normalise(stats.trans, prev.log_trans)
     if stats.durations is None:  # HMM with self-loops: prev carries the (stay-including) matrix
-        return Params(log_init, log_trans, prev.dur_mean, prev.dur_std, means, L)
+        return Params(log_init, log_trans, prev.dur_mean, prev.dur_std, means, L, prev.log_end)
     log_trans = log_trans.masked_fill(torch.eye(K, dtype=torch.bool), float("-inf"))
     dmean, dstd, seg = duration_moments(stats.durations, min_dur_std)
     # a state that was never visited keeps its duration (nothing to learn it from)
     dmean = torch.where(seg > 0, dmean, prev.dur_mean)
     dstd = torch.where(seg > 0, dstd, prev.dur_std)
-    return Params(log_init, log_trans, dmean, dstd, means, L)
+    return Params(log_init, log_trans, dmean, dstd, means, L, end_m_step(stats, prev))
 
 
 def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Optional[Tensor], block_mask, max_iter: int,
@@ -378,7 +423,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
         leave = (1.0 - stay.exp()).log()
         log_A = (params.log_trans + leave.unsqueeze(-1)).clone()
         log_A.diagonal(dim1=-2, dim2=-1).copy_(stay)
-        state = [params.log_init, log_A, params.dur_mean, params.dur_std, params.means, params.scale_tril]
+        state = [params.log_init, log_A, params.dur_mean, params.dur_std, params.means, params.scale_tril, None]
     else:
         state = list(params)
     history: List[List[float]] = [[] for _ in range(R)]
@@ -391,7 +436,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     bar = tqdm(total=max_iter, desc=f"EM ({procedure}, {R} restarts)", disable=not verbose, leave=False)
     lengths_b = lengths.expand(1, -1)
     for it in range(max_iter):
-        cur = Params(*(p[active] for p in state))
+        cur = Params(*(None if p is None else p[active] for p in state))
         if hmm:
             log_emit = _padded_emissions(packed, cur.means, cur.scale_tril)
             post = hmm_forward_backward(cur.log_init[:, None], cur.log_trans[:, None], log_emit,
@@ -436,12 +481,14 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
                 return means, cov
             new = m_step(stats, cur.index(sel), reg_var, block_mask, min_dur_std, reseed=reseed)
         for p, v in zip(state, new):
-            p[rows] = v
+            if p is not None:
+                p[rows] = v
         active = active[sel]
     bar.close()
 
     if hmm:
-        state = _count_from_viterbi(packed, [state[0], state[1], state[4], state[5]], max_duration, min_dur_std)
+        state = _count_from_viterbi(packed, [state[0], state[1], state[4], state[5]], max_duration, min_dur_std,
+                                    end=params.log_end is not None)
     result_params = Params(*state)
     score = final_ll + final_lp
     best = int(score.argmax())
@@ -449,8 +496,10 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
                      final_lp if prior is not None else None)
 
 
-def _count_from_viterbi(packed: PackedDemos, state, max_duration: int, min_std: float):
-    """Second half of "hmm-then-count": durations and transitions from per-demo Viterbi runs."""
+def _count_from_viterbi(packed: PackedDemos, state, max_duration: int, min_std: float, end: bool = False):
+    """Second half of "hmm-then-count": durations, transitions (and with ``end`` the end
+    probabilities: demos ending in a state over those plus the switches out of it) from per-demo
+    Viterbi runs."""
     log_init, log_A, means, L = state
     R, K = log_init.shape
     dtype = means.dtype
@@ -458,12 +507,15 @@ def _count_from_viterbi(packed: PackedDemos, state, max_duration: int, min_std: 
     paths = hmm_viterbi(log_init[:, None], log_A[:, None], log_emit, lengths=packed.lengths.expand(R, -1)).path
     offdiag = ~torch.eye(K, dtype=torch.bool)
     default_mean = float(packed.lengths.double().mean()) / K
-    log_trans, dmean, dstd = [], [], []
+    log_trans, dmean, dstd, log_end = [], [], [], []
     for r in range(R):
         demos = [paths[r, n, : int(packed.lengths[n])] for n in range(paths.shape[1])]
         durs, cut, trans, _ = _duration_and_transition_counts(demos, K, dtype, count_last=False)
+        if end:
+            log_end.append(_end_log_prob(_last_counts(demos, K, dtype), trans.sum(-1), None))
         m, s = _moments_from_runs(durs, cut, default_mean, min_std, dtype)
         dmean.append(m)
         dstd.append(s)
         log_trans.append(_row_log_normalise(trans * offdiag, _offdiag_uniform(K, (), dtype)).masked_fill(~offdiag, float("-inf")))
-    return [log_init, torch.stack(log_trans), torch.stack(dmean), torch.stack(dstd), means, L]
+    return [log_init, torch.stack(log_trans), torch.stack(dmean), torch.stack(dstd), means, L,
+            torch.stack(log_end) if end else None]

@@ -65,7 +65,9 @@ class HSMM(nn.Module):
         dtype: parameter dtype (float64 by default).
 
     Buffers: log_init (K), log_trans (K, K) (from, to) with a -inf diagonal, dur_mean (K),
-    dur_std (K) in steps, means (K, n), scale_tril (K, n, n).
+    dur_std (K) in steps, means (K, n), scale_tril (K, n, n); has_end () bool and log_end (K):
+    whether the model has an end event and its log end probabilities (:mod:`torchhsmm.em`; a
+    new model has none, :meth:`fit` learns one unless ``end=False``).
     """
 
     def __init__(self, n_states: int, n_dims: int, max_duration: int, groups=None, covariance: Optional[str] = None,
@@ -97,15 +99,29 @@ class HSMM(nn.Module):
         self.register_buffer("dur_std", torch.full((K,), max(1.0, max_duration / 8), dtype=dtype))
         self.register_buffer("means", torch.zeros(K, n, dtype=dtype))
         self.register_buffer("scale_tril", torch.eye(n, dtype=dtype).expand(K, n, n).clone())
+        self.register_buffer("has_end", torch.tensor(False))
+        self.register_buffer("log_end", torch.full((K,), float("-inf"), dtype=dtype))
 
     # ------------------------------------------------------------------ parameters
 
     def params(self) -> Params:
-        return Params(self.log_init, self.log_trans, self.dur_mean, self.dur_std, self.means, self.scale_tril)
+        return Params(self.log_init, self.log_trans, self.dur_mean, self.dur_std, self.means, self.scale_tril,
+                      self.end_log_prob)
+
+    @property
+    def end_log_prob(self) -> Optional[Tensor]:
+        """(K,) log end probabilities, or None for a model without an end event."""
+        return self.log_end if bool(self.has_end) else None
 
     def set_params(self, params: Params) -> None:
-        """Copy a (single-restart) :class:`Params` into the buffers."""
+        """Copy a (single-restart) :class:`Params` into the buffers (``log_end=None``: no end event)."""
+        params = Params(*params)
         for name, value in zip(Params._fields, params):
+            if name == "log_end":
+                self.has_end.fill_(value is not None)
+                if value is None:
+                    self.log_end.fill_(float("-inf"))
+                    continue
             buf = getattr(self, name)
             if value.shape != buf.shape:
                 raise ValueError(f"params.{name} has shape {tuple(value.shape)}; expected {tuple(buf.shape)}")
@@ -183,16 +199,20 @@ class HSMM(nn.Module):
         return self.log_init, self.log_trans, self.log_duration(), log_emit, lengths
 
     def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> Tensor:
-        """log p(x) per sequence. Shapes: x (..., T, n), lengths (...,) → (...,)."""
-        return messages.filter_messages(*self._message_args(x, lengths), censored=censored).log_likelihood
+        """log p(x) per sequence, with the end event when the model has one (the recording ends
+        with the skill). Shapes: x (..., T, n), lengths (...,) → (...,)."""
+        return messages.filter_messages(*self._message_args(x, lengths), censored=censored,
+                                        log_end=self.end_log_prob).log_likelihood
 
     def posterior(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> messages.Posterior:
         """State marginals and expected statistics given x (see :func:`messages.forward_backward`)."""
-        return messages.forward_backward(*self._message_args(x, lengths), censored=censored)
+        return messages.forward_backward(*self._message_args(x, lengths), censored=censored,
+                                         log_end=self.end_log_prob)
 
     def viterbi(self, x: Tensor, lengths: Optional[Tensor] = None, censored: bool = True) -> messages.ViterbiResult:
-        """Most probable state path, (..., T) with -1 at padding."""
-        return messages.viterbi(*self._message_args(x, lengths), censored=censored)
+        """Most probable state path, (..., T) with -1 at padding (the last segment carries the
+        end probability of its state when the model has an end event)."""
+        return messages.viterbi(*self._message_args(x, lengths), censored=censored, log_end=self.end_log_prob)
 
     @torch.no_grad()
     def sample(self, T: int, generator: Optional[torch.Generator] = None, n: Optional[int] = None):
@@ -200,7 +220,8 @@ class HSMM(nn.Module):
 
         Returns (states (T,), x (T, n)), or with ``n`` given a batch (n, T) and (n, T, n_dims).
         A state whose transition row is all zero (the last state of a left-to-right model) keeps
-        the process until T.
+        the process until T. With an end event, a segment of ``k`` ends the skill with probability
+        ``p_end[k]``: the process then stays in ``k`` until T (the end state is absorbing).
         """
         if isinstance(T, bool) or not isinstance(T, int) or T < 1:
             raise ValueError(f"T must be a positive int; got {T!r}")
@@ -210,6 +231,7 @@ class HSMM(nn.Module):
         dtype = self.means.dtype
         dur_p = self.log_duration().exp()
         trans_p = self.log_trans.exp()
+        end_p = self.log_end.exp() if bool(self.has_end) else None
         states = torch.empty(n, T, dtype=torch.long)
         for i in range(n):
             t = 0
@@ -218,6 +240,9 @@ class HSMM(nn.Module):
                 d = int(torch.multinomial(dur_p[k], 1, generator=generator)) + 1
                 if trans_p[k].sum() == 0:
                     d = T - t  # a state without outgoing transitions (end of a left-to-right model) absorbs
+                elif end_p is not None and t + d < T and float(end_p[k]) > 0 and (
+                        float(end_p[k]) >= 1 or float(torch.rand((), generator=generator, dtype=dtype)) < float(end_p[k])):
+                    d = T - t  # the skill ends after this segment: its state absorbs
                 states[i, t:t + d] = k
                 t += d
                 if t < T:
@@ -279,7 +304,8 @@ class HSMM(nn.Module):
     def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
             max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
             procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None) -> FitResult:
+            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None,
+            end: bool = True) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
 
         Args:
@@ -307,6 +333,10 @@ class HSMM(nn.Module):
                 all-demo fit of the winning initialisation. Costs about ``folds − 1`` more fits.
             folds: with ``select="heldout"``: None for leave-one-demo-out, or an int k for k
                 contiguous folds over the demos.
+            end: learn an end event (:mod:`torchhsmm.em`): each recording ends with the skill, so
+                a state the demos end in and never leave becomes absorbing for reproduction.
+                ``end=False`` gives the model without it (``has_end`` False). With ``prior`` the
+                end probabilities take their ML update (a flat Beta(1, 1) prior, no log-prior term).
 
         Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the selected one.
         Afterwards ``censored_only_states`` lists the states seen only censored (e.g. a waiting
@@ -323,6 +353,8 @@ class HSMM(nn.Module):
             raise ValueError(f"init must be one of {INIT_METHODS}; got {init!r}")
         if procedure not in PROCEDURES:
             raise ValueError(f"procedure must be one of {PROCEDURES}; got {procedure!r}")
+        if not isinstance(end, bool):
+            raise TypeError(f"end must be a bool; got {type(end).__name__}")
         if select not in SELECT_METHODS:
             raise ValueError(f"select must be one of {SELECT_METHODS}; got {select!r}")
         fold_sets = demo_folds(len(demos), folds) if select == "heldout" else None
@@ -350,14 +382,15 @@ class HSMM(nn.Module):
             raise ValueError(f"demos hold {packed.X.shape[0]} points in all; need at least n_states = {self.n_states}")
         labels = initial_labels(init, packed.X, packed.lengths.tolist(), self.n_states, n_restarts, generator)
         start = params_from_labels(packed, labels, self.n_states, reg_var, self.block_mask(), min_duration_std,
-                                   prior=prior)
+                                   prior=prior, end=end)
         result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
                         procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose,
                         prior=prior)
         if fold_sets is not None:
             scores = heldout_log_likelihood(demos, labels, self.n_states, self.max_duration, reg_var, self.block_mask(),
                                             fold_sets, max_iter, tol, generator, procedure=procedure,
-                                            min_duration_std=min_duration_std, censored=censored, prior=prior)
+                                            min_duration_std=min_duration_std, censored=censored, prior=prior,
+                                            end=end)
             result = result._replace(best=int(scores.total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))
         self.censored_only_states: List[int] = []

@@ -8,6 +8,13 @@ Generative semantics (every function here follows them exactly):
 * ``censored=True``: the last segment is cut by the end of the data and contributes
   ``log Σ_{d ≥ ℓ} p_k(d)`` for its observed length ``ℓ``. ``censored=False``: it ends exactly at
   the last step.
+* ``log_end`` (..., K), optional: an explicit end event (HTK-style exit). When a segment of ``k``
+  ends, the skill ends with probability ``p_end[k]`` instead of switching, so every switch
+  ``k → j`` carries ``(1 − p_end[k]) trans[k, j]`` and the last segment of the data (the one the
+  recording ends in) carries ``p_end[k]``. ``log_end=None`` is the model without an end event
+  (bit-for-bit the numbers of the functions without the argument). The end event is folded into
+  what the kernels see (:func:`fold_end`): ``log(1 − p_end)`` into the transition rows, ``p_end``
+  into the end weights of the last table, so the kernels are unchanged.
 
 The recursions run over a residual-time "shift register" ``(k, r)``: state ``k`` with ``r`` steps
 left including the current one (column ``r-1``). Per step this costs O(K·Dmax + K²) and is
@@ -25,7 +32,7 @@ dropped, as in any scaled forward pass. Viterbi works in log space.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
@@ -42,6 +49,9 @@ __all__ = [
     "viterbi",
     "log_likelihood",
     "check_inputs",
+    "check_end",
+    "fold_end",
+    "last_marginals",
     "emit_step",
     "propagate",
     "HMMPosterior",
@@ -156,6 +166,32 @@ def check_inputs(log_init, log_trans, log_dur, log_emit, lengths=None, validate=
     return batch, lengths
 
 
+def check_end(log_end, K: int):
+    """Validate an optional end term ``log_end`` (..., K) of log end probabilities (≤ 0, no NaN)."""
+    if log_end is None:
+        return None
+    if not isinstance(log_end, Tensor) or not log_end.is_floating_point():
+        raise TypeError(f"log_end must be None or a floating-point torch.Tensor; got {type(log_end).__name__}"
+                        + (f" of dtype {log_end.dtype}" if isinstance(log_end, Tensor) else ""))
+    if log_end.ndim < 1 or log_end.shape[-1] != K:
+        raise ValueError(f"log_end has shape {tuple(log_end.shape)}; expected (..., {K}) for K = {K} states")
+    if torch.isnan(log_end).any() or (log_end > 0).any():
+        raise ValueError("log_end must hold log-probabilities (<= 0, no NaN); got values such as "
+                         f"{log_end[torch.isnan(log_end) | (log_end > 0)].flatten()[:3].tolist()}")
+    return log_end
+
+
+def fold_end(log_trans: Tensor, log_end: Optional[Tensor]) -> Tensor:
+    """Transitions with the end event folded in: ``log trans[k, j] + log(1 − p_end[k])``.
+
+    Shapes: log_trans (..., K, K), log_end (..., K) or None (then log_trans is returned as is).
+    A state with ``p_end = 1`` gets an all ``-inf`` row: it never switches.
+    """
+    if log_end is None:
+        return log_trans
+    return log_trans + torch.log1p(-log_end.exp()).unsqueeze(-1)
+
+
 def _out_dtype(*tensors):
     out = tensors[0].dtype
     for x in tensors[1:]:
@@ -167,6 +203,17 @@ def _upcast(*tensors):
     """The inputs in :func:`~torchhsmm.kernels.work_dtype` (float64 for lower precisions)."""
     work = kernels.work_dtype(*(x.dtype for x in tensors))
     return [x.to(work) for x in tensors]
+
+
+def _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end):
+    """Check the end term and fold it into the transitions (rows validated before folding).
+
+    Returns (log_trans to give the kernels, validate still to do, log_end or None)."""
+    log_end = check_end(log_end, log_init.shape[-1])
+    if log_end is None:
+        return log_trans, validate, None
+    check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    return fold_end(log_trans, log_end), False, log_end
 
 
 def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
@@ -181,16 +228,27 @@ def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
     return batch, lengths, init, trans, dur, log_emit
 
 
-def _end_weights(alpha_last, censored):
-    """End condition on the last live table: all residual times (censored) or r = 1 only."""
+def _end_weights(alpha_last, censored, end=None):
+    """End condition on the last live table: all residual times (censored) or r = 1 only, times
+    the end probability ``end`` (..., K) of the state when the model has an end event."""
     if censored:
-        return torch.ones_like(alpha_last)
-    end = torch.zeros_like(alpha_last)
-    end[..., 0] = 1.0
-    return end
+        weights = torch.ones_like(alpha_last)
+    else:
+        weights = torch.zeros_like(alpha_last)
+        weights[..., 0] = 1.0
+    if end is not None:
+        weights = weights * end.unsqueeze(-1)
+    return weights
 
 
-def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+def _prepare_end(log_end, batch, K, work):
+    """p_end (batch..., K) in the working dtype, or None."""
+    if log_end is None:
+        return None
+    return log_end.to(work).exp().expand(*batch, K)
+
+
+def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False, log_end=None):
     """HSMM forward messages: filtered state probabilities and the log-likelihood (paper eq. 10, 14).
 
     Shapes:
@@ -201,14 +259,21 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
 
     With ``censored=False`` the log-likelihood includes the requirement that the last segment ends
     at the last step; the filtered probabilities (which only look at the past) do not depend on it.
+    With ``log_end`` (..., K) the end event of the module docstring: the filtered probabilities
+    are then those of a skill that has not ended yet, and the log-likelihood includes the end in
+    the last segment's state.
     """
+    log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
     batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
     fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
     log_c, last = fw.log_c, fw.last
     ll = log_c.sum(-1)
-    if not censored:
+    if log_end is not None:
+        end = _prepare_end(log_end, batch, init.shape[-1], init.dtype)
+        ll = ll + (last * _end_weights(last, censored, end)).sum((-2, -1)).log()
+    elif not censored:
         ll = ll + last[..., 0].sum(-1).log()
     filtered = fw.probs
     if lengths is not None:
@@ -217,7 +282,8 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     return FilterResult(ll.to(dtype), filtered.to(dtype), log_c.to(dtype))
 
 
-def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False,
+                     log_end=None):
     """Explicit-duration forward-backward: posteriors and expected sufficient statistics.
 
     Implements the HSMM forward recursion (paper eq. 14) with the matching backward pass in
@@ -231,28 +297,47 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
         expected_transitions (..., K, K), expected_durations (..., K, Dmax).
 
     A sequence whose likelihood is zero (log_likelihood = -inf) gets all-zero posteriors.
+    With ``log_end`` (..., K) (the end event of the module docstring) the expected switches are
+    those of the folded model, and the expected number of ends in state k is the last live step's
+    marginal (:func:`last_marginals`).
 
     The outputs carry no autograd graph: they are themselves the gradients of log p(y)
     (∂/∂log_emit, ∂/∂log_trans, ∂/∂log_dur); differentiate
     ``filter_messages(...).log_likelihood`` to get them, or to train through the likelihood.
     """
     with torch.no_grad():
-        return _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate)
+        log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
+        return _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
 
 
-def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
+def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end=None):
+    """forward_backward with the end already folded into log_trans (``log_end`` gives the end weights)."""
     batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
-    return Posterior(*(x.to(dtype) for x in _posterior(init, trans, dur, log_emit, lengths, censored)))
+    end = _prepare_end(log_end, batch, init.shape[-1], init.dtype)
+    return Posterior(*(x.to(dtype) for x in _posterior(init, trans, dur, log_emit, lengths, censored, end)))
 
 
-def _posterior(init, trans, dur, log_emit, lengths, censored):
-    """forward_backward on prepared probabilities (full batch shape), any (K, K) transitions."""
+def last_marginals(state_marginals: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+    """Each sequence's marginal at its last live step, ``p(z_{L-1} = k | y)``: the expected end counts.
+
+    Shapes: state_marginals (..., T, K); lengths (...,) or None → (..., K).
+    """
+    if lengths is None:
+        return state_marginals[..., -1, :]
+    idx = (lengths.to(state_marginals.device) - 1).clamp_min(0)[..., None, None]
+    idx = idx.expand(*state_marginals.shape[:-2], 1, state_marginals.shape[-1])
+    return state_marginals.gather(-2, idx).squeeze(-2)
+
+
+def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None):
+    """forward_backward on prepared probabilities (full batch shape), any (K, K) transitions;
+    ``end_prob`` (..., K) the end probabilities (the end event already folded into ``trans``)."""
     T, K = log_emit.shape[-2:]
     fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
     last = fw.last
-    end = _end_weights(last, censored)
+    end = _end_weights(last, censored, end_prob)
     z_end = (last * end).sum((-2, -1))
     ok = z_end > 0
     beta_end = end / torch.where(ok, z_end, torch.ones_like(z_end))[..., None, None]
@@ -281,7 +366,7 @@ def _posterior(init, trans, dur, log_emit, lengths, censored):
     )
 
 
-def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False, log_end=None):
     """Most probable state path of an explicit-duration HSMM (max-product in log space).
 
     Runs over an *elapsed*-time table ``(k, e)`` with continuation ``S(e+1)/S(e)`` and exit hazard
@@ -291,8 +376,10 @@ def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True,
     Shapes:
         as :func:`forward_backward`. Returns :class:`ViterbiResult` with path (..., T) int64
         (``-1`` at padded steps) and log_prob (...,) = ``log p(path, y)``; with ``censored=True``
-        the last segment contributes its survival probability ``Σ_{d ≥ ℓ} p_k(d)``.
+        the last segment contributes its survival probability ``Σ_{d ≥ ℓ} p_k(d)``. With ``log_end``
+        (..., K) switches carry ``log(1 − p_end)`` and the last segment ``log p_end`` of its state.
     """
+    log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
     batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)
     log_init, log_trans, log_dur, log_emit = _upcast(log_init, log_trans, log_dur, log_emit)
@@ -313,6 +400,8 @@ def viterbi(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True,
     delta, prev_k, prev_e = kernels.viterbi_pass(log_start, log_trans, log_exit, log_cont, log_emit, lengths)
 
     final = delta if censored else delta + log_exit
+    if log_end is not None:
+        final = final + log_end.to(final.dtype).unsqueeze(-1)
     log_prob, idx = final.flatten(-2).max(-1)
     cur_k, cur_e = idx // D, idx % D  # e stored 0-based
     last = (lengths - 1) if lengths is not None else torch.full(batch, T - 1, dtype=torch.long, device=device)
@@ -345,10 +434,14 @@ class _LogLikelihood(torch.autograd.Function):
     """log p(y) whose backward is the E-step: one forward-backward, no stored graph."""
 
     @staticmethod
-    def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate):
-        post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate)
+    def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end):
+        # log_trans has the end folded in (autograd carries log(1 − p_end) back to log_end);
+        # log_end here is the last segment's end factor, whose gradient is the last marginal
+        post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
         ctx.shapes = (log_init.shape, log_trans.shape, log_dur.shape, log_emit.shape)
         ctx.dtypes = (log_init.dtype, log_trans.dtype, log_dur.dtype, log_emit.dtype)
+        ctx.end = None if log_end is None else (log_end.shape, log_end.dtype)
+        ctx.lengths = lengths
         ctx.save_for_backward(post.state_marginals, post.expected_transitions, post.expected_durations)
         return post.log_likelihood
 
@@ -356,6 +449,10 @@ class _LogLikelihood(torch.autograd.Function):
     def backward(ctx, grad_ll):
         gamma, xi, dur = ctx.saved_tensors
         s_init, s_trans, s_dur, s_emit = ctx.shapes
+        g_end = None
+        if ctx.end is not None and ctx.needs_input_grad[7]:
+            lengths = None if ctx.lengths is None else torch.as_tensor(ctx.lengths).expand(gamma.shape[:-2])
+            g_end = _sum_to(grad_ll[..., None] * last_marginals(gamma, lengths), ctx.end[0]).to(ctx.end[1])
         g = grad_ll[..., None]
         g2 = grad_ll[..., None, None]
         grads = (
@@ -365,10 +462,11 @@ class _LogLikelihood(torch.autograd.Function):
             _sum_to(g2 * gamma, s_emit) if ctx.needs_input_grad[3] else None,
         )
         grads = [None if gr is None else gr.to(dt) for gr, dt in zip(grads, ctx.dtypes)]
-        return (*grads, None, None, None)
+        return (*grads, None, None, None, g_end)
 
 
-def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False):
+def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False,
+                   log_end=None):
     """Differentiable ``log p(y)`` of an explicit-duration HSMM at the cost of one forward-backward.
 
     log p(y) = log Σ_paths Π (initial, transition, duration and emission factors) is multilinear
@@ -381,10 +479,15 @@ def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censore
     differentiable by unrolling and stores every step's graph). The gradient holds for
     unnormalised parameters too; it is first order only (no double backward).
 
+    With ``log_end`` (..., K) the end event (module docstring) is part of the likelihood and its
+    gradient: the last step's marginal through the end factor, minus the expected switches
+    weighted by ``p_end / (1 − p_end)`` through the folded transitions.
+
     Shapes: as :func:`forward_backward`; returns (...,). A sequence with ``p(y) = 0`` gives
     ``-inf`` and a zero gradient.
     """
-    return _LogLikelihood.apply(log_init, log_trans, log_dur, log_emit, lengths, censored, validate)
+    log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
+    return _LogLikelihood.apply(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
 
 
 # ------------------------------------------------------------------ plain HMM (baseline procedure)

@@ -7,6 +7,14 @@ The per-step recursions are those of :mod:`torchhsmm.kernels`: with the compiled
 prediction runs the exact recursion (``kernels.predict_steps``) on the table cut to the horizon;
 in pure torch it solves the renewal equation a block of steps at a time (Filter._predict_blocked),
 whose few large operations beat a hundred small ones.
+
+End event. For a model with one (``HSMM.has_end``), the filter and the prediction follow the
+reproduction semantics: when a segment of ``k`` ends, with probability ``p_end[k]`` the skill has
+ended and stays in ``k`` for ever (absorbing, survival only), otherwise it switches along the
+transition row. This runs on the same kernels with a table of ``K + E`` rows: each of the ``E``
+states with ``p_end > 0`` gets an "ended" copy (one-step segments that re-enter themselves, same
+emissions), entered with probability ``p_end[k]``; the switches carry ``1 − p_end[k]``. A state's
+probability is the sum over its two rows. Models without an end event keep the plain table.
 """
 
 from __future__ import annotations
@@ -79,6 +87,12 @@ class Filter:
             self._init = self._log_init.exp()
             self._trans = model.log_trans.detach().exp().contiguous()
             self._dur = model.log_duration().detach().exp().contiguous()
+            self._ended: Optional[Tensor] = None  # states with an "ended" copy (module docstring)
+            log_end = getattr(model, "end_log_prob", None)
+            if log_end is not None and bool((log_end > float("-inf")).any()):
+                self._init, self._trans, self._dur, self._ended = _with_ended_copies(
+                    self._init, self._trans, self._dur, log_end.detach().exp())
+            self._rows = self._trans.shape[0]  # rows of the table: K, or K + E with ended copies
             # survival S(j) = Σ_{d ≥ j} p(d), j = 1..D, for the state marginals of a prediction
             self._surv = self._dur.flip(-1).cumsum(-1).flip(-1)
             self._trans_t = self._trans.T.contiguous()
@@ -151,7 +165,8 @@ class Filter:
             le = self._zeros
         else:
             le = self.log_emission(y, self.dims)
-        self.table, self._mass, inc = kernels.filter_step(self.table, self._init, self._trans, self._dur, le)
+        self.table, mass, inc = kernels.filter_step(self.table, self._init, self._trans, self._dur, self._lift(le))
+        self._mass = self._fold(mass)
         log_inc = torch.tensor(inc, dtype=self.dtype)
         self.t += 1
         if y is not None:
@@ -197,10 +212,24 @@ class Filter:
         about 100 µs for K = 8, H = 100); in pure torch: the blocked renewal solve, whose few large
         operations beat H small steps of Python.
         """
+        log_factor = self._lift(log_factor)
         if kernels.uses_cpp(self.table, log_factor):
             table, dur = self._prediction_tables(horizon)
-            return kernels.predict_steps(table, self._trans, dur, log_factor, horizon)
-        return self._predict_blocked(log_factor, horizon)
+            return self._fold(kernels.predict_steps(table, self._trans, dur, log_factor, horizon))
+        return self._fold(self._predict_blocked(log_factor, horizon))
+
+    def _lift(self, log_factor: Tensor) -> Tensor:
+        """(K,) per-state log-factors → one per table row (the ended copies share their state's)."""
+        if self._ended is None:
+            return log_factor
+        return torch.cat([log_factor, log_factor.index_select(0, self._ended)])
+
+    def _fold(self, probs: Tensor) -> Tensor:
+        """(..., K + E) row probabilities → (..., K) state probabilities (running + ended)."""
+        if self._ended is None:
+            return probs
+        K = self.n_states
+        return probs[..., :K].index_add(-1, self._ended, probs[..., K:])
 
     def _prediction_tables(self, horizon: int):
         """The current table and the duration table cut to the horizon (the latter cached)."""
@@ -248,7 +277,7 @@ class Filter:
         if constants is not None:
             self._constants.move_to_end(key)
             return constants
-        K = self.n_states
+        K = self._rows
         powers = ((log_factor - (log_factor[ref] + drift)).unsqueeze(-1) * blk.exponents).exp()
         g = powers[:, 1:]
         kern = F.pad(blk.dur * g, (0, 1))  # (K, B + 1): p(d) g^d for d = 1..B, then a zero slot
@@ -270,7 +299,7 @@ class Filter:
         """
         index = self._gather_indices.get((name, blk.size, n))
         if index is None:
-            K, L = self.n_states, blk.size + 1
+            K, L = self._rows, blk.size + 1
             k = torch.arange(K)
             if name == "system":
                 lag = blk.lag_end[:n, :n].view(n, 1, n, 1)
@@ -345,7 +374,7 @@ class Filter:
         probabilities (K, n); if ``more`` (then n = B), the renormalised table (K, R − B + 1) after
         the block (else None); and the unnormalised totals of both, whose range shows whether the
         block kept its precision."""
-        K = self.n_states
+        K = self._rows
         powers, system, toeplitz, g_rev = self._block_constants(blk, log_factor, ref, drift, n)
         pending = (table[:, :n] * powers[:, :n]).T.reshape(n * K, 1)  # segments of the table ending at h
         ends = torch.linalg.solve_triangular(system, pending, upper=False, unitriangular=True)
@@ -374,4 +403,21 @@ class Filter:
 
     def _predict_stepwise(self, factor: Tensor, H: int) -> Tensor:
         """The plain reference of the prediction: H steps of the filter recursion on the full table."""
-        return kernels.predict_steps(self.table, self._trans, self._dur, factor.log(), H)
+        return self._fold(kernels.predict_steps(self.table, self._trans, self._dur, self._lift(factor.log()), H))
+
+
+def _with_ended_copies(init: Tensor, trans: Tensor, dur: Tensor, end: Tensor):
+    """Tables of the absorbing end (module docstring): init (K + E,), trans (K + E, K + E),
+    dur (K + E, D) from init (K,), trans (K, K), dur (K, D) and end probabilities (K,); returns them
+    and the (E,) states with an ended copy."""
+    K, D = dur.shape
+    ended = (end > 0).nonzero().flatten()
+    E = ended.numel()
+    rows = torch.arange(E)
+    big = trans.new_zeros(K + E, K + E)
+    big[:K, :K] = trans * (1 - end).unsqueeze(-1)
+    big[ended, K + rows] = end[ended]
+    big[K + rows, K + rows] = 1.0  # an ended copy re-enters itself after each one-step segment
+    one_step = dur.new_zeros(E, D)
+    one_step[:, 0] = 1.0
+    return (torch.cat([init, init.new_zeros(E)]), big.contiguous(), torch.cat([dur, one_step]).contiguous(), ended)

@@ -77,15 +77,17 @@ def _predictive_log_prob(params: Params, demos: Sequence[Tensor], max_duration: 
     log_emit = _padded_emissions(packed, params.means, params.scale_tril)  # (R, N, T, K)
     log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
     R = params.log_init.shape[0]
+    log_end = None if params.log_end is None else params.log_end[:, None]
     out = messages.filter_messages(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
-                                   lengths=packed.lengths.expand(R, -1), censored=censored)
+                                   lengths=packed.lengths.expand(R, -1), censored=censored, log_end=log_end)
     return out.log_likelihood
 
 
 def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: int, max_duration: int,
                            reg_var: Tensor, block_mask: Optional[Tensor], folds: List[List[int]], max_iter: int,
                            tol: float, generator: torch.Generator, procedure: str = "hsmm",
-                           min_duration_std: float = 1.0, censored: bool = True, prior=None) -> HeldoutScores:
+                           min_duration_std: float = 1.0, censored: bool = True, prior=None,
+                           end: bool = False) -> HeldoutScores:
     """Score every restart's initialisation by held-out predictive log-likelihood (module docstring).
 
     Args:
@@ -94,7 +96,7 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
             order), as :func:`torchhsmm.init.initial_labels` returns them.
         folds: held-out demo indices per fold (:func:`demo_folds`).
         other arguments: as in :func:`torchhsmm.em.run_em` (``prior``: MAP-EM in the folds too,
-            ``reg_var`` then None).
+            ``reg_var`` then None); ``end``: the fold fits learn the end event too (``HSMM.fit``).
 
     EM's RuntimeWarnings inside the fold fits (a re-seeded state) concern those auxiliary fits,
     not the model returned, and are not re-issued.
@@ -114,7 +116,7 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             start = params_from_labels(packed, fold_labels, n_states, reg_var, block_mask, min_duration_std,
-                                       prior=prior)
+                                       prior=prior, end=end)
             fitted = run_em(packed, start, max_duration, reg_var, block_mask, max_iter, tol, generator,
                             procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=False,
                             prior=prior)

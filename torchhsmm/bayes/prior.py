@@ -46,7 +46,7 @@ import torch
 from torch import Tensor
 
 from ..duration import duration_moments
-from ..em import Params, Stats
+from ..em import Params, Stats, end_m_step
 
 __all__ = ["NIW", "HSMMPrior", "model_blocks", "weak_prior", "prior_from_sigmas", "tikhonov_prior",
            "inverse_wishart_log_prob"]
@@ -298,7 +298,8 @@ class HSMMPrior:
         log_init = _dirichlet_map(stats.init, self.init_concentration, self.init_mask)
         log_trans = _dirichlet_map(stats.trans, self.trans_concentration, self.trans_mask)
         dmean, dstd = self.duration_map(stats.durations)
-        return Params(log_init, log_trans, dmean, dstd, means, L)
+        # the end event (if any): its ML update, i.e. the mode under a flat Beta(1, 1) prior
+        return Params(log_init, log_trans, dmean, dstd, means, L, end_m_step(stats, prev))
 
     # ------------------------------------------------------------------ density
 

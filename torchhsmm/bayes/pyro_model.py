@@ -112,7 +112,7 @@ class HSMMDistribution(TorchDistribution):
         batch = log_emit.shape[:-2]
         lengths = None if self.lengths is None else self.lengths.expand(batch)
         return messages.log_likelihood(p.log_init, p.log_trans, self.log_duration(), log_emit, lengths=lengths,
-                                       censored=self.censored)
+                                       censored=self.censored, log_end=p.log_end)
 
     @torch.no_grad()
     def sample(self, sample_shape=torch.Size()) -> Tensor:
@@ -121,9 +121,8 @@ class HSMMDistribution(TorchDistribution):
         if self.duration is None:
             raise ValueError("sample needs duration (the number of steps T); build with duration=T")
         shape = torch.Size(sample_shape) + self.batch_shape
-        p = Params(*(t.expand(*self.batch_shape, *t.shape[t.ndim - base:]) for t, base in
-                     zip(self.params, (1, 2, 1, 1, 2, 3))))
-        flat = Params(*(t.reshape(-1, *t.shape[len(self.batch_shape):]) for t in p))
+        p = _expand_params(self.params, self.batch_shape)
+        flat = Params(*(None if t is None else t.reshape(-1, *t.shape[len(self.batch_shape):]) for t in p))
         n_batch = flat.log_init.shape[0]
         n_draw = int(torch.Size(sample_shape).numel())
         out = torch.empty(n_draw, n_batch, self.duration, self.n_dims, dtype=p.means.dtype)
@@ -135,10 +134,15 @@ class HSMMDistribution(TorchDistribution):
 
     def expand(self, batch_shape, _instance=None):
         batch_shape = torch.Size(batch_shape)
-        p = Params(*(t.expand(*batch_shape, *t.shape[t.ndim - base:]) for t, base in
-                     zip(self.params, (1, 2, 1, 1, 2, 3))))
+        p = _expand_params(self.params, batch_shape)
         lengths = None if self.lengths is None else self.lengths.expand(batch_shape)
         return HSMMDistribution(p, self.max_duration, lengths, self.censored, self.duration, validate_args=False)
+
+
+def _expand_params(p: Params, batch_shape) -> Params:
+    """Every field of ``p`` expanded to ``batch_shape`` (an absent end event stays None)."""
+    return Params(*(None if t is None else t.expand(*batch_shape, *t.shape[t.ndim - base:])
+                    for t, base in zip(p, (1, 2, 1, 1, 2, 3, 1))))
 
 
 def _contiguous(dims: Sequence[int]) -> bool:
@@ -174,7 +178,7 @@ class BayesianHSMM:
         if bad:
             raise ValueError(f"latent must be a subset of {LATENT}; got {bad}")
         self.prior, self.latent, self.censored = prior, set(latent), censored
-        self.fixed = Params(*(t.detach().clone() for t in self.hsmm.params()))
+        self.fixed = Params(*(None if t is None else t.detach().clone() for t in self.hsmm.params()))
         self.K, self.n, self.D = self.hsmm.n_states, self.hsmm.n_dims, self.hsmm.max_duration
 
     # ------------------------------------------------------------------ the generative model
@@ -267,8 +271,10 @@ class BayesianHSMM:
             tril[..., idx[:, None], idx[None, :]] = L if contiguous else L @ L.mT
         if not contiguous:
             tril = torch.linalg.cholesky(tril)
+        # the model's end event (if any) is not a latent site: it stays at its fitted value
+        log_end = None if self.fixed.log_end is None else self.fixed.log_end.expand(*batch, K)
         return Params(log_init.expand(*batch, K), log_trans.expand(*batch, K, K), dmean.expand(*batch, K),
-                      dstd.expand(*batch, K), means, tril)
+                      dstd.expand(*batch, K), means, tril, log_end)
 
     # ------------------------------------------------------------------ sites <-> parameters
 
@@ -374,7 +380,8 @@ def relabel(samples: Params, reference: Params) -> Params:
     P = torch.stack(perms)  # (S, K): new state k is old state P[s, k]
     ar = torch.arange(S)[:, None]
     return Params(samples.log_init[ar, P], samples.log_trans[ar[:, :, None], P[:, :, None], P[:, None, :]],
-                  samples.dur_mean[ar, P], samples.dur_std[ar, P], samples.means[ar, P], samples.scale_tril[ar, P])
+                  samples.dur_mean[ar, P], samples.dur_std[ar, P], samples.means[ar, P], samples.scale_tril[ar, P],
+                  None if samples.log_end is None else samples.log_end[ar, P])
 
 
 def as_models(model, samples: Params) -> list:
@@ -394,7 +401,7 @@ def posterior_state_marginals(samples: Params, max_duration: int, x: Tensor, cen
     """p(z_t = k | x) averaged over posterior samples: x (T, n) → (T, K); one batched forward-backward."""
     d = HSMMDistribution(samples, max_duration, censored=censored)
     post = messages.forward_backward(samples.log_init, samples.log_trans, d.log_duration(), d.log_emissions(x),
-                                     censored=censored)
+                                     censored=censored, log_end=samples.log_end)
     return post.state_marginals.mean(0)
 
 
