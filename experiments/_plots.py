@@ -26,7 +26,8 @@ def ellipse(ax, mean, cov, color, alpha=0.3, n_std=1.0):
 
 def structure_graph(ax, structure, title: str = "", colors=None):
     """Draw a :class:`torchhsmm.structure.Structure` as Fig. 14: nodes = visited states, arrows =
-    transitions with p ≥ the structure's threshold (width ∝ p, labelled with p)."""
+    transitions with p ≥ the structure's threshold (width ∝ p, labelled with p); end states
+    (``structure.end_states``) get a second ring."""
     from matplotlib.patches import Circle, FancyArrowPatch
 
     pos = structure.layout()
@@ -43,6 +44,8 @@ def structure_graph(ax, structure, title: str = "", colors=None):
     for k, (x, y) in pos.items():
         color = colors[k % len(colors)] if colors is not None else "C0"
         ax.add_patch(Circle((x, y), r, color=color, alpha=0.85, zorder=3))
+        if k in getattr(structure, "end_states", ()):
+            ax.add_patch(Circle((x, y), 1.3 * r, fill=False, ec=color, lw=1.2, zorder=3))
         ax.text(x, y, str(k), ha="center", va="center", fontsize=9, color="white", zorder=4)
     if pos:
         xs = [p[0] for p in pos.values()]

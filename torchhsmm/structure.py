@@ -148,7 +148,9 @@ class Structure:
     (:func:`duration_modes`). loops: the loops the demos walk (:func:`loops_of` on
     used_transitions). routes: the distinct routes (module docstring) and the demos taking each.
     dur_mean, dur_std: (K,) the model's durations, in steps. transitions: (K, K) the model's
-    transition probabilities (from, to).
+    transition probabilities (from, to). end_states: visited states whose end probability
+    (:mod:`torchhsmm.em`) is ≥ ``end_threshold``: where the skill ends (the plan stays there);
+    empty for a model without an end event. end_prob: (K,) the model's end probabilities, or None.
     """
 
     n_states: int
@@ -167,6 +169,9 @@ class Structure:
     transitions: Tensor
     threshold: float = 0.05
     demo_routes: List[Tuple[Token, ...]] = field(default_factory=list)
+    end_states: List[int] = field(default_factory=list)
+    end_prob: Optional[Tensor] = None
+    end_threshold: float = 0.5
 
     @property
     def n_demos(self) -> int:
@@ -187,6 +192,9 @@ class Structure:
         edges = ", ".join(f"{i}→{j} ({p:.2f})" for i, j, p in self.edges)
         lines.append(f"  transitions with p ≥ {self.threshold:g}: {edges or 'none'}")
         lines.append("  loops: " + (", ".join("(" + " ".join(map(str, loop)) + ")" for loop in self.loops) or "none"))
+        if self.end_prob is not None:
+            ends = ", ".join(f"{k} ({float(self.end_prob[k]):.2f})" for k in self.end_states)
+            lines.append(f"  end states (p_end ≥ {self.end_threshold:g}): {ends or 'none'}")
         for route, demos in self.routes:
             lines.append(f"  route {format_route(route)}: demo(s) {demos}")
         per_demo = {n: s for n, s in self.branches.items() if s}
@@ -201,7 +209,8 @@ class Structure:
 
         States are placed left to right by their depth in the condensed graph (a loop is one
         node of it); a loop's states sit on a circle in the order they are walked, the other
-        states of one depth are stacked vertically. Returns state → (x, y).
+        states of one depth are stacked vertically. Returns state → (x, y); end states
+        (:attr:`end_states`) are placed like the others, callers mark them (e.g. a double ring).
         """
         used = self.used_states
         if not used:
@@ -326,8 +335,12 @@ def analyse(model, demos: Sequence[Tensor], threshold: float = 0.05, spread: flo
     grouped: Dict[Tuple[Token, ...], List[int]] = {}
     for n, route in enumerate(demo_routes):
         grouped.setdefault(route, []).append(n)
+    log_end = getattr(model, "end_log_prob", None)
+    end_prob = None if log_end is None else log_end.detach().exp().clone()
+    end_states = [] if end_prob is None else [k for k in visited if float(end_prob[k]) >= 0.5]
     return Structure(K, edges, used, sequences, run_lengths, visits, branches, broad, bimodal, loops,
-                     list(grouped.items()), mean.clone(), std.clone(), trans.detach().clone(), threshold, demo_routes)
+                     list(grouped.items()), mean.clone(), std.clone(), trans.detach().clone(), threshold, demo_routes,
+                     end_states, end_prob)
 
 
 @dataclass
