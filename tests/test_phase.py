@@ -142,13 +142,22 @@ SLOPE = torch.tensor([[[0.4, 0.1], [-0.3, 0.2]], [[0.0, -0.5], [0.25, 0.6]]], dt
 
 
 def linear_demos(lengths):
-    """Demos alternating states 0, 1, ... with ξ exactly linear in φ inside each segment."""
+    """Demos alternating states 0, 1, ... with ξ exactly linear in φ inside each segment: φ =
+    linspace(−1, 1, ℓ) in complete segments, and in each demo's last (cut) segment the clock of
+    its state's mean complete length ℓ̄, −1 + 2τ/(ℓ̄ − 1) held at 1 (what fit_phase assumes)."""
+    complete = {}
+    for segs in lengths:
+        for i, ell in enumerate(segs[:-1]):
+            complete.setdefault(i % 2, []).append(ell)
     ys, paths = [], []
     for segs in lengths:
         parts, path = [], []
         for i, ell in enumerate(segs):
             k = i % 2
             phi = torch.linspace(-1, 1, ell, dtype=F64)
+            if i == len(segs) - 1:
+                mean = sum(complete[k]) / len(complete[k])
+                phi = (-1 + 2 * torch.arange(ell, dtype=F64) / (mean - 1)).clamp(max=1.0)
             xi = INTERCEPT[k] + SLOPE[k] * phi[:, None, None]  # (ℓ, P, d)
             s = torch.full((ell, 1), 10.0 * k, dtype=F64)
             parts.append(torch.cat([xi.flatten(-2), s], -1))
@@ -166,6 +175,10 @@ def test_fit_phase_recovers_a_line_in_phi():
     reg = 1e-3
     phase = fit_phase(model, ys, reg=reg, reg_phase=0.0)
     assert phase.loc.shape == (3, 2, 3) and phase.cov.shape == (3, 2, 3, 3)
+    # the clock: mean complete run lengths (each demo's last run left out); state 2 is never visited
+    torch.testing.assert_close(phase.durations, torch.stack([torch.tensor((20 + 30 + 22) / 3, dtype=F64),
+                                                             torch.tensor((25 + 27) / 2, dtype=F64),
+                                                             model.hsmm.dur_mean[2]]))
     torch.testing.assert_close(phase.counts, torch.tensor([20 + 18 + 30 + 22 + 31, 25 + 15 + 27, 0], dtype=F64))
     phi = torch.linspace(-1, 1, 9, dtype=F64)
     for k in (0, 1):
@@ -181,6 +194,9 @@ def test_fit_phase_regularised_phi_shrinks_the_slope_by_the_ridge_factor():
     reg_phase = 0.2
     phase = fit_phase(model, ys, reg=1e-3, reg_phase=reg_phase)
     phi_all, z = torch.cat([relative_time(p) for p in paths]), torch.cat(paths)
+    # each demo's last run is on the clock of its state's complete runs (20 + 30 and 25 steps)
+    phi_all[20 + 25:63] = (-1 + 2 * torch.arange(18, dtype=F64) / 24).clamp(max=1.0)
+    phi_all[63 + 30:] = (-1 + 2 * torch.arange(15, dtype=F64) / 24).clamp(max=1.0)
     for k in (0, 1):
         var = phi_all[z == k].var(unbiased=False)
         slope = phase.cov[k, :, 1:, 0] / phase.cov[k, :, :1, 0]

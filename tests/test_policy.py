@@ -117,7 +117,7 @@ def test_replan_is_the_composition_of_its_documented_steps(fitted):
     """Filter (eq. 14) → predict (eq. 13) → argmax → φ → GMR (eq. 3-4) → frames (eq. 5-8) → LQT (eq. 15-17)."""
     data, model, phase = fitted
     demo = data.demos.demo(1)
-    policy = ReplanningPolicy(model, phase, horizon=60)
+    policy = ReplanningPolicy(model, phase, horizon=100)  # long enough to see the next state
     reference_filter = Filter(model.hsmm, predict_dims=model.sensory_dims)
     solver = LQTSolver(policy.system.A, policy.system.B, 1e-3, block_size=1)
     x, v = demo.x[0].clone(), torch.zeros(2, dtype=F64)
@@ -133,12 +133,12 @@ def test_replan_is_the_composition_of_its_documented_steps(fitted):
         plan = policy.replan(x, v, hand, A, b, validate=tick % 2 == 0)
         y = model.observations(x[None], hand[None], A, b)[0]
         filtered = reference_filter.step(y).probs
-        probs = reference_filter.predict(60)
+        probs = reference_filter.predict(100)
         states = probs.argmax(-1)
         now = int(filtered.argmax())
         elapsed = elapsed + 1 if now == current else 0
         current = now
-        phi = phase_schedule(states, model.hsmm.dur_mean, elapsed + 1 if int(states[0]) == now else None)
+        phi = phase_schedule(states, phase.durations, elapsed + 1 if int(states[0]) == now else None)
         world = frame_gaussians_to_world(*gmr(phase, states, phi), A, b)
         gains = solver.solve(world.loc, world.precision)
         torch.testing.assert_close(plan.filtered, filtered, rtol=0, atol=1e-12)
@@ -283,3 +283,82 @@ def test_bad_input_errors_name_the_argument(fitted):
         filt.predict(0)
     with pytest.raises(ValueError, match=r"mode must be one of .*; got 'sensory'"):
         filt.predict(10, mode="sensory")
+
+
+def _clock_case():
+    """A 3-state chain whose sensory reading names the state (the filter follows the Viterbi runs
+    exactly), with HSMM duration means twice the demonstrated runs (what censored EM does to
+    states the demos end in), and state 2 an end state; four demos with runs 40 / 50 / hold 60 ± 2."""
+    m = SensorimotorHSMM(3, 2, 2, 1, 300)
+    h = m.hsmm
+    inf = float("-inf")
+    h.log_init.copy_(torch.tensor([0.0, inf, inf], dtype=F64))
+    h.log_trans.copy_(torch.tensor([[inf, 0.0, inf], [inf, inf, 0.0], [0.0, inf, inf]], dtype=F64))
+    h.dur_mean.copy_(torch.tensor([80.0, 100.0, 120.0], dtype=F64))
+    h.dur_std.copy_(torch.tensor([8.0, 10.0, 12.0], dtype=F64))
+    means = torch.zeros(3, 5, dtype=F64)
+    means[:, 4] = torch.tensor([0.0, 10.0, 20.0], dtype=F64)
+    h.means.copy_(means)
+    h.scale_tril.copy_(torch.diag(torch.tensor([1.0] * 4 + [0.5], dtype=F64)).expand(3, 5, 5))
+    h.set_params(h.params()._replace(log_end=torch.tensor([0.0, 0.0, 1.0], dtype=F64).log()))
+    A = torch.eye(2, dtype=F64).expand(2, 2, 2).clone()
+    b = torch.tensor([[0.0, 0.0], [0.5, 0.2]], dtype=F64)
+    demos, ys, runs = [], [], []
+    for n, (l0, l1, l2) in enumerate([(40, 50, 60), (42, 48, 62), (38, 52, 58), (41, 51, 61)]):
+        z = torch.cat([torch.full((l,), k) for k, l in enumerate((l0, l1, l2))])
+        T = z.shape[0]
+        x = torch.stack([torch.linspace(0, 0.4, T, dtype=F64), torch.linspace(0, 0.1, T, dtype=F64)], -1)
+        s = (10.0 * z).to(F64).unsqueeze(-1)
+        demos.append((x, s))
+        ys.append(m.observations(x, s, A, b))
+        runs.append((l0, l1, l2))
+    return m, A, b, demos, ys, runs
+
+
+def _crossings(policy, demos, A, b):
+    """Per demo and run: the tick at which φ of the current state reaches 1, minus the run's last
+    tick (extrapolated along φ's line when the run ends first; None when φ does not move)."""
+    out = []
+    for x, s in demos:
+        policy.reset()
+        phis, current = [], []
+        for t in range(x.shape[0]):
+            plan = policy.replan(x[t], torch.zeros(2, dtype=F64), s[t], A, b)
+            phis.append(float(plan.phi[0]))
+            current.append(policy.current)
+        path = torch.tensor(current)
+        start, rows = 0, []
+        for k in range(3):
+            length = int((path == k).sum())
+            end = start + length - 1
+            hit = [t for t in range(start, end + 1) if current[t] == k and phis[t] >= 1 - 1e-12]
+            if hit:
+                rows.append((length, hit[0] - end))
+            else:  # the run ends first: where φ's line (its last step) would reach 1
+                rate = phis[end] - phis[end - 1]
+                rows.append((length, (1 - phis[end]) / rate if rate > 0 else None))
+            start += length
+        out.append(rows)
+    return out
+
+
+def test_phi_crosses_one_where_the_demos_runs_end():
+    model, A, b, demos, ys, runs = _clock_case()
+    for y, r in zip(ys, runs):  # the sensory reading fixes the segmentation
+        assert torch.equal(model.hsmm.viterbi(y).path, torch.cat([torch.full((l,), k) for k, l in enumerate(r)]))
+    phase = fit_phase(model, ys)
+    torch.testing.assert_close(phase.durations, torch.tensor([40.25, 50.25, 60.25], dtype=F64))
+    policy = ReplanningPolicy(model, phase, horizon=40, mode="transitions", observe="sensory")
+    for rows in _crossings(policy, demos, A, b):
+        for length, offset in rows:
+            assert offset is not None and abs(offset) <= 0.1 * length, rows
+    # the HSMM's duration means (twice the runs) would leave φ near 0 where the runs end
+    old = ReplanningPolicy(model, phase._replace(durations=None), horizon=40, mode="transitions", observe="sensory")
+    assert all(offset > 0.5 * length for rows in _crossings(old, demos, A, b) for length, offset in rows)
+    # in the end state φ stays at 1 after its run length: the target is held, not extrapolated
+    policy.reset()
+    x, s = demos[0]
+    for t in range(x.shape[0]):
+        plan = policy.replan(x[t], torch.zeros(2, dtype=F64), s[t], A, b)
+    assert policy.current == 2 and (plan.states == 2).all() and (plan.phi == 1).all()
+    assert float(plan.phi.max()) <= 1.0

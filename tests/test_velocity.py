@@ -105,11 +105,13 @@ def test_common_rigid_transform_moves_the_velocity_reproduction_rigidly(fitted, 
     moved.hsmm.means[:, sens] = moved.hsmm.means[:, sens] @ R.mT + t
     moved.hsmm.scale_tril.copy_(torch.linalg.cholesky(cov))
     v0 = torch.tensor([0.05, -0.02], dtype=F64)
-    ticks = 100
+    ticks = 300
+    # the hand moves as in the demo (held at its start, the model learned to wait: an end state)
+    hand = lambda time: demo.s[min(int(round(time / 0.01)), demo.s.shape[0] - 1)]  # noqa: E731
     ref = rollout(ReplanningPolicy(model, phase, observe=observe), PointMass(demo.x[0], v0), ticks,
-                  lambda _: demo.s[0], lambda _: (demo.A, demo.b))
+                  hand, lambda _: (demo.A, demo.b))
     out = rollout(ReplanningPolicy(moved, phase, observe=observe), PointMass(R @ demo.x[0] + t, R @ v0), ticks,
-                  lambda _: R @ demo.s[0] + t, lambda _: (R @ demo.A, demo.b @ R.mT + t))
+                  lambda time: R @ hand(time) + t, lambda _: (R @ demo.A, demo.b @ R.mT + t))
     assert torch.equal(out.states, ref.states)
     torch.testing.assert_close(out.filtered, ref.filtered, rtol=0, atol=1e-9)
     torch.testing.assert_close(out.x, ref.x @ R.mT + t, rtol=0, atol=1e-9)

@@ -19,19 +19,22 @@ from torch import Tensor
 
 from .gaussian import condition
 
-__all__ = ["PhaseModel", "relative_time", "fit_phase", "gmr", "static_targets", "phase_schedule"]
+__all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "gmr", "static_targets", "phase_schedule"]
 
 
 class PhaseModel(NamedTuple):
     """Per state and frame, the joint Gaussian of [φ, ξ⁽ʲ⁾] (eq. 2).
 
     loc (K, P, 1 + D) with φ first; cov (K, P, 1 + D, 1 + D); counts (K,) data points per state;
-    D = the model's ``frame_dim`` (d, or 2d = [position, velocity]).
+    D = the model's ``frame_dim`` (d, or 2d = [position, velocity]); durations (K,) the run length
+    ℓ̄_k in steps over which φ went from −1 to 1 in the fit (:func:`fit_phase`), which the policy's
+    φ schedule uses at run time (None in phase models built elsewhere: the HSMM's duration means).
     """
 
     loc: Tensor
     cov: Tensor
     counts: Tensor
+    durations: Optional[Tensor] = None
 
 
 def relative_time(path: Tensor) -> Tensor:
@@ -64,15 +67,26 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
 
     A state that no Viterbi path visits keeps its spatial Gaussian with φ uncorrelated
     (φ ~ uniform on [−1, 1]: mean 0, variance 1/3).
+
+    Run lengths (``PhaseModel.durations``, the clock of the policy). A demo's last run is cut by
+    the end of the recording (a hold at the end of a demo is not a short state, and lasts as long
+    as the recording goes on): ℓ̄_k is the mean length of the complete runs of k, i.e. every run but
+    each demo's last. Inside a complete run φ = linspace(−1, 1, ℓ); inside a demo's last run φ
+    follows the run-time clock, ``−1 + 2τ/(ℓ̄_k − 1)`` held at 1 once τ passes ℓ̄_k − 1, so that a
+    hold after the motion sits at φ = 1 (where the policy holds φ) instead of stretching the
+    motion, and a motion cut by the recording does not reach 1. A state seen only in last runs
+    (where demos end) gets the mean of those runs as ℓ̄_k; a state never visited the HSMM's
+    duration mean.
     """
     if not ys:
         raise ValueError("ys is empty; expected the observation sequences of the demonstrations")
     K, P, d = model.n_states, model.n_frames, getattr(model, "frame_dim", model.motor_dim)
     dtype = model.hsmm.means.dtype
-    phis, motor, states = [], [], []
-    for i, y in enumerate(ys):
-        path = model.hsmm.viterbi(y).path
-        phis.append(relative_time(path).to(dtype))
+    motor, states = [], []
+    paths = [model.hsmm.viterbi(y).path for y in ys]
+    durations = run_durations(paths, model.hsmm.dur_mean.detach().to(dtype))
+    phis = [_clock_phase(path, durations).to(dtype) for path in paths]
+    for y, path in zip(ys, paths):
         motor.append(y[:, : P * d].to(dtype))
         states.append(path)
     phi, xi, z = torch.cat(phis), torch.cat(motor).view(-1, P, d), torch.cat(states)
@@ -96,7 +110,48 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
         diff = (data - mu).permute(1, 0, 2)  # (P, n_k, 1 + d)
         loc[k] = mu
         cov[k] = diff.transpose(-1, -2) @ diff / sel.sum() + torch.diag(reg_diag)
-    return PhaseModel(loc, cov, counts)
+    return PhaseModel(loc, cov, counts, durations)
+
+
+def _runs(path: Tensor):
+    change = torch.ones(path.shape[0], dtype=torch.bool)
+    change[1:] = path[1:] != path[:-1]
+    starts = change.nonzero().flatten()
+    lengths = torch.diff(torch.cat([starts, torch.tensor([path.shape[0]])]))
+    return path[starts].tolist(), starts.tolist(), lengths.tolist()
+
+
+def run_durations(paths: Sequence[Tensor], fallback: Tensor) -> Tensor:
+    """ℓ̄_k (K,): mean length of the complete Viterbi runs of each state (each path's last run is
+    cut by the end of its recording and left out); a state seen only in last runs gets their
+    mean, a state never visited ``fallback[k]`` (:func:`fit_phase`). Shapes: paths, each (T_n,)."""
+    K = fallback.shape[0]
+    complete = [[] for _ in range(K)]
+    cut = [[] for _ in range(K)]
+    for path in paths:
+        states, _, lengths = _runs(path)
+        for i, (k, length) in enumerate(zip(states, lengths)):
+            (complete if i + 1 < len(states) else cut)[k].append(float(length))
+    out = fallback.clone()
+    for k in range(K):
+        values = complete[k] or cut[k]
+        if values:
+            out[k] = sum(values) / len(values)
+    return out
+
+
+def _clock_phase(path: Tensor, durations: Tensor) -> Tensor:
+    """φ along one Viterbi path (:func:`fit_phase`): linspace in complete runs; in the last (cut)
+    run the run-time clock ``−1 + 2τ/(ℓ̄ − 1)`` of its state, held at 1 past ℓ̄ (a hold) and short
+    of 1 when the recording stops earlier (a cut motion)."""
+    phi = relative_time(path)
+    states, starts, lengths = _runs(path)
+    k, start, length = states[-1], starts[-1], lengths[-1]
+    ell = float(durations[k])
+    if ell > 1:
+        tau = torch.arange(length, dtype=torch.float64)
+        phi[start:] = (-1 + 2 * tau / (ell - 1)).clamp(max=1.0)
+    return phi
 
 
 def gmr(phase: PhaseModel, states: Tensor, phi: Tensor):

@@ -66,7 +66,10 @@ class ReplanningPolicy:
     Args:
         model: the fitted sensorimotor (or motor-only) model.
         phase: a :class:`~torchhsmm.phase.PhaseModel` for relative-time GMR, or None for one
-            static target per state (the variant of Fig. 13).
+            static target per state (the variant of Fig. 13). φ runs over the phase model's run
+            lengths (``PhaseModel.durations``, those φ was fitted on), is clamped to [−1, 1] and
+            held at 1 past a state's run length (and so in an end state, which the plan keeps):
+            the GMR target is held at φ = 1, never extrapolated.
         dt: seconds per HSMM step = replanning period.
         horizon: T of the plan, in steps.
         mode: "sensory-constant" (eq. 13), "transitions" (eq. 12) or "time-only" (no sensing).
@@ -102,7 +105,11 @@ class ReplanningPolicy:
         self.filter = Filter(model.hsmm, dims=dims, predict_dims=predict_dims)
         self.system = double_integrator(d, dt, dtype=self.dtype)
         self.solver = LQTSolver(self.system.A, self.system.B, control_weight)
-        self.expected = model.hsmm.dur_mean.detach().clone()
+        # φ's clock: the run lengths fit_phase put φ on (PhaseModel.durations), not the HSMM's
+        # duration means, which censored EM makes long for states the demos end in
+        durations = None if phase is None else getattr(phase, "durations", None)
+        source = model.hsmm.dur_mean if durations is None else durations
+        self.expected = source.detach().to(model.hsmm.means.dtype).clone()
         if phase is not None:
             K, P = model.n_states, model.n_frames
             if tuple(phase.loc.shape) != (K, P, 1 + D) or tuple(phase.cov.shape) != (K, P, 1 + D, 1 + D):
