@@ -60,11 +60,12 @@ QUICK = dict(levels=[0.225, 0.025], variants=[5], n_inits=3, max_iter=25)
 
 
 def _params_to_json(p: Params) -> Dict[str, list]:
-    return {name: value.tolist() for name, value in zip(Params._fields, p)}
+    return {name: value.tolist() for name, value in zip(Params._fields, p) if value is not None}
 
 
 def params_from_json(d: Dict[str, list]) -> Params:
-    return Params(*(torch.tensor(d[name], dtype=torch.float64) for name in Params._fields))
+    # a model without an end event (or a cell cached before there was one) has no "log_end"
+    return Params(*(torch.tensor(d[name], dtype=torch.float64) if name in d else None for name in Params._fields))
 
 
 def structure_cell(s: dict) -> dict:

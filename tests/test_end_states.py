@@ -339,3 +339,39 @@ def test_structure_reports_end_states():
     model.set_params(model.params()._replace(log_end=None))
     s = analyse(model, demos)
     assert s.end_states == [] and s.end_prob is None and "end states" not in s.describe()
+
+
+def test_float32_end_event_agrees_with_float64():
+    params = random_params(3, 3, 6, seed=9)
+    *base, log_end = params
+    ref = forward_backward(*base, log_end=log_end)
+    low = forward_backward(*(p.float() for p in base), log_end=log_end.float())
+    assert low.log_likelihood.dtype == torch.float32
+    torch.testing.assert_close(low.log_likelihood.double(), ref.log_likelihood, rtol=0, atol=1e-4)
+    torch.testing.assert_close(low.state_marginals.double(), ref.state_marginals, rtol=0, atol=1e-5)
+    assert torch.equal(viterbi(*(p.float() for p in base), log_end=log_end.float()).path,
+                       viterbi(*base, log_end=log_end).path)
+
+
+def test_fitted_end_survives_state_dict_and_end_false_opts_out():
+    demos = chain_demos(3)
+    model = HSMM(4, 2, 100)
+    model.fit(demos, n_restarts=2, reg=0.05, verbose=False)
+    assert bool(model.has_end) and "has_end" in model.state_dict() and "log_end" in model.state_dict()
+    other = HSMM(4, 2, 100)
+    assert not bool(other.has_end) and other.end_log_prob is None
+    other.load_state_dict(model.state_dict())
+    assert torch.equal(other.end_log_prob, model.end_log_prob)
+    x = demos[0]
+    assert torch.equal(other.log_prob(x), model.log_prob(x))
+    # the end enters log_prob: the same parameters without it give another number
+    plain = HSMM(4, 2, 100)
+    plain.set_params(model.params()._replace(log_end=None))
+    assert not torch.equal(plain.log_prob(x), model.log_prob(x))
+    off = HSMM(4, 2, 100)
+    off.fit(demos, n_restarts=2, reg=0.05, verbose=False, end=False)
+    assert not bool(off.has_end) and off.params().log_end is None
+    # the fold of log(1 − p_end) into the transitions keeps a -inf diagonal and -inf rows for p_end = 1
+    folded = fold_end(model.log_trans, torch.tensor([0.0, -1.0, -2.0, -3.0], dtype=F64))
+    assert (folded[0] == float("-inf")).all() and (folded.diagonal() == float("-inf")).all()
+    assert isinstance(Params(*model.params()).index(slice(None)), Params)
