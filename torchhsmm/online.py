@@ -15,6 +15,9 @@ transition row. This runs on the same kernels with a table of ``K + E`` rows: ea
 states with ``p_end > 0`` gets an "ended" copy (one-step segments that re-enter themselves, same
 emissions), entered with probability ``p_end[k]``; the switches carry ``1 − p_end[k]``. A state's
 probability is the sum over its two rows. Models without an end event keep the plain table.
+(Offline, :func:`~torchhsmm.messages.filter_messages` with ``log_end`` scores a recording that
+ends with the skill, and its filtered probabilities are those of a skill not ended yet; the online
+numbers of a model with an end event are those of the absorbing end, which reproduction needs.)
 """
 
 from __future__ import annotations
