@@ -225,6 +225,15 @@ def test_filter_and_prediction_match_the_absorbing_enumeration():
     assert long[-1, 1] < 1e-6 and long[-1, 0] > 0.05 and long[-1, 2] > 0.05
 
 
+def test_small_end_probabilities_are_dropped_at_run_time():
+    model = _small_model()
+    model.set_params(model.params()._replace(log_end=torch.tensor([0.01, 0.0, 1.0], dtype=F64).log()))
+    assert Filter(model)._ended.tolist() == [2]  # 0.01 < MIN_END: state 0 gets no absorbing copy
+    assert Filter(model, min_end=0.0)._ended.tolist() == [0, 2]
+    with pytest.raises(ValueError, match=r"min_end must be a probability in \[0, 1\]; got 2"):
+        Filter(model, min_end=2)
+
+
 def test_filter_without_end_is_unchanged():
     model = _small_model()
     model.set_params(model.params()._replace(log_end=None))

@@ -15,6 +15,8 @@ transition row. This runs on the same kernels with a table of ``K + E`` rows: ea
 states with ``p_end > 0`` gets an "ended" copy (one-step segments that re-enter themselves, same
 emissions), entered with probability ``p_end[k]``; the switches carry ``1 − p_end[k]``. A state's
 probability is the sum over its two rows. Models without an end event keep the plain table.
+End probabilities below ``min_end`` (default :data:`MIN_END`) are taken as 0 here (see
+:class:`Filter`).
 (Offline, :func:`~torchhsmm.messages.filter_messages` with ``log_end`` scores a recording that
 ends with the skill, and its filtered probabilities are those of a skill not ended yet; the online
 numbers of a model with an end event are those of the absorbing end, which reproduction needs.)
@@ -33,9 +35,10 @@ from torch import Tensor
 from . import kernels
 from .kernels import emit_step
 
-__all__ = ["Filter", "FilterStep", "PREDICT_MODES"]
+__all__ = ["Filter", "FilterStep", "PREDICT_MODES", "MIN_END"]
 
 PREDICT_MODES = ("sensory-constant", "transitions")
+MIN_END = 0.05  # run-time floor of the end probabilities (Filter, min_end)
 PREDICT_BLOCK = 34  # steps per block of the renewal prediction (3 blocks for a 100-step horizon)
 _CONSTANTS_KEPT = 32  # per-factor block constants kept (least recently used dropped), ~0.6 MB each at K = 8
 
@@ -79,9 +82,18 @@ class Filter:
         predict_dims: dimensions whose emissions drive "sensory-constant" prediction (eq. 13),
             e.g. the sensory block; default: the model's "sensory" group if it has one, else
             ``dims``.
+        min_end: for a model with an end event, end probabilities below this are taken as 0 at
+            run time (module docstring). EM's soft counts give states that no demo ends in end
+            probabilities like 1e-15; an ended (absorbing) copy never decays, so with a constant
+            sensory reading whose density favours such a state by a few nats per step, that
+            crumb takes over the filter after a dozen steps (seen on the shoe task and the pbdlib
+            test_HMR demos: the reproduction jumped back to the first state of a demo).
     """
 
-    def __init__(self, model, dims: Optional[Sequence[int]] = None, predict_dims: Optional[Sequence[int]] = None):
+    def __init__(self, model, dims: Optional[Sequence[int]] = None, predict_dims: Optional[Sequence[int]] = None,
+                 min_end: float = MIN_END):
+        if isinstance(min_end, bool) or not isinstance(min_end, (int, float)) or not 0 <= min_end <= 1:
+            raise ValueError(f"min_end must be a probability in [0, 1]; got {min_end!r}")
         with torch.no_grad():
             self.n_states = model.n_states
             self.max_duration = model.max_duration
@@ -92,9 +104,14 @@ class Filter:
             self._dur = model.log_duration().detach().exp().contiguous()
             self._ended: Optional[Tensor] = None  # states with an "ended" copy (module docstring)
             log_end = getattr(model, "end_log_prob", None)
-            if log_end is not None and bool((log_end > float("-inf")).any()):
-                self._init, self._trans, self._dur, self._ended = _with_ended_copies(
-                    self._init, self._trans, self._dur, log_end.detach().exp())
+            if log_end is not None:
+                # below min_end the end is taken as 0 (class docstring): an ended copy never decays,
+                # so a crumb of mass there is revived by a constant reading's accumulated evidence
+                end = log_end.detach().exp()
+                end = torch.where(end >= min_end, end, torch.zeros_like(end))
+                if bool((end > 0).any()):
+                    self._init, self._trans, self._dur, self._ended = _with_ended_copies(
+                        self._init, self._trans, self._dur, end)
             self._rows = self._trans.shape[0]  # rows of the table: K, or K + E with ended copies
             # survival S(j) = Σ_{d ≥ j} p(d), j = 1..D, for the state marginals of a prediction
             self._surv = self._dur.flip(-1).cumsum(-1).flip(-1)
