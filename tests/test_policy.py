@@ -347,7 +347,10 @@ def test_phi_crosses_one_where_the_demos_runs_end():
     for y, r in zip(ys, runs):  # the sensory reading fixes the segmentation
         assert torch.equal(model.hsmm.viterbi(y).path, torch.cat([torch.full((l,), k) for k, l in enumerate(r)]))
     phase = fit_phase(model, ys)
-    torch.testing.assert_close(phase.durations, torch.tensor([40.25, 50.25, 60.25], dtype=F64))
+    # complete runs: their means; the end state's runs: their motion without the last few steps
+    # within HOLD_FRACTION of the final position (the ramp has no hold; 5 % of it reads as one)
+    torch.testing.assert_close(phase.durations[:2], torch.tensor([40.25, 50.25], dtype=F64))
+    assert 0.9 * 60.25 <= float(phase.durations[2]) <= 60.25
     policy = ReplanningPolicy(model, phase, horizon=40, mode="transitions", observe="sensory")
     for rows in _crossings(policy, demos, A, b):
         for length, offset in rows:

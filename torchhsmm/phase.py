@@ -75,8 +75,10 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
     follows the run-time clock, ``−1 + 2τ/(ℓ̄_k − 1)`` held at 1 once τ passes ℓ̄_k − 1, so that a
     hold after the motion sits at φ = 1 (where the policy holds φ) instead of stretching the
     motion, and a motion cut by the recording does not reach 1. A state seen only in last runs
-    (where demos end) gets the mean of those runs as ℓ̄_k; a state never visited the HSMM's
-    duration mean.
+    (where demos end) gets the mean of their motion parts as ℓ̄_k: each such run without its final
+    hold (the steps after the robot, in the first frame, came within ``HOLD_FRACTION`` of the
+    run's range from its final position), so that φ reaches 1, and the policy holds the target,
+    where the motion ends; a state never visited gets the HSMM's duration mean.
     """
     if not ys:
         raise ValueError("ys is empty; expected the observation sequences of the demonstrations")
@@ -84,7 +86,10 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
     dtype = model.hsmm.means.dtype
     motor, states = [], []
     paths = [model.hsmm.viterbi(y).path for y in ys]
-    durations = run_durations(paths, model.hsmm.dur_mean.detach().to(dtype))
+    # the motion part of each demo's last run: a final hold (the robot at rest until the
+    # recording stops) says nothing about how long the state's motion lasts
+    moving = [_motion_length(y[:, :d].to(dtype), path) for y, path in zip(ys, paths)]
+    durations = run_durations(paths, model.hsmm.dur_mean.detach().to(dtype), moving)
     phis = [_clock_phase(path, durations).to(dtype) for path in paths]
     for y, path in zip(ys, paths):
         motor.append(y[:, : P * d].to(dtype))
@@ -121,15 +126,30 @@ def _runs(path: Tensor):
     return path[starts].tolist(), starts.tolist(), lengths.tolist()
 
 
-def run_durations(paths: Sequence[Tensor], fallback: Tensor) -> Tensor:
+HOLD_FRACTION = 0.05  # a final hold: within this fraction of the last run's range of its final position
+
+
+def _motion_length(xi: Tensor, path: Tensor) -> int:
+    """Steps of the path's last run before its final hold (:func:`fit_phase`). xi (T, d) positions."""
+    _, starts, lengths = _runs(path)
+    run = xi[starts[-1]:]
+    dist = (run - run[-1]).norm(dim=-1)
+    far = (dist > HOLD_FRACTION * dist.max()).nonzero().flatten()
+    return lengths[-1] if far.numel() == 0 else min(lengths[-1], int(far[-1]) + 2)
+
+
+def run_durations(paths: Sequence[Tensor], fallback: Tensor, last_lengths: Optional[Sequence[int]] = None) -> Tensor:
     """ℓ̄_k (K,): mean length of the complete Viterbi runs of each state (each path's last run is
-    cut by the end of its recording and left out); a state seen only in last runs gets their
-    mean, a state never visited ``fallback[k]`` (:func:`fit_phase`). Shapes: paths, each (T_n,)."""
+    cut by the end of its recording and left out); a state seen only in last runs gets the mean of
+    ``last_lengths`` (their motion parts; default their lengths), a state never visited
+    ``fallback[k]`` (:func:`fit_phase`). Shapes: paths, each (T_n,); fallback (K,)."""
     K = fallback.shape[0]
     complete = [[] for _ in range(K)]
     cut = [[] for _ in range(K)]
-    for path in paths:
+    for n, path in enumerate(paths):
         states, _, lengths = _runs(path)
+        if last_lengths is not None:
+            lengths = lengths[:-1] + [int(last_lengths[n])]
         for i, (k, length) in enumerate(zip(states, lengths)):
             (complete if i + 1 < len(states) else cut)[k].append(float(length))
     out = fallback.clone()
