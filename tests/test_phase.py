@@ -244,3 +244,18 @@ def test_schedule_and_gmr_bad_input(gen):
         gmr(phase, torch.tensor([0, 1]), torch.zeros(3, dtype=F64))
     with pytest.raises(ValueError, match=r"states must be a 1-D integer tensor; got a torch.float64 tensor of shape \(2,\)"):
         gmr(phase, torch.zeros(2, dtype=F64), torch.zeros(2, dtype=F64))
+
+
+def test_a_final_hold_is_not_part_of_the_run_length():
+    """A demo's last run: a motion of 30 steps, then a hold of 20 until the recording stops."""
+    from torchhsmm.phase import _motion_length, run_durations
+
+    path = torch.cat([torch.zeros(20, dtype=torch.long), torch.ones(50, dtype=torch.long)])
+    ramp = torch.cat([torch.zeros(20), torch.linspace(0, 1, 30), torch.ones(20)]).to(F64)
+    xi = torch.stack([ramp, 0.5 * ramp], -1)
+    moving = _motion_length(xi, path)
+    assert 28 <= moving <= 31  # the hold is cut off (up to the 5 % tolerance of the final approach)
+    durations = run_durations([path], torch.tensor([7.0, 9.0, 11.0], dtype=F64), [moving])
+    # state 0's run is complete: its length; state 1 only ends demos: its motion; state 2: fallback
+    torch.testing.assert_close(durations, torch.tensor([20.0, float(moving), 11.0], dtype=F64))
+    assert torch.equal(run_durations([path], torch.tensor([7.0, 9.0, 11.0], dtype=F64))[1], torch.tensor(50.0, dtype=F64))

@@ -88,7 +88,7 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
     paths = [model.hsmm.viterbi(y).path for y in ys]
     # the motion part of each demo's last run: a final hold (the robot at rest until the
     # recording stops) says nothing about how long the state's motion lasts
-    moving = [_motion_length(y[:, :d].to(dtype), path) for y, path in zip(ys, paths)]
+    moving = [_motion_length(y[:, :model.motor_dim].to(dtype), path) for y, path in zip(ys, paths)]
     durations = run_durations(paths, model.hsmm.dur_mean.detach().to(dtype), moving)
     phis = [_clock_phase(path, durations).to(dtype) for path in paths]
     for y, path in zip(ys, paths):
