@@ -95,7 +95,7 @@ def test_common_rigid_transform_moves_the_velocity_reproduction_rigidly(fitted, 
     model whose sensory Gaussians are moved with it.
     """
     data, model, phase = fitted
-    demo = data.demos.demo(0)
+    demo = data.demos.demo(1)  # demo 1: this fit reproduces it with motion (demos 0 and 2 wait at the start)
     R, t = rotation(0.7), torch.tensor([0.3, -0.2], dtype=F64)
     moved = SensorimotorHSMM(model.n_states, 2, 2, 2, model.hsmm.max_duration, velocity=True)
     moved.load_state_dict(model.state_dict())
