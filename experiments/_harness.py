@@ -19,7 +19,7 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 import torch
 
 from torchhsmm.data import Demos
-from torchhsmm.phase import fit_phase, relative_time
+from torchhsmm.phase import fit_phase, path_phase
 from torchhsmm.policy import Plan, PointMass, ReplanningPolicy, Rollout, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
@@ -132,8 +132,8 @@ class _TimingOraclePolicy(ReplanningPolicy):
     """:class:`ReplanningPolicy` whose steps 1-2 follow a given state path instead of the filter.
 
     At tick i the plan covers steps i+1 … i+H (as the prediction does): the states of ``path`` and
-    φ = :func:`~torchhsmm.phase.relative_time` of it (what :func:`~torchhsmm.phase.fit_phase`
-    fitted φ on), both held at the path's last step once it ends. Steps 3-4 (targets, gains) are
+    φ = :func:`~torchhsmm.phase.path_phase` of it (what :func:`~torchhsmm.phase.fit_phase`
+    fitted φ on: linspace in complete runs, the phase model's clock in the last one), both held at the path's last step once it ends. Steps 3-4 (targets, gains) are
     the policy's own (:meth:`ReplanningPolicy._plan`).
     """
 
@@ -146,7 +146,7 @@ class _TimingOraclePolicy(ReplanningPolicy):
         if int(path.min()) < 0 or int(path.max()) >= K:
             raise ValueError(f"path must hold states in 0..{K - 1}; got values in {int(path.min())}..{int(path.max())}")
         self._path = path.long()
-        self._phi = relative_time(self._path).to(self.dtype)
+        self._phi = path_phase(self._path, None if phase is None else phase.durations).to(self.dtype)
         self._onehot = torch.nn.functional.one_hot(self._path, K).to(self.dtype)
 
     def reset(self) -> None:

@@ -114,7 +114,7 @@ def _small_dressing(n_dressing=3):
 
 def test_timing_oracle_follows_the_demos_own_viterbi_runs():
     from experiments._harness import reproduce, reproduce_oracle, timing_path
-    from torchhsmm.phase import relative_time
+    from torchhsmm.phase import path_phase
 
     demos, cfg, (model, phase) = _small_dressing()
     n = 1
@@ -128,7 +128,7 @@ def test_timing_oracle_follows_the_demos_own_viterbi_runs():
     assert x.shape == demo.x.shape
     steps = (torch.arange(T)[:, None] + 1 + torch.arange(H)).clamp(max=T - 1)  # tick i plans steps i+1..i+H
     assert torch.equal(out.states, path[steps])
-    assert torch.allclose(out.phi, relative_time(path)[steps].to(out.phi.dtype), atol=0, rtol=0)
+    assert torch.allclose(out.phi, path_phase(path, phase.durations)[steps].to(out.phi.dtype), atol=0, rtol=0)
     assert torch.equal(out.filtered.argmax(-1), path)
     # following the demo's timing, the training demo is reproduced closely (the model's own timing: no better)
     oracle, normal = rmse_cm(x, demo.x), rmse_cm(reproduce(model, phase, demos, n, mode="sensory-constant",

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from .gaussian import condition
 
-__all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "gmr", "static_targets", "phase_schedule"]
+__all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "path_phase", "gmr", "static_targets", "phase_schedule"]
 
 
 class PhaseModel(NamedTuple):
@@ -90,7 +90,7 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
     # recording stops) says nothing about how long the state's motion lasts
     moving = [_motion_length(y[:, :model.motor_dim].to(dtype), path) for y, path in zip(ys, paths)]
     durations = run_durations(paths, model.hsmm.dur_mean.detach().to(dtype), moving)
-    phis = [_clock_phase(path, durations).to(dtype) for path in paths]
+    phis = [path_phase(path, durations).to(dtype) for path in paths]
     for y, path in zip(ys, paths):
         motor.append(y[:, : P * d].to(dtype))
         states.append(path)
@@ -160,10 +160,16 @@ def run_durations(paths: Sequence[Tensor], fallback: Tensor, last_lengths: Optio
     return out
 
 
-def _clock_phase(path: Tensor, durations: Tensor) -> Tensor:
-    """φ along one Viterbi path (:func:`fit_phase`): linspace in complete runs; in the last (cut)
-    run the run-time clock ``−1 + 2τ/(ℓ̄ − 1)`` of its state, held at 1 past ℓ̄ (a hold) and short
-    of 1 when the recording stops earlier (a cut motion)."""
+def path_phase(path: Tensor, durations: Optional[Tensor] = None) -> Tensor:
+    """φ along one Viterbi path, as :func:`fit_phase` fits it: linspace in complete runs; in the
+    last (cut) run the run-time clock ``−1 + 2τ/(ℓ̄ − 1)`` of its state, held at 1 past ℓ̄ (a hold)
+    and short of 1 when the recording stops earlier (a cut motion). ``durations`` (K,) ℓ̄ per state
+    (``PhaseModel.durations``); None: :func:`relative_time` (the last run treated as complete).
+
+    Shapes: path (T,) int → φ (T,) float64.
+    """
+    if durations is None:
+        return relative_time(path)
     phi = relative_time(path)
     states, starts, lengths = _runs(path)
     k, start, length = states[-1], starts[-1], lengths[-1]
