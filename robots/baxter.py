@@ -45,6 +45,14 @@ orientation follows from the null-space posture term (eq. 18 as written).  Passi
 m = k_rot · ½ vee(R_d Rᵀ − R R_dᵀ) − d_rot ω mapped through J_ωᵀ; the projector then
 uses the full 6 × 7 Jacobian so that the posture term disturbs neither the force nor the
 moment at the end-effector.
+
+Effort limits.  ``Baxter.effort_limit`` (7,) are the URDF's ``<limit effort=...>`` of the arm
+joints (50 N·m for s0-e1, 15 N·m for the wrist), read from the model like every other
+parameter.  :meth:`Baxter.torque` is eq. (18) as written; :meth:`Baxter.saturated_torque` is
+the same law as a real controller must send it: gravity and the posture term are kept, the
+task part J_vᵀ u is scaled by the largest α ∈ [0, 1] that keeps every joint within its limit
+(:func:`saturate`), and only then is the result clipped (which acts only where gravity and
+posture alone exceed a limit).
 """
 
 from __future__ import annotations
@@ -58,7 +66,8 @@ from typing import NamedTuple, Optional, Sequence
 
 import torch
 
-__all__ = ["Baxter", "Pose", "EEState", "Dynamics", "baxter_urdf_path", "ARM_JOINTS", "GRAVITY"]
+__all__ = ["Baxter", "Pose", "EEState", "Dynamics", "TorqueTerms", "Saturation", "SaturatedTorque",
+           "saturate", "baxter_urdf_path", "ARM_JOINTS", "GRAVITY"]
 
 #: joint name suffixes of one arm, shoulder to wrist
 ARM_JOINTS = ("s0", "s1", "e0", "e1", "w0", "w1", "w2")
@@ -101,6 +110,96 @@ class Dynamics(NamedTuple):
     coriolis: torch.Tensor
     gravity: torch.Tensor
     position_jacobian: torch.Tensor
+
+
+class TorqueTerms(NamedTuple):
+    """The parts of eq. (18): τ = task + gravity + posture.
+
+    task: J_vᵀ u (plus J_ωᵀ m with an orientation hold); gravity: g(q); posture: the null-space
+    term (I − Jᵀ J^{T†}) K (q̂ − q).
+
+    Shapes: each (..., 7).
+    """
+
+    task: torch.Tensor
+    gravity: torch.Tensor
+    posture: torch.Tensor
+
+
+class Saturation(NamedTuple):
+    """Result of :func:`saturate`.
+
+    tau: the torque within the limits; scale: α applied to the task part; clipped: joints
+    whose base torque alone exceeded the limit (clipped after scaling).
+
+    Shapes: tau (..., 7), scale (...), clipped (..., 7) bool.
+    """
+
+    tau: torch.Tensor
+    scale: torch.Tensor
+    clipped: torch.Tensor
+
+
+class SaturatedTorque(NamedTuple):
+    """Result of :meth:`Baxter.saturated_torque`.
+
+    tau: the command sent to the joints (within the limits); requested: eq. (18) as written
+    (:meth:`Baxter.torque`), before saturation; scale: α of the task part; clipped: joints where
+    gravity and posture alone exceed the limit.
+
+    Shapes: tau, requested (..., 7); scale (...); clipped (..., 7) bool.
+    """
+
+    tau: torch.Tensor
+    requested: torch.Tensor
+    scale: torch.Tensor
+    clipped: torch.Tensor
+
+
+def saturate(base: torch.Tensor, task: torch.Tensor, limit: torch.Tensor) -> Saturation:
+    """Scale ``task`` by the largest α ∈ [0, 1] that keeps base + α task within ±limit, then clip.
+
+    Per joint i with |base_i| ≤ limit_i, the constraint |base_i + α task_i| ≤ limit_i holds
+    for α ≤ α_i = (sign(task_i) limit_i − base_i) / task_i (α_i = ∞ where task_i = 0); α is
+    min(1, min_i α_i), one scale for all joints, so the task torque keeps its direction.
+    Joints with |base_i| > limit_i are left out of the min (no α brings them back) and clipped:
+    τ = clamp(base + α task, −limit, limit).  The clamp also removes the rounding of the
+    division, so |τ| ≤ limit holds exactly.
+
+    Args:
+        base: the torque that must not be traded away (gravity + posture), N·m.
+        task: the task torque that may be shortened, N·m.
+        limit: positive finite effort limits, N·m.
+
+    Shapes: base (..., n), task (..., n), limit (n,) -> Saturation(tau (..., n), scale (...),
+    clipped (..., n)).
+    Paper: not in the paper (the effort limits of a real arm, applied to eq. 18).
+    """
+    for name, value in (("base", base), ("task", task), ("limit", limit)):
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor; got {type(value).__name__}")
+        if value.ndim == 0:
+            raise ValueError(f"{name} has shape (); expected (..., n) with n joints")
+        if not value.dtype.is_floating_point:
+            raise TypeError(f"{name} has dtype {value.dtype}; expected a floating dtype")
+    if not (base.dtype == task.dtype == limit.dtype):
+        raise TypeError(f"base, task and limit have dtypes {base.dtype}, {task.dtype}, "
+                        f"{limit.dtype}; expected one dtype")
+    n = limit.shape[-1]
+    if limit.ndim != 1 or base.shape[-1] != n or task.shape[-1] != n:
+        raise ValueError(f"base {tuple(base.shape)}, task {tuple(task.shape)}, limit "
+                         f"{tuple(limit.shape)}; expected (..., n), (..., n) and (n,)")
+    if not bool((limit > 0).all()) or not bool(torch.isfinite(limit).all()):
+        raise ValueError(f"limit must be positive and finite; got {limit.tolist()}")
+    base, task = torch.broadcast_tensors(base, task)
+    clipped = base.abs() > limit
+    moving = (task != 0) & ~clipped
+    safe = torch.where(moving, task, torch.ones_like(task))
+    bound = torch.where(moving, (torch.sign(task) * limit - base) / safe,
+                        torch.full_like(task, math.inf))
+    scale = bound.min(-1).values.clamp(0.0, 1.0)
+    tau = torch.clamp(base + scale[..., None] * task, -limit, limit)
+    return Saturation(tau, scale, clipped)
 
 
 def baxter_urdf_path() -> Path:
@@ -618,6 +717,53 @@ class Baxter:
                         self._position_jacobian(kin))
 
     # ------------------------------------------------------------------ control
+    def torque_terms(self, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor,
+                     q_rest: torch.Tensor, k_null, *, rotation: Optional[torch.Tensor] = None,
+                     k_rot: float = 0.0, d_rot: float = 0.0) -> "TorqueTerms":
+        """The three parts of eq. (18): task J_vᵀ u (+ J_ωᵀ m), gravity g(q), posture N K (q̂ − q).
+
+        Their sum is :meth:`torque`; :meth:`saturated_torque` keeps gravity and posture and
+        scales the task part.  Arguments as :meth:`torque`.
+
+        Shapes: as :meth:`torque` -> TorqueTerms(task, gravity, posture), each (..., 7).
+        Paper: eq. (18), term by term.
+        """
+        self.check_tensor(q, "q")
+        self.check_tensor(qd, "qd")
+        self.check_tensor(u, "u", 3)
+        self.check_limits(q_rest, "q_rest")
+        if isinstance(k_null, bool) or not isinstance(k_null, (int, float, torch.Tensor)):
+            raise TypeError(f"k_null must be a number or a tensor; got {type(k_null).__name__}")
+        kin = self._kinematics(q)
+        jv = self._position_jacobian(kin)                                # (..., 3, 7)
+        task_torque = (jv.transpose(-1, -2) @ u[..., None])[..., 0]
+        if rotation is None:
+            task = jv
+        else:
+            if not isinstance(rotation, torch.Tensor) or rotation.shape[-2:] != (3, 3):
+                raise ValueError(f"rotation has shape {tuple(getattr(rotation, 'shape', ()))}; "
+                                 "expected (..., 3, 3)")
+            jw = kin.axis.transpose(-1, -2)                              # (..., 3, 7)
+            err = rotation @ kin.ee[..., :3, :3].transpose(-1, -2)       # R_d Rᵀ
+            skew = err - err.transpose(-1, -2)
+            vee = 0.5 * torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1)
+            moment = k_rot * vee - d_rot * (jw @ qd[..., None])[..., 0]
+            task_torque = task_torque + (jw.transpose(-1, -2) @ moment[..., None])[..., 0]
+            task = torch.cat([jv, jw], -2)                               # (..., 6, 7)
+        posture = k_null * (q_rest - q)
+        # N posture = posture − Jᵀ (J Jᵀ)⁻¹ J posture
+        gram = task @ task.transpose(-1, -2)
+        chol, info = torch.linalg.cholesky_ex(gram)
+        if bool(info.any()):
+            raise ValueError("J(q) J(q)ᵀ is not positive definite (q is at a kinematic "
+                             "singularity or not finite); the null-space projector of "
+                             "eq. (18) is undefined there")
+        coeff = torch.cholesky_solve((task @ posture[..., None]), chol)
+        null_posture = posture - (task.transpose(-1, -2) @ coeff)[..., 0]
+        gravity = self._gravity(kin)
+        task_torque, gravity, null_posture = torch.broadcast_tensors(task_torque, gravity, null_posture)
+        return TorqueTerms(task_torque, gravity, null_posture)
+
     def torque(self, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor,
                q_rest: torch.Tensor, k_null, *, rotation: Optional[torch.Tensor] = None,
                k_rot: float = 0.0, d_rot: float = 0.0) -> torch.Tensor:
@@ -632,6 +778,8 @@ class Baxter:
         torque adds no end-effector force (or moment): J^{T†} (τ − g) = u (and m).  It is
         undefined at an exact kinematic singularity (ValueError).  q̇ is used only by the
         orientation damping; the force u carries the controller's own damping (eq. 16).
+        No effort limit is applied here: :meth:`saturated_torque` is the same law within
+        the URDF's limits.
 
         Args:
             q, qd: joint positions and velocities.
@@ -645,35 +793,39 @@ class Baxter:
         rotation (..., 3, 3) -> τ (..., 7).
         Paper: eq. (18).
         """
-        self.check_tensor(q, "q")
-        self.check_tensor(qd, "qd")
-        self.check_tensor(u, "u", 3)
-        self.check_limits(q_rest, "q_rest")
-        if isinstance(k_null, bool) or not isinstance(k_null, (int, float, torch.Tensor)):
-            raise TypeError(f"k_null must be a number or a tensor; got {type(k_null).__name__}")
-        kin = self._kinematics(q)
-        jv = self._position_jacobian(kin)                                # (..., 3, 7)
-        tau = (jv.transpose(-1, -2) @ u[..., None])[..., 0] + self._gravity(kin)
-        if rotation is None:
-            task = jv
+        terms = self.torque_terms(q, qd, u, q_rest, k_null, rotation=rotation, k_rot=k_rot,
+                                  d_rot=d_rot)
+        return (terms.gravity + terms.posture) + terms.task  # the order saturate() sums in
+
+    def saturated_torque(self, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor,
+                         q_rest: torch.Tensor, k_null, *, rotation: Optional[torch.Tensor] = None,
+                         k_rot: float = 0.0, d_rot: float = 0.0,
+                         limit: Optional[torch.Tensor] = None) -> "SaturatedTorque":
+        """Eq. (18) within the effort limits: the task part is scaled first, then τ is clipped.
+
+        τ = clip(g(q) + N K (q̂ − q) + α J_vᵀ u, −τ_max, τ_max), with α ∈ [0, 1] the largest
+        scale that keeps every joint within its limit (see :func:`saturate`).  Gravity and the
+        posture term are never traded away: when the command would exceed a limit, the
+        end-effector force is shortened along its own direction (α u is still a force of the
+        LQT's direction, and the posture torque still adds none, eq. 18), instead of clipping
+        joint by joint, which would bend the force and drop part of the gravity compensation.
+        Only where gravity and posture alone exceed a joint's limit is that joint clipped
+        (``clipped``), since no scale of the task part can help there.  Without saturation
+        (α = 1, nothing clipped) τ equals :meth:`torque` exactly.
+
+        Args:
+            as :meth:`torque`; limit: τ_max (7,) in N·m, the URDF's ``effort_limit`` by default.
+
+        Shapes: as :meth:`torque`; limit (7,) -> SaturatedTorque(tau (..., 7), requested (..., 7),
+        scale (...), clipped (..., 7)).
+        Paper: eq. (18), plus the effort limits of a real arm (not in the paper).
+        """
+        terms = self.torque_terms(q, qd, u, q_rest, k_null, rotation=rotation, k_rot=k_rot,
+                                  d_rot=d_rot)
+        if limit is None:
+            limit = self.effort_limit
         else:
-            if not isinstance(rotation, torch.Tensor) or rotation.shape[-2:] != (3, 3):
-                raise ValueError(f"rotation has shape {tuple(getattr(rotation, 'shape', ()))}; "
-                                 "expected (..., 3, 3)")
-            jw = kin.axis.transpose(-1, -2)                              # (..., 3, 7)
-            err = rotation @ kin.ee[..., :3, :3].transpose(-1, -2)       # R_d Rᵀ
-            skew = err - err.transpose(-1, -2)
-            vee = 0.5 * torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1)
-            moment = k_rot * vee - d_rot * (jw @ qd[..., None])[..., 0]
-            tau = tau + (jw.transpose(-1, -2) @ moment[..., None])[..., 0]
-            task = torch.cat([jv, jw], -2)                               # (..., 6, 7)
-        posture = k_null * (q_rest - q)
-        # N posture = posture − Jᵀ (J Jᵀ)⁻¹ J posture
-        gram = task @ task.transpose(-1, -2)
-        chol, info = torch.linalg.cholesky_ex(gram)
-        if bool(info.any()):
-            raise ValueError("J(q) J(q)ᵀ is not positive definite (q is at a kinematic "
-                             "singularity or not finite); the null-space projector of "
-                             "eq. (18) is undefined there")
-        coeff = torch.cholesky_solve((task @ posture[..., None]), chol)
-        return tau + posture - (task.transpose(-1, -2) @ coeff)[..., 0]
+            self.check_tensor(limit, "limit")
+        out = saturate(terms.gravity + terms.posture, terms.task, limit)
+        return SaturatedTorque(out.tau, (terms.gravity + terms.posture) + terms.task,
+                               out.scale, out.clipped)

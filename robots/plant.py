@@ -9,7 +9,10 @@ force F, the torque law of eq. (18) turns F into joint torques,
     τ = J_vᵀ F + g(q) + (I − Jᵀ J^{T†}) k_null (q_rest − q)              (Baxter.torque)
 
 and the simulator integrates the arm under τ and the optional external end-effector force f_ext
-(the person pushing), which acts through J_vᵀ f_ext.  ``position`` and ``velocity`` are the
+(the person pushing), which acts through J_vᵀ f_ext.  Effort limits: by default (``limit_effort``)
+each tick sends :meth:`Baxter.saturated_torque`, eq. (18) with its task part J_vᵀ F scaled to fit
+the URDF's effort limits (gravity and posture kept); the requested, unscaled τ and the scale are
+recorded (:meth:`ArmPlant.record`), so a run reports how much torque the plan asked for.  ``position`` and ``velocity`` are the
 end-effector's x^P, x^V in the base frame after the tick (Baxter.ee_state).
 
 From the point-mass command to a force.  The policy plans for a unit point mass (eq. 17 with
@@ -57,9 +60,12 @@ class ArmStep(NamedTuple):
 
     force: the end-effector force F that the torque law applied (N, base frame); tau: the joint
     torques of eq. (18) held over the tick; q, qd: joint state after the tick; limit_hit: joints
-    that touched a limit during the tick.
+    that touched a limit during the tick; tau_requested: eq. (18) before saturation; task_scale:
+    the scale α of its task part (1 when within the limits); saturated: joints the simulator
+    clipped at their effort limit.
 
-    Shapes: force (3,); tau, q, qd (7,); limit_hit (7,) bool.
+    Shapes: force (3,); tau, q, qd, tau_requested (7,); limit_hit, saturated (7,) bool;
+    task_scale ().
     """
 
     force: torch.Tensor
@@ -67,6 +73,9 @@ class ArmStep(NamedTuple):
     q: torch.Tensor
     qd: torch.Tensor
     limit_hit: torch.Tensor
+    tau_requested: torch.Tensor
+    task_scale: torch.Tensor
+    saturated: torch.Tensor
 
 
 def _number(value, name: str, *, positive: bool) -> float:
@@ -90,6 +99,8 @@ class ArmPlant:
         mass: how the unit-mass command u becomes the end-effector force F: a positive number m
             (F = m u, kg) or ``"operational"`` (F = Λ(q) u); see the module docstring.
         rotation, k_rot, d_rot: optional orientation hold, passed to :meth:`Baxter.torque`.
+        limit_effort: send eq. (18) within the effort limits (:meth:`Baxter.saturated_torque`,
+            default) or as written (:meth:`Baxter.torque`; the simulator still clips).
 
     Attributes:
         position, velocity: end-effector x^P, x^V (3,) in the base frame, after the last tick.
@@ -103,7 +114,8 @@ class ArmPlant:
 
     def __init__(self, robot: Baxter, sim: ArmSimulator, q_rest: torch.Tensor,
                  k_null: Union[float, torch.Tensor] = 10.0, *, mass: Union[float, str] = 1.0,
-                 rotation: Optional[torch.Tensor] = None, k_rot: float = 0.0, d_rot: float = 0.0):
+                 rotation: Optional[torch.Tensor] = None, k_rot: float = 0.0, d_rot: float = 0.0,
+                 limit_effort: bool = True):
         if not isinstance(robot, Baxter):
             raise TypeError(f"robot must be a robots.baxter.Baxter; got {type(robot).__name__}")
         if not isinstance(sim, ArmSimulator):
@@ -139,6 +151,7 @@ class ArmPlant:
         self._torque_kwargs = {} if rotation is None else dict(rotation=rotation, k_rot=float(k_rot),
                                                                 d_rot=float(d_rot))
         self.dt = sim.dt
+        self.limit_effort = bool(limit_effort)
         self.last: Optional[ArmStep] = None
         self._read_state()
 
@@ -186,17 +199,26 @@ class ArmPlant:
 
         τ = J_vᵀ F + g(q) + (I − Jᵀ J^{T†}) k_null (q_rest − q) with F = :meth:`force` (u).
 
+        No effort limit is applied here; :meth:`step` sends the saturated law (``limit_effort``).
+
         Shapes: u (3,) -> τ (7,).
         Paper: eq. (18).
         """
-        return self._torque_law(self.force(u))
-
-    def _torque_law(self, force: torch.Tensor) -> torch.Tensor:
-        return self.robot.torque(self.sim.q, self.sim.qd, force, self.q_rest, self.k_null,
+        return self.robot.torque(self.sim.q, self.sim.qd, self.force(u), self.q_rest, self.k_null,
                                  **self._torque_kwargs)
 
+    def _torque_law(self, force: torch.Tensor) -> tuple:
+        """(τ sent, τ requested by eq. 18, scale of the task part)."""
+        args = (self.sim.q, self.sim.qd, force, self.q_rest, self.k_null)
+        if self.limit_effort:
+            command = self.robot.saturated_torque(*args, **self._torque_kwargs)
+            return command.tau, command.requested, command.scale
+        tau = self.robot.torque(*args, **self._torque_kwargs)
+        return tau, tau, torch.ones((), dtype=tau.dtype)
+
     def step(self, u: torch.Tensor, f_ext: Optional[torch.Tensor] = None) -> ArmStep:
-        """One control tick: τ = :meth:`torque` (u), then the simulator advances by ``dt``.
+        """One control tick: τ = eq. (18) for u (within the effort limits with ``limit_effort``),
+        then the simulator advances by ``dt``.
 
         f_ext is an external force on the end-effector (base frame, N), e.g. the person pushing;
         it is not seen by the controller (no force sensing) and enters the dynamics as J_vᵀ f_ext.
@@ -207,10 +229,11 @@ class ArmPlant:
         force = self.force(u)
         if f_ext is not None:
             self._check_force(f_ext, "f_ext")
-        tau = self._torque_law(force)
+        tau, requested, scale = self._torque_law(force)
         result = self.sim.step(tau, f_ext)
         self._read_state()
-        self.last = ArmStep(force, tau, result.q, result.qd, result.limit_hit)
+        self.last = ArmStep(force, result.tau, result.q, result.qd, result.limit_hit, requested,
+                            scale, result.saturated)
         return self.last
 
     def record(self) -> dict:
@@ -219,16 +242,23 @@ class ArmPlant:
         The rollout calls its hook just before each step, so q and qd are the state the
         controller sees at that tick (aligned with ``Rollout.x``), while tau, force and
         limit_hit belong to the tick that led to it (zeros / False before the first step):
-        row k of ``extra["tau"]`` was applied over [t_{k−1}, t_k].
+        row k of ``extra["tau"]`` was applied over [t_{k−1}, t_k].  ``tau`` is the torque applied,
+        ``tau_requested`` eq. (18) before saturation, ``task_scale`` the scale of its task part,
+        ``saturated`` the joints the simulator clipped.
 
-        Shapes: returns q, qd, tau (7,), force (3,), limit_hit (7,) bool.
+        Shapes: returns q, qd, tau, tau_requested (7,), force (3,), task_scale (),
+        limit_hit, saturated (7,) bool.
         Paper: the joint-space side of eq. (18).
         """
         if self.last is None:
             zeros = torch.zeros(7, dtype=self.robot.dtype)
-            tau, force = zeros, torch.zeros(3, dtype=self.robot.dtype)
-            limit_hit = torch.zeros(7, dtype=torch.bool)
+            tau, requested, force = zeros, zeros, torch.zeros(3, dtype=self.robot.dtype)
+            limit_hit = saturated = torch.zeros(7, dtype=torch.bool)
+            scale = torch.ones((), dtype=self.robot.dtype)
         else:
-            tau, force, limit_hit = self.last.tau, self.last.force, self.last.limit_hit
+            last = self.last
+            tau, requested, force, scale = last.tau, last.tau_requested, last.force, last.task_scale
+            limit_hit, saturated = last.limit_hit, last.saturated
         return {"q": self.sim.q.clone(), "qd": self.sim.qd.clone(), "tau": tau, "force": force,
-                "limit_hit": limit_hit}
+                "limit_hit": limit_hit, "tau_requested": requested, "task_scale": scale,
+                "saturated": saturated}

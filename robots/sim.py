@@ -18,10 +18,18 @@ damping stable.  Joint limits: a joint that
 leaves [lower, upper] is put back on the limit and its outward velocity is zeroed (an
 inelastic stop); every step reports which joints hit a limit.
 
+Effort limits: the motors deliver at most the URDF's effort limit (``Baxter.effort_limit``,
+per joint): a torque asked beyond it is clipped to ±limit before it enters the dynamics, and
+the simulator counts, per joint, the ticks in which that happened and by how much the
+request exceeded the limit (``saturation_ticks``, ``saturation_max_excess``, over
+``ticks``).  ``enforce_effort=False`` applies any torque (only for checks of the integrator).
+
 Controller interface: :meth:`ArmSimulator.rollout` calls ``controller(t, q, qd, x, xd)``
 once per tick for the operational-space force u (3-D, base frame; x, xd are the
 end-effector position and velocity) and turns it into joint torques with the torque law
-of eq. (18), :meth:`Baxter.torque`.
+of eq. (18) within the effort limits, :meth:`Baxter.saturated_torque` (gravity and posture
+kept, the task part scaled), so the simulator's own clipping acts only where gravity and
+posture alone exceed a limit.
 """
 
 from __future__ import annotations
@@ -42,13 +50,17 @@ class StepResult(NamedTuple):
     """State after one control tick.
 
     Shapes: q, qd, qdd (..., 7) (qdd is the mean acceleration over the tick);
-    limit_hit (..., 7) bool, True where a joint touched its limit during the tick.
+    limit_hit (..., 7) bool, True where a joint touched its limit during the tick;
+    tau (..., 7) the torque applied (clipped at the effort limits); saturated (..., 7) bool,
+    True where the torque asked exceeded the limit.
     """
 
     q: torch.Tensor
     qd: torch.Tensor
     qdd: torch.Tensor
     limit_hit: torch.Tensor
+    tau: torch.Tensor
+    saturated: torch.Tensor
 
 
 class Rollout(NamedTuple):
@@ -56,9 +68,12 @@ class Rollout(NamedTuple):
 
     Row k holds the state at time t[k] = t0 + k dt (what the controller saw), the force u
     it returned and the torque τ applied over [t[k], t[k] + dt); limit_hit[k] says which
-    joints touched a limit during that tick.
+    joints touched a limit during that tick.  tau_requested is eq. (18) as written, before
+    any saturation; task_scale the scale α of its task part (1 where nothing saturated);
+    saturated[k] the joints the simulator clipped.
 
-    Shapes: t (T,); q, qd, tau (..., T, 7); x, xd, u (..., T, 3); limit_hit (..., T, 7).
+    Shapes: t (T,); q, qd, tau, tau_requested (..., T, 7); x, xd, u (..., T, 3);
+    limit_hit, saturated (..., T, 7); task_scale (..., T).
     """
 
     t: torch.Tensor
@@ -69,6 +84,9 @@ class Rollout(NamedTuple):
     xd: torch.Tensor
     u: torch.Tensor
     limit_hit: torch.Tensor
+    tau_requested: torch.Tensor
+    task_scale: torch.Tensor
+    saturated: torch.Tensor
 
 
 def _positive(value, name: str) -> float:
@@ -90,10 +108,17 @@ class ArmSimulator:
         damping: joint damping D (N·m·s/rad), scalar or (7,); ``None`` takes the URDF's.
         enforce_limits: clamp at the joint limits (True) or let joints pass them (False,
             only for checks of the integrator itself).
+        enforce_effort: clip the torques at the URDF's effort limits (True) or apply any
+            torque (False, only for checks of the integrator itself).
 
     Attributes:
         q, qd: current state (..., 7); t: current time (s); limit_hits: number of
         (joint, tick) pairs that touched a limit so far, summed over the batch.
+        ticks: number of (arm, tick) pairs stepped so far (ticks × batch size).
+        saturation_ticks: (7,) int64, per joint, the (arm, tick) pairs whose torque was
+        clipped at the effort limit; saturation_max_excess: (7,) the largest |τ| − τ_max
+        asked of each joint (N·m, 0 if never); saturated_ticks: (arm, tick) pairs with any
+        joint clipped (saturated_ticks / ticks is the saturation share).
 
     Shapes: q0, qd0 (..., 7).
     Paper: the robot of sec. 4 driven by eq. (18).
@@ -102,7 +127,7 @@ class ArmSimulator:
     def __init__(self, robot: Baxter, q0: torch.Tensor, qd0: Optional[torch.Tensor] = None,
                  *, dt: float = 0.002, substeps: int = 4,
                  damping: Union[None, float, torch.Tensor] = None,
-                 enforce_limits: bool = True):
+                 enforce_limits: bool = True, enforce_effort: bool = True):
         if not isinstance(robot, Baxter):
             raise TypeError(f"robot must be a robots.baxter.Baxter; got {type(robot).__name__}")
         self.robot = robot
@@ -137,6 +162,11 @@ class ArmSimulator:
         self.q, self.qd = q0.clone(), qd0.clone()
         self.t = 0.0
         self.limit_hits = 0
+        self.enforce_effort = bool(enforce_effort)
+        self.ticks = 0
+        self.saturated_ticks = 0
+        self.saturation_ticks = torch.zeros(7, dtype=torch.int64)
+        self.saturation_max_excess = torch.zeros(7, dtype=robot.dtype)
 
     # ------------------------------------------------------------------ dynamics
     def _substep(self, tau: torch.Tensor, f_ext: Optional[torch.Tensor], h: float) -> torch.Tensor:
@@ -170,6 +200,9 @@ class ArmSimulator:
         self.robot.check_tensor(tau, "tau")
         if f_ext is not None:
             self.robot.check_tensor(f_ext, "f_ext", 3)
+        if not bool(torch.isfinite(tau).all()):
+            raise ValueError("tau contains NaN or inf; expected finite joint torques")
+        tau, saturated = self._saturate(tau.expand(torch.broadcast_shapes(self.q.shape, tau.shape)))
         qd_start = self.qd
         h = self.dt / self.substeps
         hit = torch.zeros(torch.broadcast_shapes(self.q.shape, tau.shape), dtype=torch.bool)
@@ -177,7 +210,24 @@ class ArmSimulator:
             hit = hit | self._substep(tau, f_ext, h)
         self.t += self.dt
         self.limit_hits += int(hit.sum())
-        return StepResult(self.q, self.qd, (self.qd - qd_start) / self.dt, hit)
+        return StepResult(self.q, self.qd, (self.qd - qd_start) / self.dt, hit, tau, saturated)
+
+    def _saturate(self, tau: torch.Tensor) -> tuple:
+        """Clip τ at ±effort_limit (the motors' maximum) and count the saturated joints."""
+        limit = self.robot.effort_limit
+        excess = tau.abs() - limit
+        saturated = excess > 0
+        if not self.enforce_effort:
+            saturated = torch.zeros_like(saturated)
+        batch = excess.reshape(-1, 7)
+        self.ticks += batch.shape[0]
+        self.saturated_ticks += int(saturated.reshape(-1, 7).any(-1).sum())
+        self.saturation_ticks += saturated.reshape(-1, 7).sum(0)
+        if bool(saturated.any()):
+            self.saturation_max_excess = torch.maximum(self.saturation_max_excess,
+                                                       batch.clamp(min=0).max(0).values)
+            tau = torch.clamp(tau, -limit, limit)
+        return tau, saturated
 
     def energy(self) -> torch.Tensor:
         """Total mechanical energy ½ q̇ᵀ M q̇ + V(q) of the current state (J).
@@ -192,7 +242,7 @@ class ArmSimulator:
     # ------------------------------------------------------------------ closed loop
     def rollout(self, controller: Controller, duration: float, *,
                 q_rest: Optional[torch.Tensor] = None, k_null: float = 0.0,
-                f_ext: Union[None, torch.Tensor, Controller] = None,
+                f_ext: Union[None, torch.Tensor, Controller] = None, saturate: bool = True,
                 **torque_kwargs) -> Rollout:
         """Run ``controller`` in closed loop through the torque law for ``duration`` seconds.
 
@@ -201,7 +251,10 @@ class ArmSimulator:
         **torque_kwargs), i.e. eq. (18) with gravity compensation and the null-space posture
         term; then :meth:`step` (τ, f_ext).  f_ext may be a fixed force or a callable with the
         controller's signature.  ``torque_kwargs`` (``rotation``, ``k_rot``, ``d_rot``) hold
-        the orientation, see :meth:`Baxter.torque`.
+        the orientation, see :meth:`Baxter.torque`.  With ``saturate`` (default) the torque
+        law is :meth:`Baxter.saturated_torque` (the task part scaled to fit the effort
+        limits, gravity and posture kept); without it, eq. (18) as written, and the
+        simulator clips what exceeds the limits.
 
         Args:
             controller: callable (t, q, qd, x, xd) -> u (..., 3).
@@ -209,6 +262,8 @@ class ArmSimulator:
             q_rest: preferred posture of the null-space term (the initial q by default).
             k_null: null-space stiffness K of eq. (18).
             f_ext: external end-effector force, fixed (..., 3) or callable.
+            saturate: scale the task part within the effort limits (True) or send eq. (18)
+                unscaled (False).
 
         Shapes: u (..., 3) -> Rollout with T = round(duration / dt) rows.
         Paper: eq. (16) feeding eq. (18).
@@ -221,7 +276,9 @@ class ArmSimulator:
             q_rest = self.q.clone()
         if f_ext is not None and not callable(f_ext):
             self.robot.check_tensor(f_ext, "f_ext", 3)
-        record = {name: [] for name in ("t", "q", "qd", "tau", "x", "xd", "u", "limit_hit")}
+        names = ("t", "q", "qd", "tau", "x", "xd", "u", "limit_hit", "tau_requested", "task_scale",
+                 "saturated")
+        record = {name: [] for name in names}
         for _ in range(steps):
             q, qd, t = self.q, self.qd, self.t
             x, xd = self.robot.ee_state(q, qd)
@@ -229,11 +286,19 @@ class ArmSimulator:
             if not isinstance(u, torch.Tensor) or u.shape[-1:] != (3,):
                 raise ValueError(f"controller returned {getattr(u, 'shape', type(u).__name__)}; "
                                  "expected a (..., 3) force tensor")
-            tau = self.robot.torque(q, qd, u, q_rest, k_null, **torque_kwargs)
+            if saturate:
+                command = self.robot.saturated_torque(q, qd, u, q_rest, k_null, **torque_kwargs)
+                tau, requested, scale = command.tau, command.requested, command.scale
+            else:
+                tau = requested = self.robot.torque(q, qd, u, q_rest, k_null, **torque_kwargs)
+                scale = torch.ones(tau.shape[:-1], dtype=tau.dtype)
             force = f_ext(t, q, qd, x, xd) if callable(f_ext) else f_ext
             result = self.step(tau, force)
-            for name, value in zip(record, (t, q, qd, tau, x, xd, u, result.limit_hit)):
+            for name, value in zip(names, (t, q, qd, result.tau, x, xd, u, result.limit_hit,
+                                           requested, scale, result.saturated)):
                 record[name].append(value)
         t = torch.tensor(record.pop("t"), dtype=self.robot.dtype)
-        stacked = {name: torch.stack(values, -2) for name, values in record.items()}
+        stacked = {name: torch.stack(values, -2) for name, values in record.items()
+                   if name != "task_scale"}
+        stacked["task_scale"] = torch.stack(record["task_scale"], -1)
         return Rollout(t=t, **stacked)

@@ -9,7 +9,7 @@ import torch
 pytest.importorskip("pytorch_kinematics")
 pin = pytest.importorskip("pinocchio")
 
-from robots.baxter import Baxter, Dynamics, EEState, Pose  # noqa: E402
+from robots.baxter import Baxter, Dynamics, EEState, Pose, SaturatedTorque, saturate  # noqa: E402
 
 F64 = torch.float64
 TOL = 1e-9
@@ -63,6 +63,15 @@ def test_joint_names_and_limits_come_from_the_urdf(robot, oracle):
     torch.testing.assert_close(robot.lower, torch.tensor(model.lowerPositionLimit), rtol=0, atol=0)
     torch.testing.assert_close(robot.upper, torch.tensor(model.upperPositionLimit), rtol=0, atol=0)
     assert robot.ee_link == f"{robot.arm}_gripper"
+
+
+def test_effort_limits_come_from_the_urdf(robot, oracle):
+    # Pinocchio reads <limit effort=...> itself; the arm's limits, not numbers typed in here
+    torch.testing.assert_close(robot.effort_limit, torch.tensor(oracle["model"].effortLimit),
+                               rtol=0, atol=0)
+    torch.testing.assert_close(robot.velocity_limit, torch.tensor(oracle["model"].velocityLimit),
+                               rtol=0, atol=0)
+    assert robot.effort_limit.dtype == robot.dtype and bool((robot.effort_limit > 0).all())
 
 
 def test_masses_include_every_link_of_the_arm_subtree(robot, oracle):
@@ -262,6 +271,127 @@ def test_torque_with_zero_force_is_gravity_compensation(robot):
     zero = torch.zeros(4, 3, dtype=F64)
     tau = robot.torque(q, torch.ones_like(q), zero, q, 50.0)
     torch.testing.assert_close(tau, robot.gravity(q), rtol=0, atol=1e-12)
+
+
+# ------------------------------------------------------------------ effort limits
+
+
+def test_saturate_hand_made_cases():
+    limit = torch.tensor([20.0, 20.0], dtype=F64)
+
+    def check(base, task, scale, tau, clipped=(False, False)):
+        out = saturate(torch.tensor(base, dtype=F64), torch.tensor(task, dtype=F64), limit)
+        assert float(out.scale) == pytest.approx(scale, rel=1e-15)
+        torch.testing.assert_close(out.tau, torch.tensor(tau, dtype=F64), rtol=1e-15, atol=1e-14)
+        assert out.clipped.tolist() == list(clipped)
+
+    # joint 0 binds: (20 − 10) / 30; joint 1 would allow (20 + 5) / 10 = 2.5
+    check([10.0, -5.0], [30.0, 10.0], 1 / 3, [20.0, -5.0 + 10.0 / 3])
+    # a negative task torque binds at the lower limit: (−20 − 0) / −40
+    check([0.0, 0.0], [-40.0, 5.0], 0.5, [-20.0, 2.5])
+    # within the limits: unscaled, τ = base + task
+    check([10.0, -5.0], [9.0, -14.0], 1.0, [19.0, -19.0])
+    # no task torque: nothing to scale
+    check([19.0, -19.0], [0.0, 0.0], 1.0, [19.0, -19.0])
+    # gravity alone beyond joint 0's limit: joint 0 is clipped and left out of the scale,
+    # which joint 1 sets to 20 / 50
+    check([30.0, 0.0], [5.0, 50.0], 0.4, [20.0, 20.0], clipped=(True, False))
+    # base exactly at the limit with the task pushing outwards: scale 0, base kept
+    check([20.0, 3.0], [1.0, 1.0], 0.0, [20.0, 3.0])
+
+
+def test_saturate_scale_is_the_largest_feasible_one():
+    """Brute force: over a grid of α in [0, 1], the largest α with |base + α task| ≤ limit on
+    every joint not clipped; saturate's α lies between it and the next grid point."""
+    gen = torch.Generator().manual_seed(30)
+    limit = torch.tensor([50.0, 50.0, 50.0, 50.0, 15.0, 15.0, 15.0], dtype=F64)
+    base = limit * (2.2 * torch.rand(200, 7, generator=gen, dtype=F64) - 1.1)  # a few beyond
+    size = 10 ** (2 * torch.rand(200, 1, generator=gen, dtype=F64) - 2)          # 0.01 to 1
+    task = limit * size * torch.randn(200, 7, generator=gen, dtype=F64)
+    out = saturate(base, task, limit)
+    alphas = torch.linspace(0, 1, 20001, dtype=F64)
+    trial = (base[:, None] + alphas[:, None] * task[:, None]).abs() <= limit   # (200, A, 7)
+    clipped = base.abs() > limit
+    feasible = (trial | clipped[:, None]).all(-1)                               # (200, A)
+    best = torch.where(feasible, alphas, torch.full_like(alphas, -1.0)).max(-1).values
+    assert bool((out.scale >= best - 1e-12).all())
+    assert bool((out.scale < best + 1 / 20000 + 1e-12).all())
+    assert 0 < int((out.scale < 1).sum()) < 200 and bool(clipped.any())
+    assert bool((out.tau.abs() <= limit).all())
+    free = ~clipped
+    expected = base + out.scale[:, None] * task
+    torch.testing.assert_close(out.tau[free], expected[free], rtol=0, atol=1e-12)
+    torch.testing.assert_close(out.clipped, clipped)
+
+
+def test_saturate_float32_never_exceeds_the_limits():
+    gen = torch.Generator().manual_seed(31)
+    limit = torch.tensor([50.0, 50.0, 15.0])
+    base = limit * (2 * torch.rand(5000, 3, generator=gen) - 1)
+    task = 1000 * torch.randn(5000, 3, generator=gen)
+    out = saturate(base, task, limit)
+    assert out.tau.dtype == torch.float32 and bool((out.tau.abs() <= limit).all())
+    # an active limit is reached to float32 rounding: the scale is not needlessly small
+    reference = saturate(base.double(), task.double(), limit.double())
+    torch.testing.assert_close(out.scale.double(), reference.scale, rtol=1e-4, atol=1e-6)
+
+
+def test_saturated_torque_keeps_gravity_and_posture(robot):
+    gen = torch.Generator().manual_seed(32)
+    q = random_configurations(robot, 50, seed=33)
+    q = q[(robot.gravity(q).abs() < 0.6 * robot.effort_limit).all(-1)][:8]
+    n = len(q)
+    assert n >= 4
+    q_rest = (q + 0.2 * torch.randn(n, 7, generator=gen, dtype=F64)).clamp(robot.lower, robot.upper)
+    qd = torch.zeros_like(q)
+    u = 400 * torch.nn.functional.normalize(torch.randn(n, 3, generator=gen, dtype=F64), dim=-1)
+    k = 10.0
+    out = robot.saturated_torque(q, qd, u, q_rest, k)
+    assert isinstance(out, SaturatedTorque)
+    jv = robot.jacobian(q)[..., :3, :]
+    task = (jv.mT @ u[..., None])[..., 0]
+    gravity_and_posture = robot.torque(q, qd, torch.zeros_like(u), q_rest, k)
+    assert bool(((gravity_and_posture + task).abs() > robot.effort_limit).any(-1).all())  # all saturate
+    torch.testing.assert_close(out.requested, robot.torque(q, qd, u, q_rest, k), rtol=0, atol=0)
+    assert bool((out.tau.abs() <= robot.effort_limit).all()) and not bool(out.clipped.any())
+    assert bool((out.scale > 0).all()) and bool((out.scale < 1).all())
+    # τ = g + posture + α Jᵀu: gravity and posture are kept whole, the force keeps its direction
+    torch.testing.assert_close(out.tau, gravity_and_posture + out.scale[:, None] * task,
+                               rtol=0, atol=1e-10)
+    torch.testing.assert_close(_task_force(jv, out.tau - robot.gravity(q)), out.scale[:, None] * u,
+                               rtol=0, atol=1e-8)
+    # one joint sits exactly on its limit (the scale is the largest possible)
+    ratio = (out.tau.abs() / robot.effort_limit).max(-1).values
+    torch.testing.assert_close(ratio, torch.ones(n, dtype=F64), rtol=0, atol=1e-12)
+    # within the limits the command is eq. (18) exactly
+    small = robot.saturated_torque(q, qd, 1e-3 * u, q_rest, k)
+    assert bool((small.scale == 1).all())
+    torch.testing.assert_close(small.tau, robot.torque(q, qd, 1e-3 * u, q_rest, k), rtol=0, atol=0)
+    # a tighter limit given explicitly
+    tight = robot.saturated_torque(q, qd, u, q_rest, k, limit=2 * robot.effort_limit)
+    assert bool((tight.scale > out.scale).all())
+
+
+def test_saturate_bad_input_names_the_argument():
+    x = torch.zeros(7, dtype=F64)
+    limit = torch.ones(7, dtype=F64)
+    with pytest.raises(TypeError, match="base must be a torch.Tensor; got list"):
+        saturate([0.0] * 7, x, limit)
+    with pytest.raises(ValueError, match=r"task has shape \(\); expected \(\.\.\., n\)"):
+        saturate(x, torch.tensor(0.0, dtype=F64), limit)
+    with pytest.raises(TypeError, match="limit has dtype torch.int64; expected a floating dtype"):
+        saturate(x, x, torch.ones(7, dtype=torch.int64))
+    with pytest.raises(TypeError, match="base, task and limit have dtypes torch.float64, torch.float32"):
+        saturate(x, x.float(), limit)
+    with pytest.raises(ValueError, match=r"base \(7,\), task \(6,\), limit \(7,\); expected"):
+        saturate(x, x[:6], limit)
+    with pytest.raises(ValueError, match="limit must be positive and finite"):
+        saturate(x, x, torch.zeros(7, dtype=F64))
+    with pytest.raises(ValueError, match="limit must be positive and finite"):
+        saturate(x, x, torch.full((7,), math.inf, dtype=F64))
+    robot = Baxter("right")
+    with pytest.raises(ValueError, match=r"limit has shape \(3,\); expected \(\.\.\., 7\)"):
+        robot.saturated_torque(x, x, torch.zeros(3, dtype=F64), x, 1.0, limit=torch.ones(3, dtype=F64))
 
 
 # ------------------------------------------------------------------ bad input

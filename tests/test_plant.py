@@ -132,7 +132,8 @@ def test_policy_rollout_reaches_a_cartesian_target_and_records_joint_states(robo
     steps = 150 * 5
     assert policy.replans == 150
     assert out.x.shape == (steps, 3)
-    assert set(out.extra) == {"q", "qd", "tau", "force", "limit_hit"}
+    assert set(out.extra) == {"q", "qd", "tau", "force", "limit_hit", "tau_requested", "task_scale",
+                              "saturated"}
     assert out.extra["q"].shape == (steps, 7) and out.extra["tau"].shape == (steps, 7)
     assert out.extra["limit_hit"].dtype == torch.bool and not out.extra["limit_hit"].any()
     # a reachable target 18 cm away is reached (the residual is the posture term's pull)
@@ -143,6 +144,8 @@ def test_policy_rollout_reaches_a_cartesian_target_and_records_joint_states(robo
     k = 300
     torch.testing.assert_close(out.x[k], robot.fk(out.extra["q"][k]).position, rtol=0, atol=1e-12)
     expected = robot.torque(out.extra["q"][k], out.extra["qd"][k], 3.0 * out.u[k], Q0, 10.0)
+    torch.testing.assert_close(out.extra["tau_requested"][k + 1], expected, rtol=0, atol=1e-12)
+    assert out.extra["task_scale"][k + 1] == 1  # within the effort limits: sent as requested
     torch.testing.assert_close(out.extra["tau"][k + 1], expected, rtol=0, atol=1e-12)
     torch.testing.assert_close(out.extra["force"][k + 1], 3.0 * out.u[k], rtol=0, atol=0)
     assert not out.extra["tau"][0].any()

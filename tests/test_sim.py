@@ -16,11 +16,20 @@ def robot():
     return Baxter("right")
 
 
-def random_configurations(robot, n, seed, margin=0.1):
-    """Configurations inside the limits, ``margin`` of each range away from the stops."""
+def random_configurations(robot, n, seed, margin=0.1, max_gravity=0.7):
+    """Configurations inside the limits, ``margin`` of each range away from the stops, where
+    gravity needs at most ``max_gravity`` of every joint's effort limit (so that the arm can
+    hold them and move; at about half of all poses Baxter's s1 cannot even hold itself);
+    ``max_gravity=None``: the first n draws, unfiltered."""
     gen = torch.Generator().manual_seed(seed)
-    frac = margin + (1 - 2 * margin) * torch.rand(n, 7, generator=gen, dtype=F64)
-    return robot.lower + (robot.upper - robot.lower) * frac
+    frac = margin + (1 - 2 * margin) * torch.rand(n if max_gravity is None else 500 * n, 7,
+                                                  generator=gen, dtype=F64)
+    q = robot.lower + (robot.upper - robot.lower) * frac
+    if max_gravity is None:
+        return q
+    holdable = (robot.gravity(q).abs() <= max_gravity * robot.effort_limit).all(-1)
+    assert int(holdable.sum()) >= n
+    return q[holdable][:n]
 
 
 def test_gravity_compensation_holds_the_pose(robot):
@@ -37,7 +46,7 @@ def test_gravity_compensation_holds_the_pose(robot):
 
 
 def test_without_gravity_compensation_the_arm_falls(robot):
-    q0 = random_configurations(robot, 4, seed=0)
+    q0 = random_configurations(robot, 4, seed=0, max_gravity=None)
     sim = ArmSimulator(robot, q0)
     x0 = robot.ee_state(q0, torch.zeros_like(q0)).position
     for _ in range(250):  # 0.5 s
@@ -72,12 +81,14 @@ def test_energy_is_conserved_without_damping_and_actuation(robot):
 
 def test_damping_dissipates_the_kinetic_energy(robot):
     # with gravity compensated (τ = g), the kinetic energy is conserved without damping and
-    # decreases monotonically with it
+    # decreases monotonically with it; a check of the integrator, so g is applied in full even
+    # where it exceeds the effort limits (s1 needs up to 2x its 50 N·m at random poses)
     q0 = random_configurations(robot, 2, seed=2, margin=0.3)
     qd0 = torch.full_like(q0, 0.5)
     kinetic = {}
     for damping in (0.0, 2.0):
-        sim = ArmSimulator(robot, q0, qd0=qd0, damping=damping, enforce_limits=False)
+        sim = ArmSimulator(robot, q0, qd0=qd0, damping=damping, enforce_limits=False,
+                           enforce_effort=False)
         values = []
         for _ in range(50):
             sim.step(robot.gravity(sim.q))
@@ -166,6 +177,66 @@ def test_rollout_applies_a_pushing_force(robot):
     assert 0.03 < sag < 0.07
 
 
+def test_effort_limits_clip_the_torque_and_are_counted(robot):
+    q0 = random_configurations(robot, 2, seed=6, margin=0.3, max_gravity=0.5)
+    limit = robot.effort_limit
+    sim = ArmSimulator(robot, q0)
+    reference = ArmSimulator(robot, q0, enforce_effort=False)  # driven by the clipped torque
+    excess = torch.zeros(7, dtype=F64)
+    excess[1], excess[4] = 30.0, -4.0                          # s1 (50 N·m), w0 (15 N·m)
+    counted = torch.zeros(7, dtype=torch.int64)
+    for tick in range(20):
+        tau = robot.gravity(sim.q).clone()
+        if tick % 4 == 0:  # 5 of the 20 ticks ask for more than the motors give
+            tau[0, 1] = limit[1] + excess[1]
+            tau[1, 4] = -limit[4] + excess[4]
+            counted[1] += 1
+            counted[4] += 1
+        result = sim.step(tau)
+        applied = torch.clamp(tau, -limit, limit)
+        reference.step(applied)
+        torch.testing.assert_close(result.tau, applied, rtol=0, atol=0)
+        torch.testing.assert_close(sim.q, reference.q, rtol=0, atol=0)  # the arm felt the clip
+        assert result.saturated.tolist() == (tau.abs() > limit).tolist()
+    assert sim.ticks == 40 and sim.saturated_ticks == 10
+    assert sim.saturation_ticks.tolist() == counted.tolist()
+    torch.testing.assert_close(sim.saturation_max_excess,
+                               torch.tensor([0.0, 30.0, 0.0, 0.0, 4.0, 0.0, 0.0], dtype=F64))
+    # without enforcement nothing is clipped or counted
+    assert reference.saturated_ticks == 0 and int(reference.saturation_ticks.sum()) == 0
+
+
+def test_rollout_scales_the_task_part_and_keeps_gravity(robot):
+    """A target 60 cm away with a stiff spring asks s1 and e1 for more than their 50 N·m: the
+    torque law shortens the force (gravity and posture kept), so the simulator never clips."""
+    q0 = random_configurations(robot, 2, seed=7, margin=0.15, max_gravity=0.4)
+    x0 = robot.ee_state(q0, torch.zeros_like(q0)).position
+    target = x0 + torch.tensor([0.4, -0.3, -0.3], dtype=F64)
+
+    def controller(t, q, qd, x, xd):
+        return 600.0 * (target - x) - 20.0 * xd
+
+    sim = ArmSimulator(robot, q0)
+    out = sim.rollout(controller, 0.2, k_null=5.0)
+    limit = robot.effort_limit
+    assert bool(((out.tau_requested.abs() / limit).amax((-1, -2)) > 1.5).all())  # really asked too much
+    assert bool((out.tau.abs() <= limit).all())
+    assert bool((out.task_scale < 1).any(-1).all()) and bool((out.task_scale > 0).all())
+    assert not bool(out.saturated.any()) and sim.saturated_ticks == 0
+    # every recorded tick: τ = g + posture + α Jᵀu (α = 1 where within the limits)
+    k = int((out.task_scale[0] < 1).nonzero()[0])
+    kept = robot.torque(out.q[:, k], out.qd[:, k], torch.zeros_like(out.u[:, k]), q0, 5.0)
+    task = (robot.jacobian(out.q[:, k])[..., :3, :].mT @ out.u[:, k, :, None])[..., 0]
+    torch.testing.assert_close(out.tau[:, k], kept + out.task_scale[:, k, None] * task,
+                               rtol=0, atol=1e-10)
+    # without the scaling, eq. (18) goes to the motors as written and the simulator clips it
+    clipping = ArmSimulator(robot, q0)
+    raw = clipping.rollout(controller, 0.2, k_null=5.0, saturate=False)
+    assert bool((raw.task_scale == 1).all()) and bool(raw.saturated.any())
+    assert clipping.saturated_ticks == int(raw.saturated.any(-1).sum()) > 0
+    assert bool((raw.tau.abs() <= limit).all())
+
+
 def test_bad_input_names_the_argument(robot):
     q0 = robot.lower + 0.5 * (robot.upper - robot.lower)
     sim = ArmSimulator(robot, q0)
@@ -187,6 +258,8 @@ def test_bad_input_names_the_argument(robot):
         ArmSimulator(robot, q0, damping=-1.0)
     with pytest.raises(ValueError, match=r"tau has shape \(3,\); expected \(\.\.\., 7\)"):
         sim.step(torch.zeros(3, dtype=F64))
+    with pytest.raises(ValueError, match="tau contains NaN or inf; expected finite joint torques"):
+        sim.step(torch.full((7,), float("nan"), dtype=F64))
     with pytest.raises(ValueError, match=r"f_ext has shape \(7,\); expected \(\.\.\., 3\)"):
         sim.step(torch.zeros(7, dtype=F64), f_ext=torch.zeros(7, dtype=F64))
     with pytest.raises(TypeError, match="controller must be callable"):
