@@ -10,9 +10,14 @@ controller (sec. 3.3): the arm yields more along the direction in which the demo
 (low target precision, low stiffness) than along the one in which they agreed, and recovers.
 
 Set-up (all in Baxter's ``base`` frame, which is the world frame):
-* start configuration ``Q0`` (gripper pointing down, in front of the robot, well inside the joint
-  limits and away from singularities: smallest singular value of J_v ≈ 0.31 m/rad); the task's
-  base frame sits at its end-effector position x0, so the demonstrations start where the arm does;
+* start configuration ``Q0``: the upper arm hanging forward below the shoulder, the elbow bent, the
+  gripper pointing forward at about 34 cm in front of the base origin and 8 cm below it (well inside
+  the joint limits and away from singularities: smallest singular value of J_v ≈ 0.27 m/rad along
+  the task).  The place was chosen for torque: Baxter's shoulder pitch s1 has 50 N·m, and with the
+  task further out (the earlier x0 = (0.59, −0.36, −0.06) m) gravity alone took 84-106 % of it.
+  Here gravity takes at most about 50 % of any joint's limit along every path (printed at the end
+  of a run), as a real dressing set-up would be placed, close in front of the arm.  The task's base
+  frame sits at the end-effector position x0, so the demonstrations start where the arm does;
 * the synthetic dressing task of :func:`experiments.tasks.dressing.synthetic_dressing` in 3-D, scaled to
   the arm's reach (``TASK``): the hand 15 cm forward and 15 cm below x0 (± 5 cm in each axis),
   the shoulder 15 cm forward and 15 cm above the hand; "waiting" hands 75 cm ahead of x0;
@@ -46,14 +51,27 @@ drive the arm through eq. (18) at 500 Hz with planning at 100 Hz:
 * GMR-only: the target is p(x | hand) by GMR over the states (one Gaussian by moment matching)
   for the LQT: it reacts to the hand, but the states of the whole dressing movement share the
   same hand, so the target is their blend;
-* time-only: durations and transitions only (the person is not sensed; the frames still move).
+* time-only: durations and transitions only (the person is not sensed).
+
+The two baselines know the frames a real robot would know before the person arrives: frozen at
+their pose at t = 0 (the hand frame where the absent hand rests); the proposed controller's hand
+frame follows the hand.
 
 Per scenario: completed (the sleeve ends within ``COMPLETION_TOLERANCE`` = 5 cm of the shoulder,
-having passed within 5 cm of the hand), |start delay| (when the end-effector has covered a quarter
-of the way from its start to the hand, against when the hand came to rest), the final distance to the shoulder, the largest distance
-between the sleeve and the forearm segment (hand → shoulder) during the slide, and the largest
-|τ| (gravity included) over Baxter's effort limit. Force peaks during a push are measured for the
-proposed controller only (the push tables above).
+having passed within 5 cm of the hand), |start delay| on the state sequence (when the controller's
+forward variable, for GMR-only its responsibilities, first puts half its mass on the states of the
+dressing movement, against when the hand came to rest; those states, from the reach states on,
+are the ones in which most Viterbi steps of the segmented demos are reach, dwell, arm or hold
+steps, :func:`segment_states`), the same delay by
+distance beside it (when the end-effector has covered a quarter of the way from its start to the
+hand: that mixes where the target is with when the robot starts), the final distance to the
+shoulder, the largest distance between the sleeve and the forearm segment (hand → shoulder)
+during the slide, and the torque use: the largest |τ| of eq. (18) as requested (gravity included)
+over Baxter's effort limit, before saturation, the share of control ticks in which the torque law
+had to scale the task part to fit the limits (:meth:`robots.baxter.Baxter.saturated_torque`:
+gravity and posture kept), and the largest share of a limit that gravity alone takes along the
+path. Force peaks during a push are measured for the proposed controller only (the push tables
+above).
 
 Run: ``python -m experiments.baxter_dressing [--quick] [--seed N] [--out DIR]``.
 """
@@ -69,20 +87,20 @@ import torch
 from robots.baxter import Baxter
 from robots.plant import ArmPlant
 from robots.sim import ArmSimulator
-from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
+from .tasks.dressing import DRESSING_PHASES, DressingTask, dressing_ground_truth, synthetic_dressing
 from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes, markdown_table, parser, write_outputs
 from ._harness import stats
-from .tasks.approach import random_scenarios, with_approaches
+from .tasks.approach import approach_demos, random_scenarios
 
 NAME = "baxter_dressing"
 F64 = torch.float64
 
 #: start (and null-space rest) configuration of the right arm, s0 s1 e0 e1 w0 w1 w2 (rad)
-Q0 = (0.6, -0.9, 0.0, 1.9, 0.0, 0.6, 0.0)
+Q0 = (-0.82, 0.56, -0.15, 1.79, 1.10, 1.40, 0.0)
 #: the 3-D dressing task relative to the start x0, shrunk to the arm's workspace
 TASK = dict(hand_center=(0.15, 0.0, -0.15), hand_range=0.05, arm_vector=(0.15, 0.0, 0.15),
             wait_center=(0.75, 0.0, 0.10), reach_threshold=0.30, wait_s=(1.2, 2.0))
@@ -186,6 +204,8 @@ def main(argv=None) -> dict:
     metrics["comparison"] = {
         "controllers": CONTROLLERS, "completion_tolerance_cm": comparison["completion_tolerance_cm"],
         "moved_threshold_cm": comparison["moved_threshold_cm"], "towards_fraction": comparison["towards_fraction"],
+        "reach_states": comparison["reach_states"], "movement_states": comparison["movement_states"],
+        "baseline_frames": "frozen at t = 0 (before the person arrives)",
         "n_demos": comparison["n_demos"],
         "fit_notes": comparison["fit_notes"],
         "scenarios": [{"hand_m": [round(float(c), 4) for c in sc.near], "arrives_s": round(sc.arrived(), 3),
@@ -193,6 +213,8 @@ def main(argv=None) -> dict:
     metrics["seconds"] = {"setup_and_fit": round(fitted - clock, 1), "push": round(pushed_done - fitted, 1),
                           "comparison": round(elapsed - (pushed_done - clock), 1), "total": round(elapsed, 1)}
     table = _tables(metrics) + "\n\n## Proposed vs GMR-only vs time-only (sec. 4.2)\n\n" + _comparison_table(comparison)
+    metrics["gravity_share"] = _gravity_summary(metrics)
+    table += "\n\n" + metrics["gravity_share"]["text"]
     print(table)
     write_outputs(args.out, metrics, table, "Baxter dressing: the policy on the simulated arm")
     _figure_paths(demos, situation, gt_path, point, free, pushes, args.out / "paths.png")
@@ -227,9 +249,25 @@ def _workspace_check(robot: Baxter, q0: torch.Tensor, task: DressingTask, durati
                       k_null=K_NULL)
     error = (out.x[:, -1] - targets).norm(dim=-1)
     jacobian = robot.jacobian(out.q[:, -1])[:, :3]
+    gravity = robot.gravity(out.q).abs() / robot.effort_limit
     return {"targets": len(targets), "max_error_cm": 100 * float(error.max()),
             "min_singular_value": float(torch.linalg.svdvals(jacobian).min()),
-            "limit_hits": sim.limit_hits}
+            "limit_hits": sim.limit_hits, "gravity_share": round(float(gravity.max()), 4),
+            "gravity_share_at_targets": round(float(gravity[:, -1].max()), 4),
+            "min_task_scale": round(float(out.task_scale.min()), 4)}
+
+
+def _gravity_summary(m: dict) -> dict:
+    """The largest share of an effort limit that gravity alone takes along the paths of the runs."""
+    arm = max(m["torque"][k]["gravity_share"] for k in ("free", "push_varied", "push_agreed"))
+    per = {name: m[name]["gravity_share"] for name in CONTROLLERS}
+    scenarios = [r["gravity_share"] for r in m["proposed"]["per_scenario"]]
+    text = (f"Gravity alone needs at most {100 * arm:.0f} % of any joint's effort limit along the arm runs above, "
+            f"{100 * max(scenarios):.0f} % along every scenario's path of the proposed controller (per scenario "
+            f"{', '.join(f'{100 * v:.0f}' for v in scenarios)} %), and "
+            + ", ".join(f"{100 * v:.0f} % for {name}" for name, v in per.items() if name != "proposed")
+            + f" (target: at most {100 * GRAVITY_SHARE:.0f} %).")
+    return {"arm_runs": arm, "proposed_scenarios": max(scenarios), "per_controller": per, "text": text}
 
 
 def _mean_operational_inertia(robot: Baxter, q: torch.Tensor) -> float:
@@ -317,8 +355,8 @@ def _metrics(args, robot, task, demos, fit, situation, gt_path, point, free, pus
             **_deviation(pushed, free, v),
             "final_distance_to_shoulder_cm": _cm((pushed.x[-1] - situation.shoulder).norm()),
         }
-    q, tau = free.extra["q"], free.extra["tau"]
-    active = (tau[1:] - robot.gravity(q[:-1])).abs().max(0).values  # τ − g(q) of each tick
+    q, tau = free.extra["q"], free.extra["tau_requested"]
+    active = (tau[1:] - robot.gravity(q[:-1])).abs().max(0).values  # τ − g(q) of each tick, as requested
     visited = [int(s) for s in torch.unique_consecutive(free.states[:, 0])]
     return {
         "seed": args.seed, "quick": args.quick,
@@ -340,7 +378,9 @@ def _metrics(args, robot, task, demos, fit, situation, gt_path, point, free, pus
         "push": {"force_N": PUSH_FORCE, "start_s": PUSH_START, "duration_s": PUSH_DURATION, **push},
         "torque": {"max_abs_tau_minus_gravity_Nm": [round(float(c), 2) for c in active],
                    "effort_limit_Nm": [float(c) for c in robot.effort_limit],
-                   "joint_limit_hits": int(free.extra["limit_hit"].sum())},
+                   "joint_limit_hits": int(free.extra["limit_hit"].sum()),
+                   "free": _torque_use(free.extra, robot),
+                   **{f"push_{name}": _torque_use(pushed.extra, robot) for name, pushed in pushes.items()}},
         "force_mappings": mappings,
     }
 
@@ -374,13 +414,20 @@ def _tables(m: dict) -> str:
              f"to the shoulder {r['final_distance_to_shoulder_cm']} cm (point mass "
              f"{r['point_mass_final_distance_to_shoulder_cm']} cm). Workspace check: {w['targets']} box corners "
              f"and shoulders reached within {w['max_error_cm']:.2f} cm (smallest singular value of J_v "
-             f"{w['min_singular_value']:.3f}). Push {m['push']['force_N']} N for {m['push']['duration_s']} s at "
+             f"{w['min_singular_value']:.3f}; gravity along its paths at most {100 * w['gravity_share']:.0f} % of an "
+             f"effort limit). Push {m['push']['force_N']} N for {m['push']['duration_s']} s at "
              f"t = {m['push']['start_s']} s. Peak |τ − g(q)| per joint {q['max_abs_tau_minus_gravity_Nm']} N·m "
              f"(effort limits {q['effort_limit_Nm']}); joint-limit hits {q['joint_limit_hits']}. "
              "Same-time errors include the timing difference (the ground truth uses the mid-range phase "
              "durations); path errors are timing-free. The arm stiffness is m nᵀK_P n with m the effective "
              f"mass {m['effective_mass_kg']} kg of the force map F = m u.")
-    return f"{tracking}\n\n{push}\n\n{mappings}\n\n{notes}"
+    torque_rows = [[label, u["max_torque_ratio"], u["max_torque_ratio_joint"], f"{100 * u['saturation_share']:.2f} %",
+                    u["min_task_scale"], f"{100 * u['gravity_share']:.0f} % ({u['gravity_share_joint']})"]
+                   for label, u in (("unpushed", q["free"]), ("pushed (demos varied)", q["push_varied"]),
+                                    ("pushed (demos agreed)", q["push_agreed"]))]
+    torques = markdown_table(["arm run", "max |τ| / effort limit before saturation", "joint", "saturated ticks",
+                              "smallest task scale", "max gravity / effort limit"], torque_rows)
+    return f"{tracking}\n\n{push}\n\n{mappings}\n\n{torques}\n\n{notes}"
 
 
 # --------------------------------------------------------------------------- figures
@@ -450,6 +497,8 @@ def _figure_push(free, pushes, directions, mass, path) -> None:
 COMPLETION_TOLERANCE = 0.05  # m
 MOVED = 0.03                 # m from the start: the robot has started moving (reported)
 TOWARDS = 0.25               # fraction of the start → hand distance covered: it moves towards the hand
+SATURATION_SHARE = 0.01      # issue 15: saturating in under 1 % of the ticks is acceptable
+GRAVITY_SHARE = 0.6          # gravity at most this share of any joint's effort limit along the paths
 CONTROLLERS = {
     "proposed": "sensorimotor HSMM, forward messages on the hand (eq. 13), relative-time GMR, LQT",
     "gmr_only": "p(ξ | ξ^S) by GMR on the hand position, one Gaussian target for the LQT",
@@ -512,7 +561,59 @@ def _segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torc
     return (p - (a + s[:, None] * ab)).norm(dim=-1)
 
 
-def _scenario_metrics(out, scenario, robot) -> dict:
+def segment_states(model, ys, phase: torch.Tensor) -> dict:
+    """Which states hold which part of the task, by Viterbi on the demos with their known segmentation.
+
+    ``phase`` (N, Tmax): codes of :data:`DRESSING_PHASES` of the first N demos of ``ys`` (-1 padding; the
+    approach demos "wait" until the hand has arrived). Each state is labelled by the phase of most of its
+    Viterbi steps: "reach" the states mostly in the reach (a state that also holds the short rest before
+    it counts when the reach dominates), "movement" the states mostly in the reach, dwell, arm or hold,
+    the dressing movement from its start on (the others hold the waiting).
+
+    Shapes: ys list of (T_n, D) -> {"reach": [...], "movement": [...]} sorted state indices.
+    """
+    counts = torch.zeros(model.n_states, len(DRESSING_PHASES), dtype=F64)
+    with torch.no_grad():
+        for n in range(phase.shape[0]):
+            path = model.hsmm.viterbi(ys[n]).path
+            labels = phase[n, : path.shape[0]]
+            valid = labels >= 0
+            counts.index_put_((path[valid], labels[valid]), torch.ones(int(valid.sum()), dtype=F64),
+                              accumulate=True)
+    total = counts.sum(-1).clamp(min=1)
+    codes = [DRESSING_PHASES.index(p) for p in ("reach", "dwell", "arm", "hold")]
+    reach = torch.nonzero(counts[:, codes[0]] > 0.5 * total).flatten().tolist()
+    movement = torch.nonzero(counts[:, codes].sum(-1) > 0.5 * total).flatten().tolist()
+    return {"reach": reach, "movement": movement}
+
+
+def _torque_use(extra, robot) -> dict:
+    """Torque figures of one arm rollout (rows 1.. of ``ArmPlant.record``; row 0 precedes the first tick).
+
+    max_torque_ratio: max |τ| / effort limit of eq. (18) as requested, before saturation;
+    saturation_share: fraction of control ticks in which the torque law scaled the task part or the
+    simulator clipped; gravity_share: max |g(q)| / effort limit along the path (what the pose costs).
+    """
+    limit = robot.effort_limit
+    requested = extra["tau_requested"][1:].abs() / limit                # (N-1, 7)
+    peak = int(requested.max(-1).values.argmax())
+    gravity = robot.gravity(extra["q"]).abs() / limit                   # (N, 7)
+    saturated = (extra["task_scale"][1:] < 1) | extra["saturated"][1:].any(-1)
+    return {"max_torque_ratio": round(float(requested[peak].max()), 4),
+            "max_torque_ratio_joint": robot.joint_names[int(requested[peak].argmax())],
+            "max_torque_ratio_tick": peak + 1,
+            "max_torque_ratio_per_joint": [round(float(r), 3) for r in requested.max(0).values],
+            "max_applied_torque_ratio": round(float((extra["tau"][1:].abs() / limit).max()), 4),
+            "saturation_share": round(float(saturated.to(F64).mean()), 5),
+            "saturated_ticks": int(saturated.sum()), "control_ticks": int(saturated.numel()),
+            "min_task_scale": round(float(extra["task_scale"][1:].min()), 4),
+            "clipped_ticks_per_joint": [int(c) for c in extra["saturated"][1:].sum(0)],
+            "gravity_share": round(float(gravity.max()), 4),
+            "gravity_share_joint": robot.joint_names[int(gravity.max(0).values.argmax())],
+            "gravity_share_per_joint": [round(float(r), 3) for r in gravity.max(0).values]}
+
+
+def _scenario_metrics(out, scenario, robot, segments: dict) -> dict:
     t = out.t
     x = out.x
     hands = torch.stack([scenario.hand(float(ti)) for ti in t])
@@ -520,8 +621,16 @@ def _scenario_metrics(out, scenario, robot) -> dict:
     moved = torch.nonzero((x - x[0]).norm(dim=-1) > MOVED).flatten()
     t_first = float(t[moved[0]]) if len(moved) else None
     arrived = scenario.arrived()
-    # moving towards the hand: a quarter of the way from the start to where the hand comes to rest covered
-    # (a drift of a few cm at the start, or a move towards the absent hand, does not count)
+    # timing on the state sequence: the reach starts when the controller's forward variable (GMR-only: its
+    # responsibilities) puts at least half its mass on the states of the dressing movement, against when the
+    # hand came to rest (mass, not the argmax: a forward variable without observations spreads over the
+    # states, and its argmax can skip a state)
+    current = out.filtered.argmax(-1)
+    moving = out.filtered[:, segments["movement"]].sum(-1)
+    in_reach = torch.nonzero(moving >= 0.5).flatten()
+    t_reach = float(out.plan_t[in_reach[0]]) if len(in_reach) else None
+    # the spatial measure kept beside it: a quarter of the way from the start to where the hand comes to
+    # rest covered (it mixes where the target is with when the robot starts)
     progress = (x - scenario.near).norm(dim=-1) <= (1 - TOWARDS) * float((x[0] - scenario.near).norm())
     towards = torch.nonzero(progress).flatten()
     t_move = float(t[towards[0]]) if len(towards) else None
@@ -530,24 +639,28 @@ def _scenario_metrics(out, scenario, robot) -> dict:
     final = float((x[-1] - shoulders[-1]).norm())
     slide = (100 * float(_segment_distance(x[near[0]:], hands[near[0]:], shoulders[near[0]:]).max())
              if len(near) else None)
-    tau = out.extra["tau"][1:]
-    ratios = tau.abs() / robot.effort_limit                            # (N-1, 7)
-    peak = int(ratios.max(-1).values.argmax())
-    ratio = float(ratios[peak].max())
+    torque = _torque_use(out.extra, robot)
+    torque["max_torque_ratio_at_s"] = round(float(t[torque.pop("max_torque_ratio_tick")]), 3)
+    visited, counts = torch.unique_consecutive(current, return_counts=True)
+    entered = torch.cumsum(counts, 0) - counts                          # tick each run of a state starts
+    end = float(out.plan_t[-1])
     return {"completed": bool(len(near) > 0 and final < COMPLETION_TOLERANCE),
             "reached_hand": bool(len(near) > 0),
             "hand_arrived_s": round(arrived, 3),
+            "reach_state_starts_s": None if t_reach is None else round(t_reach, 3),
+            # never in a reach state: the delay is at least the rest of the run
+            "start_delay_s": round(abs(t_reach - arrived) if t_reach is not None else end - arrived, 3),
+            "start_delay_signed_s": None if t_reach is None else round(t_reach - arrived, 3),
+            "never_reach_state": t_reach is None,
+            "states_visited": [int(k) for k in visited],
+            "state_entered_s": [round(float(out.plan_t[i]), 2) for i in entered],
             "started_moving_s": None if t_first is None else round(t_first, 3),
             "started_towards_hand_s": None if t_move is None else round(t_move, 3),
-            # never moved: the delay is at least the rest of the run
-            "start_delay_s": round(abs(t_move - arrived) if t_move is not None else float(t[-1]) - arrived, 3),
+            "start_delay_distance_s": round(abs(t_move - arrived) if t_move is not None else float(t[-1]) - arrived, 3),
             "never_moved": t_move is None,
             "final_distance_to_shoulder_cm": round(100 * final, 2),
             "max_distance_sleeve_to_arm_during_slide_cm": None if slide is None else round(slide, 2),
-            "max_torque_ratio": round(ratio, 4),
-            "max_torque_ratio_joint": robot.joint_names[int(ratios[peak].argmax())],
-            "max_torque_ratio_at_s": round(float(t[peak + 1]), 3),
-            "max_torque_ratio_per_joint": [round(float(r), 3) for r in ratios.max(0).values],
+            **torque,
             "joint_limit_hits": int(out.extra["limit_hit"].sum()),
             "moving_hand": scenario.shift is not None}
 
@@ -556,14 +669,16 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
     """The three controllers of sec. 4.2 on the same scenarios, all on the arm through eq. (18)."""
     task = DressingTask.for_dim(3, base=tuple(x0.tolist()), **TASK)
     n_dressing, n_waiting, n_approach = (5, 2, 2) if quick else (8, 3, 3)
-    demos = with_approaches(synthetic_dressing(n_dressing, n_waiting, task=task, generator=generator), task,
-                            n_approach, generator=generator)
+    data = approach_demos(synthetic_dressing(n_dressing, n_waiting, task=task, generator=generator), task,
+                          n_approach, generator=generator)
+    demos = data.demos
     model = SensorimotorHSMM(8, 2, 3, 3, max_duration=int(1.3 * int(demos.lengths.max())) + 10)
     ys = model.demo_observations(demos)
     _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(0.01, 0.3),
                                     n_restarts=2 if quick else restarts, init="bins", generator=generator,
                                     verbose=False)
     phase = fit_phase(model, ys)
+    segments = segment_states(model, ys, data.phase)
     policies = {
         "proposed": ReplanningPolicy(model, phase, dt=demos.dt, horizon=100, mode="sensory-constant",
                                      observe="sensory", control_weight=CONTROL_WEIGHT),
@@ -577,11 +692,15 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
     paths = {name: [] for name in policies}
     for scenario in scenarios:
         n_ticks = round((scenario.arrived() + (2.6 if quick else 3.2)) / demos.dt)
+        # the baselines know the frames as they were before the person arrived (a robot without a
+        # person tracker); the proposed controller follows the hand frame as it moves
+        frozen = scenario.frames(0.0)
         for name, policy in policies.items():
             plant = ArmPlant(robot, ArmSimulator(robot, q0.clone(), dt=demos.dt / substeps), q0, K_NULL, mass=mass)
-            out = rollout(policy, plant, n_ticks, sensory=scenario.hand, frames=scenario.frames,
+            frames = scenario.frames if name == "proposed" else (lambda t, f=frozen: f)
+            out = rollout(policy, plant, n_ticks, sensory=scenario.hand, frames=frames,
                           substeps=substeps, record=ArmPlant.record)
-            per_scenario[name].append(_scenario_metrics(out, scenario, robot))
+            per_scenario[name].append(_scenario_metrics(out, scenario, robot, segments))
             paths[name].append(out.x[::substeps])
             if bar is not None:
                 bar.update(1)
@@ -589,6 +708,7 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
     for name, rows in per_scenario.items():
         slides = [r["max_distance_sleeve_to_arm_during_slide_cm"] for r in rows
                   if r["max_distance_sleeve_to_arm_during_slide_cm"] is not None]
+        signed = [r["start_delay_signed_s"] for r in rows if r["start_delay_signed_s"] is not None]
         summary[name] = {
             "completed": sum(r["completed"] for r in rows) / len(rows),
             # mean over scenarios (the issue's keys), spread beside
@@ -596,7 +716,15 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
             "start_delay_s_std": stats([r["start_delay_s"] for r in rows])["std"],
             "final_distance_to_shoulder_cm": stats([r["final_distance_to_shoulder_cm"] for r in rows])["mean"],
             "final_distance_to_shoulder_cm_std": stats([r["final_distance_to_shoulder_cm"] for r in rows])["std"],
+            # before saturation: what eq. (18) asked for
             "max_torque_ratio": max(r["max_torque_ratio"] for r in rows),
+            "max_applied_torque_ratio": max(r["max_applied_torque_ratio"] for r in rows),
+            "saturation_share": round(sum(r["saturated_ticks"] for r in rows) / sum(r["control_ticks"] for r in rows), 5),
+            "saturation_share_max": max(r["saturation_share"] for r in rows),
+            "gravity_share": max(r["gravity_share"] for r in rows),
+            "start_delay_signed_s": stats(signed)["mean"] if signed else None,
+            "never_reach_state": sum(r["never_reach_state"] for r in rows),
+            "start_delay_distance_s": stats([r["start_delay_distance_s"] for r in rows])["mean"],
             "max_distance_sleeve_to_arm_during_slide_cm": max(slides) if slides else None,
             "never_moved": sum(r["never_moved"] for r in rows),
             "per_scenario": rows,
@@ -607,11 +735,16 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
         "only_proposed_completes": proposed["completed"] == 1.0 and all(o["completed"] < 1.0 for o in others),
         "proposed_synchronises_best": all(proposed["start_delay_s"] < o["start_delay_s"] for o in others),
         "torques_within_effort_limits": all(summary[n]["max_torque_ratio"] <= 1.0 for n in summary),
+        # issue 15's target: within the limits before saturation, or saturating in under 1 % of the ticks
+        # and still completing every scenario
+        "proposed_within_effort_limits": proposed["max_torque_ratio"] <= 1.0 or (
+            proposed["saturation_share"] < SATURATION_SHARE and proposed["completed"] == 1.0),
+        "gravity_leaves_torque_to_spare": proposed["gravity_share"] <= GRAVITY_SHARE,
     }
     return {"summary": summary, "claims": claims, "paths": paths, "scenarios": scenarios, "demos": demos,
             "fit_notes": notes, "n_demos": {lab: demos.labels.count(lab) for lab in set(demos.labels)},
             "completion_tolerance_cm": 100 * COMPLETION_TOLERANCE, "moved_threshold_cm": 100 * MOVED,
-            "towards_fraction": TOWARDS}
+            "towards_fraction": TOWARDS, "reach_states": segments["reach"], "movement_states": segments["movement"]}
 
 
 def _comparison_table(c: dict) -> str:
@@ -619,15 +752,27 @@ def _comparison_table(c: dict) -> str:
     for name, s in c["summary"].items():
         slide = s["max_distance_sleeve_to_arm_during_slide_cm"]
         rows.append([name, f"{s['completed']:.2f}", f"{s['start_delay_s']:.2f} ± {s['start_delay_s_std']:.2f}",
+                     "–" if s["start_delay_signed_s"] is None else f"{s['start_delay_signed_s']:+.2f}",
+                     s["never_reach_state"], f"{s['start_delay_distance_s']:.2f}",
                      f"{s['final_distance_to_shoulder_cm']:.1f} ± {s['final_distance_to_shoulder_cm_std']:.1f}",
-                     "–" if slide is None else f"{slide:.1f}", f"{s['max_torque_ratio']:.3f}", s["never_moved"]])
-    table = markdown_table(["controller", "completed (fraction)", "|start delay| [s]", "final distance to shoulder [cm]",
-                            "max sleeve-arm distance in slide [cm]", "max |τ| / effort limit", "never moved"], rows)
+                     "–" if slide is None else f"{slide:.1f}", f"{s['max_torque_ratio']:.3f}",
+                     f"{100 * s['saturation_share']:.2f} %", f"{100 * s['gravity_share']:.0f} %"])
+    table = markdown_table(["controller", "completed (fraction)", "|start delay| [s]", "signed [s]",
+                            "reach never started", "|delay| by distance [s]", "final distance to shoulder [cm]",
+                            "max sleeve-arm distance in slide [cm]", "max |τ| / effort limit before saturation",
+                            "saturated ticks", "gravity / effort limit"], rows)
     claims = markdown_table(["claim", "holds"], [[k, v] for k, v in c["claims"].items()])
     return (f"{table}\n\nCompleted: the sleeve ends within {c['completion_tolerance_cm']:.0f} cm of the shoulder "
             f"after passing within {c['completion_tolerance_cm']:.0f} cm of the hand. Start delay: |time the "
-            f"end-effector has covered {c['towards_fraction']:.0%} of the way from its start to the hand − time the "
-            "hand came to rest|. "
+            f"controller's forward variable (GMR-only: its responsibilities) first puts half its mass on the states of "
+            f"the dressing movement {c['movement_states']} (reach states {c['reach_states']} and those after them) − "
+            "time the hand came to rest| (signed: mean of reach start − rest, over the scenarios that reach); a run "
+            "that never gets there counts the rest of the run. "
+            f"By distance: the same with the time the end-effector has covered {c['towards_fraction']:.0%} of the way "
+            "from its start to the hand (spatial tracking, not timing). The baselines see the frames frozen at their "
+            "pose before the person arrives. Torque before saturation: eq. (18) as requested; saturated ticks: "
+            "control ticks in which the task part was scaled to fit the effort limits; gravity: max |g(q)| / limit "
+            "along the path. "
             f"Demos: {c['n_demos']}. The last scenario moves the hand during the dressing.\n\n{claims}")
 
 

@@ -167,7 +167,32 @@ def test_baxter_dressing_quick_values(tmp_path):
         assert 0 < c["max_torque_ratio"] < 10
     assert m["proposed"]["completed"] == 1.0
     assert m["gmr_only"]["final_distance_to_shoulder_cm"] > m["comparison"]["completion_tolerance_cm"]
-    assert all(isinstance(v, bool) for v in m["claims"].values())
+    # issue 15 §2: the proposed controller within the effort limits, gravity leaving torque to spare
+    p = m["proposed"]
+    assert p["max_torque_ratio"] <= 1.0 and p["saturation_share"] == 0.0 and p["gravity_share"] <= 0.6
+    assert m["torque"]["free"]["max_torque_ratio"] <= 1.0 and m["gravity_share"]["arm_runs"] <= 0.6
+    for name in ("proposed", "gmr_only", "time_only"):
+        for row in m[name]["per_scenario"]:
+            assert row["max_applied_torque_ratio"] <= 1.0 + 1e-12  # what reaches the motors never exceeds
+            assert row["max_applied_torque_ratio"] <= row["max_torque_ratio"] + 1e-12
+            assert 0.0 <= row["saturation_share"] <= 1.0
+    # issue 14 §4: the time-only baseline, blind to the person and with the frames of before their arrival,
+    # enters its reach state long before the hand comes to rest, and does not dress
+    reach, movement = m["comparison"]["reach_states"], m["comparison"]["movement_states"]
+    assert reach and set(reach) < set(movement) <= set(range(8))
+    t = m["time_only"]["per_scenario"][0]
+    assert t["reach_state_starts_s"] is not None and t["start_delay_signed_s"] < -0.3
+    assert m["time_only"]["completed"] == 0.0
+    assert p["start_delay_s"] < m["time_only"]["start_delay_s"]
+    # the claims follow from the numbers
+    c = m["claims"]
+    assert c["torques_within_effort_limits"] == all(m[n]["max_torque_ratio"] <= 1.0 for n in ("proposed", "gmr_only",
+                                                                                             "time_only"))
+    assert c["proposed_synchronises_best"] == all(p["start_delay_s"] < m[n]["start_delay_s"]
+                                                  for n in ("gmr_only", "time_only"))
+    assert c["only_proposed_completes"] == (p["completed"] == 1.0 and m["gmr_only"]["completed"] < 1.0
+                                            and m["time_only"]["completed"] < 1.0)
+    assert c["proposed_within_effort_limits"] and c["gravity_leaves_torque_to_spare"]
     assert {"paths.png", "push.png", "comparison.png"} <= {p.name for p in tmp_path.glob("*.png")}
 
 

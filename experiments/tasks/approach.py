@@ -10,6 +10,8 @@ demonstrations that contain an approach have per-step frames.
   the waiting demos of :func:`~experiments.tasks.dressing.synthetic_dressing`, plus ``n_approach``
   demos of the whole task (hand absent, approaching, robot waiting until it has arrived, then
   dressing). All demos get per-step frames (constant ones are repeated).
+  :func:`approach_demos` is the same set with its ground-truth segmentation (the robot's phase
+  per step; "wait" while the person is not there yet).
 * :class:`Scenario`: one test situation (arrival time and place, optional shift); ``hand(t)``,
   ``frames(t)`` and ``shoulder(t)`` give the person at time t.
 """
@@ -22,9 +24,9 @@ import torch
 
 from torchhsmm.data import Demos, validate_demos
 
-from .dressing import DressingTask, SyntheticDressing, _dressing_path
+from .dressing import DRESSING_PHASES, DressingTask, SyntheticDressing, _dressing_path
 
-__all__ = ["Scenario", "random_scenarios", "with_approaches"]
+__all__ = ["Scenario", "approach_demos", "random_scenarios", "with_approaches"]
 
 F64 = torch.float64
 
@@ -98,12 +100,27 @@ def with_approaches(data: SyntheticDressing, task: DressingTask, n_approach: int
     approaches a place in the dressing box in ``approach_s``, and the demonstrator, who waited at
     the start, then dresses as in a sleeve demo. Labels: "dressing", "waiting", "approach".
     """
+    return approach_demos(data, task, n_approach, generator=generator, approach_s=approach_s,
+                          absent_s=absent_s).demos
+
+
+def approach_demos(data: SyntheticDressing, task: DressingTask, n_approach: int, *, generator: torch.Generator,
+                   approach_s: float = 0.4, absent_s=(0.4, 1.0)) -> SyntheticDressing:
+    """:func:`with_approaches` with the ground truth of every demo: the hand where it comes to rest and
+    the phase codes of :data:`~experiments.tasks.dressing.DRESSING_PHASES` per step (an approach demo is
+    "wait" until the hand has arrived, then rest, reach, dwell, arm, hold; -1 on padded steps).
+
+    Shapes: demos as :func:`with_approaches`; hand (N, d); phase (N, Tmax) int64.
+    """
     g = generator
+    wait = DRESSING_PHASES.index("wait")
     base = torch.tensor(task.base, dtype=F64)
     demos = data.demos
     xs, ss, As, bs = [], [], [], []
     rotation = task.hand_rotation().to(F64)
     eye = torch.eye(task.dim, dtype=F64)
+    hands = [h.to(F64) for h in data.hand]
+    phases = [data.phase[n, : int(demos.lengths[n])] for n in range(demos.n_demos)]
     for n in range(demos.n_demos):
         d = demos.demo(n)
         T = d.x.shape[0]
@@ -125,8 +142,10 @@ def with_approaches(data: SyntheticDressing, task: DressingTask, n_approach: int
             steps.append(int(torch.randint(lo, hi + 1, (1,), generator=g)))
         start = base + task.start_std * torch.randn(task.dim, generator=g, dtype=F64)
         via = task.via_std * torch.randn(task.dim, generator=g, dtype=F64)
-        path, _ = _dressing_path(start, scenario.near, scenario.near + scenario.arm_vector, tuple(steps), via)
+        path, phase = _dressing_path(start, scenario.near, scenario.near + scenario.arm_vector, tuple(steps), via)
         x = torch.cat([start.expand(n_wait, -1), path])
+        phases.append(torch.cat([torch.full((n_wait,), wait, dtype=torch.int64), phase]))
+        hands.append(scenario.near)
         x = x + task.noise_std * torch.randn(*x.shape, generator=g, dtype=F64)
         t = torch.arange(x.shape[0], dtype=F64) * task.dt
         s = torch.stack([scenario.hand(float(ti)) for ti in t])
@@ -141,6 +160,8 @@ def with_approaches(data: SyntheticDressing, task: DressingTask, n_approach: int
     def pad(seq):
         return torch.stack([torch.cat([q, q[-1:].expand(Tmax - len(q), *q.shape[1:])]) for q in seq])
 
-    return validate_demos(Demos(pad(xs), pad(ss), lengths, pad(As), pad(bs), labels, task.dt))
+    phase = torch.stack([torch.cat([p, torch.full((Tmax - len(p),), -1, dtype=torch.int64)]) for p in phases])
+    demos = validate_demos(Demos(pad(xs), pad(ss), lengths, pad(As), pad(bs), labels, task.dt))
+    return SyntheticDressing(demos, torch.stack(hands), phase)
 
 
