@@ -57,8 +57,8 @@ from torchhsmm.online import Filter
 from torchhsmm.phase import fit_phase
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import Settings, path_error_cm, reproduce, rmse_cm
+from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
+from ._harness import Settings, path_error_cm, reproduce, reproduce_oracle, rmse_cm
 from ._plots import ellipse
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
                             obstacle_demos, s_shape_demos, side_option)
@@ -186,6 +186,8 @@ def reproduce_one(setup: TaskSetup, model, phase, n: int, usage: Dict[str, List[
         "option_demo": setup.option(demo.x, n), "option_reproduction": setup.option(x, n),
         "final_distance_cm": 100 * float((x[-1] - demo.x[-1]).norm()),
         "rmse_cm": rmse_cm(x, demo.x), "path_error_cm": path_error_cm(x, demo.x),
+        # the same model along the demo's own Viterbi timing (a left-out demo: its path under the fold's model)
+        "timing_oracle_rmse_cm": rmse_cm(reproduce_oracle(model, phase, setup.demos, n, cfg=setup.cfg)[1], demo.x),
         "other_states": others, "own_states": own,
         "other_mass_filtered": mass(out.filtered, others), "other_mass_plan": mass(plan, others),
         "own_mass_filtered": mass(out.filtered, own) if own else None,
@@ -232,6 +234,7 @@ def summarise(rows: List[dict], setup: TaskSetup) -> dict:
                               "max": max(r["final_distance_cm"] for r in rows)},
         "reached_share": mean([float(r["final_distance_cm"] < NEAR_CM) for r in rows]),
         "rmse_cm": mean([r["rmse_cm"] for r in rows]), "path_error_cm": mean([r["path_error_cm"] for r in rows]),
+        "timing_oracle_rmse_cm": mean([r["timing_oracle_rmse_cm"] for r in rows]),
         "other_mass": {}, "own_mass": {},
     }
     for g in sorted(set(setup.situation)):
@@ -250,20 +253,44 @@ def summarise(rows: List[dict], setup: TaskSetup) -> dict:
     return out
 
 
-def claims(summary: dict, usage: Dict[str, List[int]], setup: TaskSetup) -> dict:
-    """The paper's statements as booleans computed from the numbers (criteria: module constants)."""
-    c = {"option_correct": summary["option_correct"] >= SHARE, "target_reached": summary["reached_share"] >= SHARE}
+def claims(summary: dict, usage: Dict[str, List[int]], setup: TaskSetup) -> ClaimCheck:
+    """The paper's statements as booleans computed from the numbers (criteria: module constants), with reasons."""
+    c = ClaimCheck()
+    n = summary["n"]
+    c.compare("option_correct", "the reproduction takes the demonstration's option",
+              f"the share of the {n} reproductions taking the demo's option", summary["option_correct"], ">=",
+              "the criterion", SHARE)
+    c.compare("target_reached", f"the reproduction ends within {NEAR_CM:g} cm of the demo's end",
+              f"the share of the {n} reproductions ending within {NEAR_CM:g} cm (largest final distance "
+              f"{summary['final_distance_cm']['max']:.2f} cm)", summary["reached_share"], ">=", "the criterion", SHARE)
     if setup.basic is not None:
         b, e = setup.basic, setup.extended
-        c[f"fewer_primitives_when_{b}"] = len(usage.get(b, [])) < len(usage.get(e, []))
+        nb, ne = len(usage.get(b, [])), len(usage.get(e, []))
+        c.compare(f"fewer_primitives_when_{b}", f"fewer primitives are used when {b} than when {e}",
+                  f"the number of primitives used when {b}", nb, "<", f"the number used when {e}", ne, fmt="d")
         if b in summary["other_mass"]:
-            c[f"unused_primitives_low_when_{b}"] = summary["other_mass"][b]["low_share"] >= SHARE
+            c.compare(f"unused_primitives_low_when_{b}", f"primitives unused when {b} keep a low probability",
+                      f"the share of reproductions when {b} keeping others' primitives below {LOW_MASS} (largest "
+                      f"mass {summary['other_mass'][b]['max']:.3f})", summary["other_mass"][b]["low_share"], ">=",
+                      "the criterion", SHARE)
         if e in summary["own_mass"]:
-            c[f"extra_primitives_activated_when_{e}"] = summary["own_mass"][e]["active_share"] >= SHARE
+            c.compare(f"extra_primitives_activated_when_{e}", f"the extra primitives are activated when {e}",
+                      f"the share of reproductions when {e} putting more than {ACTIVE_MASS} on their own primitives "
+                      f"(smallest mass {summary['own_mass'][e]['min']:.3f})", summary["own_mass"][e]["active_share"],
+                      ">=", "the criterion", SHARE)
+    elif not summary["other_mass"]:  # symmetric options, but no situation has primitives only the others use
+        c.check("other_option_primitives_low", "each side keeps the other side's primitives at a low probability",
+                True, "no situation has primitives that only the other situations use")
     else:  # symmetric options: each side keeps the other side's primitives low
-        c["other_option_primitives_low"] = all(v["low_share"] >= SHARE for v in summary["other_mass"].values())
+        worst = min(summary["other_mass"], key=lambda g: summary["other_mass"][g]["low_share"])
+        c.compare("other_option_primitives_low", "each side keeps the other side's primitives at a low probability",
+                  f"the smallest share, over the situations ({worst}), of reproductions keeping the other side's "
+                  f"primitives below {LOW_MASS}", summary["other_mass"][worst]["low_share"], ">=", "the criterion", SHARE)
     if setup.obstacle is not None:
-        c["no_collision"] = summary["clearance_cm"]["no_collision_share"] >= SHARE
+        c.compare("no_collision", "no collision with the obstacle",
+                  f"the share of reproductions clear of the obstacle (smallest clearance "
+                  f"{summary['clearance_cm']['min']:.1f} cm)", summary["clearance_cm"]["no_collision_share"], ">=",
+                  "the criterion", SHARE)
     return c
 
 
@@ -273,7 +300,7 @@ def _fmt(v, spec=".2f"):
 
 def summary_table(res: dict, setup: TaskSetup) -> str:
     header = ["set", "option correct", "final distance [cm] mean / max", f"reached (< {NEAR_CM:g} cm)",
-              "RMSE [cm]", "path error [cm]"]
+              "RMSE [cm]", "timing-oracle RMSE [cm]", "path error [cm]"]
     groups = sorted(set(setup.situation))
     header += [f"mass on others' MPs when {g} (max)" for g in groups]
     header += [f"mass on own MPs when {g} (min)" for g in groups]
@@ -284,7 +311,8 @@ def summary_table(res: dict, setup: TaskSetup) -> str:
         s = res[key]
         row = [label, f"{s['option_correct']:.0%} of {s['n']}",
                f"{s['final_distance_cm']['mean']:.2f} / {s['final_distance_cm']['max']:.2f}",
-               f"{s['reached_share']:.0%}", _fmt(s["rmse_cm"]), _fmt(s["path_error_cm"])]
+               f"{s['reached_share']:.0%}", _fmt(s["rmse_cm"]), _fmt(s["timing_oracle_rmse_cm"]),
+               _fmt(s["path_error_cm"])]
         row += [_fmt(s["other_mass"].get(g, {}).get("max"), ".3f") for g in groups]
         row += [_fmt(s["own_mass"].get(g, {}).get("min"), ".3f") for g in groups]
         if setup.obstacle is not None:
@@ -295,14 +323,14 @@ def summary_table(res: dict, setup: TaskSetup) -> str:
 
 def demo_table(rows: List[dict], setup: TaskSetup) -> str:
     header = ["demo", "situation", "option (demo → reproduction)", "final distance [cm]", "RMSE [cm]",
-              "mass on others' MPs (filter / plan)", "mass on own MPs"]
+              "timing-oracle RMSE [cm]", "mass on others' MPs (filter / plan)", "mass on own MPs"]
     if setup.obstacle is not None:
         header += ["clearance [cm] (demo)"]
     out = []
     for r in rows:
         row = [r["demo"], r["situation"], f"{r['option_demo']} → {r['option_reproduction']}" +
                ("" if r["option_correct"] else " ✗"), f"{r['final_distance_cm']:.2f}", f"{r['rmse_cm']:.2f}",
-               f"{r['other_mass_filtered']:.3f} / {r['other_mass_plan']:.3f}", _fmt(r["own_mass_filtered"], ".3f")]
+               f"{r['timing_oracle_rmse_cm']:.2f}", f"{r['other_mass_filtered']:.3f} / {r['other_mass_plan']:.3f}", _fmt(r["own_mass_filtered"], ".3f")]
         if setup.obstacle is not None:
             row += [f"{r['clearance_cm']:.1f} ({r['demo_clearance_cm']:.1f})"]
         out.append(row)
@@ -320,8 +348,8 @@ def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = 
     res["train_summary"] = summarise(res["train"], setup)
     res["test_summary"] = summarise(res["test"], setup)
     usage = res["usage"]
-    cl = claims(res["test_summary"], usage, setup)
-    cl_train = claims(res["train_summary"], usage, setup)
+    checked = claims(res["test_summary"], usage, setup)
+    cl, cl_train = checked.holds, claims(res["train_summary"], usage, setup).holds
     text = summary_table(res, setup)
     text += "\n\nPrimitives used per situation (training model, Viterbi): " + "; ".join(
         f"{g}: {v}" for g, v in usage.items())
@@ -340,7 +368,8 @@ def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = 
         "states_used": usage, "exclusive_states": exclusive_states(usage),
         "train": res["train_summary"], "leave_one_out": res["test_summary"],
         "train_per_demo": _public(res["train"]), "leave_one_out_per_demo": _public(res["test"]),
-        "claims": cl, "claims_training": cl_train, "figure": figure, "seconds": time.time() - t0,
+        "claims": cl, "claims_training": cl_train, "claim_names": checked.names, "claim_reasons": checked.reasons,
+        "figure": figure, "seconds": time.time() - t0,
     }
     return metrics, text
 
@@ -387,6 +416,9 @@ def main(argv=None) -> dict:
         if quick:
             sections.append(("pbdlib HMR/test_options", "Skipped in --quick."))
     metrics["claims"] = claims_all
+    # the index's dotted names: <data set>.<claim>
+    metrics["claim_names"] = {f"{g}.{k}": v for g in claims_all for k, v in metrics[g]["claim_names"].items()}
+    metrics["claim_reasons"] = {f"{g}.{k}": v for g in claims_all for k, v in metrics[g]["claim_reasons"].items()}
     metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
     metrics["seconds"] = time.time() - t0
     body = CRITERIA + "\n\n" + "\n\n".join(f"## {t}\n\n{s}" for t, s in sections)
