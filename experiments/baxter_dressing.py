@@ -92,7 +92,7 @@ from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import fit_collecting_notes, markdown_table, parser, write_outputs
+from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, write_outputs
 from ._harness import stats
 from .tasks.approach import approach_demos, random_scenarios
 
@@ -200,7 +200,7 @@ def main(argv=None) -> dict:
     metrics["fit_notes"] = fit_notes
     for name, summary in comparison["summary"].items():
         metrics[name] = summary
-    metrics["claims"] = comparison["claims"]
+    comparison["claim_check"].record(metrics)
     metrics["comparison"] = {
         "controllers": CONTROLLERS, "completion_tolerance_cm": comparison["completion_tolerance_cm"],
         "moved_threshold_cm": comparison["moved_threshold_cm"], "towards_fraction": comparison["towards_fraction"],
@@ -729,22 +729,48 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
             "never_moved": sum(r["never_moved"] for r in rows),
             "per_scenario": rows,
         }
-    proposed = summary["proposed"]
-    others = [summary[n] for n in ("gmr_only", "time_only")]
-    claims = {
-        "only_proposed_completes": proposed["completed"] == 1.0 and all(o["completed"] < 1.0 for o in others),
-        "proposed_synchronises_best": all(proposed["start_delay_s"] < o["start_delay_s"] for o in others),
-        "torques_within_effort_limits": all(summary[n]["max_torque_ratio"] <= 1.0 for n in summary),
-        # issue 15's target: within the limits before saturation, or saturating in under 1 % of the ticks
-        # and still completing every scenario
-        "proposed_within_effort_limits": proposed["max_torque_ratio"] <= 1.0 or (
-            proposed["saturation_share"] < SATURATION_SHARE and proposed["completed"] == 1.0),
-        "gravity_leaves_torque_to_spare": proposed["gravity_share"] <= GRAVITY_SHARE,
-    }
-    return {"summary": summary, "claims": claims, "paths": paths, "scenarios": scenarios, "demos": demos,
+    claims = check_claims(summary)
+    return {"summary": summary, "claims": claims.holds, "claim_check": claims, "paths": paths, "scenarios": scenarios, "demos": demos,
             "fit_notes": notes, "n_demos": {lab: demos.labels.count(lab) for lab in set(demos.labels)},
             "completion_tolerance_cm": 100 * COMPLETION_TOLERANCE, "moved_threshold_cm": 100 * MOVED,
             "towards_fraction": TOWARDS, "reach_states": segments["reach"], "movement_states": segments["movement"]}
+
+
+LABELS = {"proposed": "proposed", "gmr_only": "GMR-only", "time_only": "time-only"}
+
+
+def check_claims(summary: dict) -> ClaimCheck:
+    """The claims of sec. 4.2 and issue 15 §2 on the comparison's numbers, each with a reason quoting them."""
+    proposed = summary["proposed"]
+    others = ("gmr_only", "time_only")
+    each = lambda key, fmt: ", ".join(f"{LABELS[n]} {summary[n][key]:{fmt}}" for n in summary)  # noqa: E731
+    c = ClaimCheck()
+    c.check("only_proposed_completes", "sec. 4.2: only the proposed controller dresses in every scenario",
+            proposed["completed"] == 1.0 and all(summary[n]["completed"] < 1.0 for n in others),
+            f"Share of scenarios completed: {each('completed', '.2f')}.")
+    late = [n for n in others if not proposed["start_delay_s"] < summary[n]["start_delay_s"]]
+    c.check("proposed_synchronises_best",
+            "sec. 4.2: the proposed controller starts the reach closest to when the hand comes to rest",
+            not late, f"|start delay| on the state sequence (mean over scenarios): {each('start_delay_s', '.2f')} s"
+            + (f"; {', '.join(LABELS[n] for n in late)} not later than the proposed." if late else "."))
+    over = [n for n in summary if summary[n]["max_torque_ratio"] > 1.0]
+    c.check("torques_within_effort_limits", "every controller asks at most the effort limits of the joints",
+            not over, f"Largest |τ| / effort limit before saturation: {each('max_torque_ratio', '.2f')}"
+            + "".join(f"; {LABELS[n]} had its task part scaled in {100 * summary[n]['saturation_share']:.1f} % of "
+                      f"the ticks, with gravity alone at {100 * summary[n]['gravity_share']:.0f} % of a limit "
+                      "along its path" for n in over) + ".")
+    ratio, share = proposed["max_torque_ratio"], proposed["saturation_share"]
+    c.check("proposed_within_effort_limits",
+            "issue 15: the proposed controller within the effort limits (or saturating in under 1 % of the ticks)",
+            ratio <= 1.0 or (share < SATURATION_SHARE and proposed["completed"] == 1.0),
+            f"The proposed controller's largest |τ| / effort limit before saturation is {ratio:.2f}, its task "
+            f"part scaled in {100 * share:.2f} % of the ticks (at most 1.00 or under {100 * SATURATION_SHARE:.0f} % "
+            f"with every scenario completed; completed {proposed['completed']:.2f}).")
+    c.compare("gravity_leaves_torque_to_spare",
+              "issue 15: gravity takes at most 60 % of any joint's limit along the proposed controller's paths",
+              "the largest |g(q)| / effort limit along the proposed controller's paths", proposed["gravity_share"],
+              "<=", "the target", GRAVITY_SHARE)
+    return c
 
 
 def _comparison_table(c: dict) -> str:
@@ -761,7 +787,9 @@ def _comparison_table(c: dict) -> str:
                             "reach never started", "|delay| by distance [s]", "final distance to shoulder [cm]",
                             "max sleeve-arm distance in slide [cm]", "max |τ| / effort limit before saturation",
                             "saturated ticks", "gravity / effort limit"], rows)
-    claims = markdown_table(["claim", "holds"], [[k, v] for k, v in c["claims"].items()])
+    check = c["claim_check"]
+    claims = markdown_table(["claim", "", "holds", "why"],
+                            [[k, check.names[k], v, check.reasons[k]] for k, v in check.holds.items()])
     return (f"{table}\n\nCompleted: the sleeve ends within {c['completion_tolerance_cm']:.0f} cm of the shoulder "
             f"after passing within {c['completion_tolerance_cm']:.0f} cm of the hand. Start delay: |time the "
             f"controller's forward variable (GMR-only: its responsibilities) first puts half its mass on the states of "

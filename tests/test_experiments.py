@@ -230,6 +230,8 @@ def test_baxter_dressing_quick_values(tmp_path):
     assert c["only_proposed_completes"] == (p["completed"] == 1.0 and m["gmr_only"]["completed"] < 1.0
                                             and m["time_only"]["completed"] < 1.0)
     assert c["proposed_within_effort_limits"] and c["gravity_leaves_torque_to_spare"]
+    assert_reasons_from_numbers(m)
+    assert f"{m['time_only']['max_torque_ratio']:.2f}" in m["claim_reasons"]["torques_within_effort_limits"]
     assert {"paths.png", "push.png", "comparison.png"} <= {p.name for p in tmp_path.glob("*.png")}
 
 
@@ -282,6 +284,33 @@ def test_shoe_claim_reasons_are_computed_from_the_metrics():
     b.record(recorded, "claims_leave_one_out", within="s_shape")
     assert recorded["claims_leave_one_out"]["s_shape"] == b.holds
     assert set(recorded["claim_reasons"]) == {f"leave_one_out.s_shape.{k}" for k in b.holds}
+
+
+def test_baxter_claim_reasons_are_computed_from_the_numbers():
+    """check_claims agrees with the numbers it is given and quotes them (hand-made summaries)."""
+    from experiments.baxter_dressing import check_claims
+
+    def row(completed, delay, ratio, share, gravity):
+        return {"completed": completed, "start_delay_s": delay, "max_torque_ratio": ratio,
+                "saturation_share": share, "gravity_share": gravity}
+
+    a = check_claims({"proposed": row(1.0, 0.04, 0.59, 0.0, 0.48), "gmr_only": row(0.0, 0.31, 0.79, 0.0, 0.81),
+                      "time_only": row(0.0, 0.52, 3.87, 0.265, 1.05)})
+    assert a.holds == {"only_proposed_completes": True, "proposed_synchronises_best": True,
+                       "torques_within_effort_limits": False, "proposed_within_effort_limits": True,
+                       "gravity_leaves_torque_to_spare": True}
+    assert a.reasons["torques_within_effort_limits"] == (
+        "Largest |τ| / effort limit before saturation: proposed 0.59, GMR-only 0.79, time-only 3.87; time-only had "
+        "its task part scaled in 26.5 % of the ticks, with gravity alone at 105 % of a limit along its path.")
+    # saturating in 0.5 % of the ticks is within the target only when every scenario completes
+    b = check_claims({"proposed": row(0.8, 0.6, 1.2, 0.005, 0.65), "gmr_only": row(1.0, 0.31, 0.79, 0.0, 0.81),
+                      "time_only": row(0.0, 0.52, 0.9, 0.0, 0.5)})
+    assert not any(b.holds.values()) and "0.50 %" in b.reasons["proposed_within_effort_limits"]
+    assert b.reasons["proposed_synchronises_best"].endswith("GMR-only, time-only not later than the proposed.")
+    assert "0.65, not at most the target (0.60)" in b.reasons["gravity_leaves_torque_to_spare"]
+    c = check_claims({"proposed": row(1.0, 0.6, 1.2, 0.005, 0.5), "gmr_only": row(0.0, 0.31, 0.79, 0.0, 0.81),
+                      "time_only": row(0.0, 0.52, 0.9, 0.0, 0.5)})
+    assert c.holds["proposed_within_effort_limits"] and not c.holds["torques_within_effort_limits"]
 
 
 def test_paper_claims_are_the_booleans_flattened():
