@@ -425,7 +425,7 @@ def _tables(m: dict) -> str:
                     u["min_task_scale"], f"{100 * u['gravity_share']:.0f} % ({u['gravity_share_joint']})"]
                    for label, u in (("unpushed", q["free"]), ("pushed (demos varied)", q["push_varied"]),
                                     ("pushed (demos agreed)", q["push_agreed"]))]
-    torques = markdown_table(["arm run", "max |τ| / effort limit before saturation", "joint", "saturated ticks",
+    torques = markdown_table(["arm run", "max torque / effort limit before saturation", "joint", "saturated ticks",
                               "smallest task scale", "max gravity / effort limit"], torque_rows)
     return f"{tracking}\n\n{push}\n\n{mappings}\n\n{torques}\n\n{notes}"
 
@@ -751,11 +751,11 @@ def check_claims(summary: dict) -> ClaimCheck:
     late = [n for n in others if not proposed["start_delay_s"] < summary[n]["start_delay_s"]]
     c.check("proposed_synchronises_best",
             "sec. 4.2: the proposed controller starts the reach closest to when the hand comes to rest",
-            not late, f"|start delay| on the state sequence (mean over scenarios): {each('start_delay_s', '.2f')} s"
+            not late, f"The absolute start delay on the state sequence (mean over scenarios): {each('start_delay_s', '.2f')} s"
             + (f"; {', '.join(LABELS[n] for n in late)} not later than the proposed." if late else "."))
     over = [n for n in summary if summary[n]["max_torque_ratio"] > 1.0]
     c.check("torques_within_effort_limits", "every controller asks at most the effort limits of the joints",
-            not over, f"Largest |τ| / effort limit before saturation: {each('max_torque_ratio', '.2f')}"
+            not over, f"Largest torque / effort limit before saturation: {each('max_torque_ratio', '.2f')}"
             + "".join(f"; {LABELS[n]} had its task part scaled in {100 * summary[n]['saturation_share']:.1f} % of "
                       f"the ticks, with gravity alone at {100 * summary[n]['gravity_share']:.0f} % of a limit "
                       "along its path" for n in over) + ".")
@@ -763,12 +763,12 @@ def check_claims(summary: dict) -> ClaimCheck:
     c.check("proposed_within_effort_limits",
             "issue 15: the proposed controller within the effort limits (or saturating in under 1 % of the ticks)",
             ratio <= 1.0 or (share < SATURATION_SHARE and proposed["completed"] == 1.0),
-            f"The proposed controller's largest |τ| / effort limit before saturation is {ratio:.2f}, its task "
+            f"The proposed controller's largest torque / effort limit before saturation is {ratio:.2f}, its task "
             f"part scaled in {100 * share:.2f} % of the ticks (at most 1.00 or under {100 * SATURATION_SHARE:.0f} % "
             f"with every scenario completed; completed {proposed['completed']:.2f}).")
     c.compare("gravity_leaves_torque_to_spare",
               "issue 15: gravity takes at most 60 % of any joint's limit along the proposed controller's paths",
-              "the largest |g(q)| / effort limit along the proposed controller's paths", proposed["gravity_share"],
+              "the largest gravity torque / effort limit along the proposed controller's paths", proposed["gravity_share"],
               "<=", "the target", GRAVITY_SHARE)
     return c
 
@@ -783,9 +783,9 @@ def _comparison_table(c: dict) -> str:
                      f"{s['final_distance_to_shoulder_cm']:.1f} ± {s['final_distance_to_shoulder_cm_std']:.1f}",
                      "–" if slide is None else f"{slide:.1f}", f"{s['max_torque_ratio']:.3f}",
                      f"{100 * s['saturation_share']:.2f} %", f"{100 * s['gravity_share']:.0f} %"])
-    table = markdown_table(["controller", "completed (fraction)", "|start delay| [s]", "signed [s]",
-                            "reach never started", "|delay| by distance [s]", "final distance to shoulder [cm]",
-                            "max sleeve-arm distance in slide [cm]", "max |τ| / effort limit before saturation",
+    table = markdown_table(["controller", "completed (fraction)", "start delay, absolute [s]", "signed [s]",
+                            "reach never started", "absolute delay by distance [s]", "final distance to shoulder [cm]",
+                            "max sleeve-arm distance in slide [cm]", "max torque / effort limit before saturation",
                             "saturated ticks", "gravity / effort limit"], rows)
     check = c["claim_check"]
     claims = markdown_table(["claim", "", "holds", "why"],

@@ -300,7 +300,7 @@ def test_baxter_claim_reasons_are_computed_from_the_numbers():
                        "torques_within_effort_limits": False, "proposed_within_effort_limits": True,
                        "gravity_leaves_torque_to_spare": True}
     assert a.reasons["torques_within_effort_limits"] == (
-        "Largest |τ| / effort limit before saturation: proposed 0.59, GMR-only 0.79, time-only 3.87; time-only had "
+        "Largest torque / effort limit before saturation: proposed 0.59, GMR-only 0.79, time-only 3.87; time-only had "
         "its task part scaled in 26.5 % of the ticks, with gravity alone at 105 % of a limit along its path.")
     # saturating in 0.5 % of the ticks is within the target only when every scenario completes
     b = check_claims({"proposed": row(0.8, 0.6, 1.2, 0.005, 0.65), "gmr_only": row(1.0, 0.31, 0.79, 0.0, 0.81),
