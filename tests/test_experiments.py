@@ -244,7 +244,34 @@ def test_baxter_dressing_quick_values(tmp_path):
         assert 0 < c["max_torque_ratio"] < 10
     assert m["proposed"]["completed"] == 1.0
     assert m["gmr_only"]["final_distance_to_shoulder_cm"] > m["comparison"]["completion_tolerance_cm"]
-    assert all(isinstance(v, bool) for v in m["claims"].values())
+    # issue 15 §2: the proposed controller within the effort limits, gravity leaving torque to spare
+    p = m["proposed"]
+    assert p["max_torque_ratio"] <= 1.0 and p["saturation_share"] == 0.0 and p["gravity_share"] <= 0.6
+    assert m["torque"]["free"]["max_torque_ratio"] <= 1.0 and m["gravity_share"]["arm_runs"] <= 0.6
+    for name in ("proposed", "gmr_only", "time_only"):
+        for row in m[name]["per_scenario"]:
+            assert row["max_applied_torque_ratio"] <= 1.0 + 1e-12  # what reaches the motors never exceeds
+            assert row["max_applied_torque_ratio"] <= row["max_torque_ratio"] + 1e-12
+            assert 0.0 <= row["saturation_share"] <= 1.0
+    # issue 14 §4: the time-only baseline, blind to the person and with the frames of before their arrival,
+    # enters its reach state long before the hand comes to rest, and does not dress
+    reach, movement = m["comparison"]["reach_states"], m["comparison"]["movement_states"]
+    assert reach and set(reach) < set(movement) <= set(range(8))
+    t = m["time_only"]["per_scenario"][0]
+    assert t["reach_state_starts_s"] is not None and t["start_delay_signed_s"] < -0.3
+    assert m["time_only"]["completed"] == 0.0
+    assert p["start_delay_s"] < m["time_only"]["start_delay_s"]
+    # the claims follow from the numbers
+    c = m["claims"]
+    assert c["torques_within_effort_limits"] == all(m[n]["max_torque_ratio"] <= 1.0 for n in ("proposed", "gmr_only",
+                                                                                             "time_only"))
+    assert c["proposed_synchronises_best"] == all(p["start_delay_s"] < m[n]["start_delay_s"]
+                                                  for n in ("gmr_only", "time_only"))
+    assert c["only_proposed_completes"] == (p["completed"] == 1.0 and m["gmr_only"]["completed"] < 1.0
+                                            and m["time_only"]["completed"] < 1.0)
+    assert c["proposed_within_effort_limits"] and c["gravity_leaves_torque_to_spare"]
+    assert_reasons_from_numbers(m)
+    assert f"{m['time_only']['max_torque_ratio']:.2f}" in m["claim_reasons"]["torques_within_effort_limits"]
     assert {"paths.png", "push.png", "comparison.png"} <= {p.name for p in tmp_path.glob("*.png")}
 
 
@@ -297,6 +324,33 @@ def test_shoe_claim_reasons_are_computed_from_the_metrics():
     b.record(recorded, "claims_leave_one_out", within="s_shape")
     assert recorded["claims_leave_one_out"]["s_shape"] == b.holds
     assert set(recorded["claim_reasons"]) == {f"leave_one_out.s_shape.{k}" for k in b.holds}
+
+
+def test_baxter_claim_reasons_are_computed_from_the_numbers():
+    """check_claims agrees with the numbers it is given and quotes them (hand-made summaries)."""
+    from experiments.baxter_dressing import check_claims
+
+    def row(completed, delay, ratio, share, gravity):
+        return {"completed": completed, "start_delay_s": delay, "max_torque_ratio": ratio,
+                "saturation_share": share, "gravity_share": gravity}
+
+    a = check_claims({"proposed": row(1.0, 0.04, 0.59, 0.0, 0.48), "gmr_only": row(0.0, 0.31, 0.79, 0.0, 0.81),
+                      "time_only": row(0.0, 0.52, 3.87, 0.265, 1.05)})
+    assert a.holds == {"only_proposed_completes": True, "proposed_synchronises_best": True,
+                       "torques_within_effort_limits": False, "proposed_within_effort_limits": True,
+                       "gravity_leaves_torque_to_spare": True}
+    assert a.reasons["torques_within_effort_limits"] == (
+        "Largest torque / effort limit before saturation: proposed 0.59, GMR-only 0.79, time-only 3.87; time-only had "
+        "its task part scaled in 26.5 % of the ticks, with gravity alone at 105 % of a limit along its path.")
+    # saturating in 0.5 % of the ticks is within the target only when every scenario completes
+    b = check_claims({"proposed": row(0.8, 0.6, 1.2, 0.005, 0.65), "gmr_only": row(1.0, 0.31, 0.79, 0.0, 0.81),
+                      "time_only": row(0.0, 0.52, 0.9, 0.0, 0.5)})
+    assert not any(b.holds.values()) and "0.50 %" in b.reasons["proposed_within_effort_limits"]
+    assert b.reasons["proposed_synchronises_best"].endswith("GMR-only, time-only not later than the proposed.")
+    assert "0.65, not at most the target (0.60)" in b.reasons["gravity_leaves_torque_to_spare"]
+    c = check_claims({"proposed": row(1.0, 0.6, 1.2, 0.005, 0.5), "gmr_only": row(0.0, 0.31, 0.79, 0.0, 0.81),
+                      "time_only": row(0.0, 0.52, 0.9, 0.0, 0.5)})
+    assert c.holds["proposed_within_effort_limits"] and not c.holds["torques_within_effort_limits"]
 
 
 def test_paper_claims_are_the_booleans_flattened():
