@@ -22,16 +22,16 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import List, NamedTuple, Optional, Sequence
+from typing import Dict, List, Mapping, NamedTuple, Optional, Sequence, Union
 
 import torch
 from torch import Tensor
 
 from .duration import duration_moments, gaussian_log_durations
 from .gaussian import emission_log_prob
-from .messages import forward_backward, hmm_forward_backward, hmm_viterbi
+from .messages import filter_messages, forward_backward, hmm_forward_backward, hmm_viterbi
 
-__all__ = ["Params", "FitResult", "PackedDemos", "Stats", "pack_demos", "gaussian_stats", "tikhonov_covariance",
+__all__ = ["Params", "FitResult", "Anneal", "EmissionWeights", "emission_weight_schedule", "PackedDemos", "Stats", "pack_demos", "gaussian_stats", "tikhonov_covariance",
            "gaussian_m_step", "e_step", "summarise", "m_step", "run_em", "params_from_labels"]
 
 
@@ -68,6 +68,17 @@ class FitResult(NamedTuple):
         then ``best`` maximises log-likelihood + log-prior and ``history`` holds that objective.
     heldout: with ``select="heldout"``, the :class:`~torchhsmm.selection.HeldoutScores` of every
         restart; None otherwise.
+    objective: what ``history``, ``objective_value`` and ``best`` refer to: "log-likelihood",
+        "log-likelihood + log-prior", or with E-step emission weights w ≠ 1 "tempered
+        log-likelihood" (+ " + tempered log-prior" under MAP-EM), see :class:`EmissionWeights`.
+        ``log_likelihood`` is always the untempered log p(demos).
+    objective_value: (R,) final value of that objective (equal to log_likelihood (+ log_prior)
+        without tempering); under annealing, that of the last level (w = 1).
+    emission_weight: per restart (row), the emission-weight setting it was fitted with (a float,
+        a dict group → float, or an :class:`Anneal`), as resolved ("auto" replaced by its value).
+    history_level: under annealing, per restart, the annealing level of each ``history`` entry
+        (the objective changes between levels, so only entries of one level are comparable);
+        None otherwise.
     """
 
     best: int
@@ -79,6 +90,10 @@ class FitResult(NamedTuple):
     params: Params
     log_prior: Optional[Tensor] = None
     heldout: Optional[object] = None
+    objective: str = "log-likelihood"
+    objective_value: Optional[Tensor] = None
+    emission_weight: Optional[list] = None
+    history_level: Optional[List[List[int]]] = None
 
 
 class PackedDemos(NamedTuple):
@@ -256,6 +271,112 @@ def _flat_weights(packed: PackedDemos, gamma: Tensor) -> Tensor:
     return gamma[:, packed.valid].transpose(-1, -2)
 
 
+# ---------------------------------------------------------------------- E-step emission weights
+
+
+class Anneal(NamedTuple):
+    """Deterministic annealing of the E-step emission weight (Ueda & Nakano 1998), for ``fit(emission_weight=...)``.
+
+    EM runs at ``levels`` weights rising geometrically from ``start`` to 1,
+    ``w_l = start^(1 − l / (levels − 1))`` for l = 0 … levels − 1, each level from the parameters
+    of the one before and to convergence (``tol``, at most ``max_iter`` iterations per level).
+    The last level is plain EM, so the result is a (local) maximum-likelihood fit: the tempered
+    levels only choose which basin EM ends in. ``start``: a float in (0, 1], "auto" or a dict
+    group → float / "auto" (each group's weight rises to 1).
+    """
+
+    start: Union[float, str, Mapping] = "auto"
+    levels: int = 4
+
+
+class EmissionWeights(NamedTuple):
+    """E-step emission weights resolved for a batch of R restarts (what :func:`run_em` takes).
+
+    schedule (R, L, G): the weight of each of G groups at each of L annealing levels (L = 1: a
+    fixed weight; a row with fewer levels than L repeats its last one). groups: None (G = 1, the
+    weight multiplies the whole emission log-density) or an ordered dict name → dimension indices
+    of the model's covariance blocks (the log-density of a block-diagonal Gaussian is the sum of
+    one term per block; each term is multiplied by its group's weight). specs: per row, the
+    resolved setting, reported as :attr:`FitResult.emission_weight`.
+    """
+
+    schedule: Tensor
+    groups: Optional[Dict[str, List[int]]]
+    specs: list
+
+
+def _check_weight(value, what: str, auto: float) -> float:
+    if isinstance(value, str):
+        if value != "auto":
+            raise ValueError(f"{what} must be a float in (0, 1], 'auto' or an Anneal; got {value!r}")
+        return auto
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{what} must be a float in (0, 1], 'auto', a dict group -> weight or an Anneal; "
+                        f"got {type(value).__name__}")
+    value = float(value)
+    if not (0.0 < value <= 1.0):
+        raise ValueError(f"{what} must be a float in (0, 1]; got {value}")
+    return value
+
+
+def emission_weight_schedule(spec, groups: Mapping[str, Sequence[int]], block: bool, n_states: int,
+                             mean_length: float):
+    """One ``emission_weight`` setting of :meth:`HSMM.fit` as a (L, G) schedule.
+
+    spec: a float w in (0, 1], "auto" (w = K / mean demo length, clipped to 1: about one sample's
+    worth of evidence per segment), a dict group → w (groups not named keep w = 1; needs
+    block-diagonal covariances, ``block``), or an :class:`Anneal`. Returns (schedule (L, G) float64,
+    per_group: whether G counts the model's groups (else G = 1), the resolved setting).
+    """
+    auto = min(1.0, n_states / mean_length)
+    levels = None
+    if isinstance(spec, Anneal):
+        levels = spec.levels
+        if isinstance(levels, bool) or not isinstance(levels, int) or levels < 2:
+            raise ValueError(f"emission_weight=Anneal(levels=...) must be an int >= 2 (the last level is w = 1); "
+                             f"got {levels!r}")
+        spec = spec.start
+    if isinstance(spec, Mapping):
+        if not block:
+            raise ValueError("emission_weight as a dict group -> weight needs block-diagonal covariances "
+                             "(covariance='block'), so that the log-density splits into one term per group; "
+                             "this model's groups share one full covariance block")
+        unknown = [name for name in spec if name not in groups]
+        if unknown:
+            raise ValueError(f"emission_weight names unknown group(s) {unknown}; the model has groups {list(groups)}")
+        w = torch.tensor([_check_weight(spec.get(name, 1.0), f"emission_weight[{name!r}]", auto) for name in groups],
+                         dtype=torch.float64)
+        resolved = {name: float(v) for name, v in zip(groups, w)}
+        per_group = True
+    else:
+        w = torch.tensor([_check_weight(spec, "emission_weight", auto)], dtype=torch.float64)
+        resolved = float(w[0])
+        per_group = False
+    if levels is None:
+        return w[None], per_group, resolved
+    frac = torch.linspace(1.0, 0.0, levels, dtype=torch.float64)[:, None]
+    schedule = w[None] ** frac
+    schedule[-1] = 1.0  # exactly plain EM at the end
+    return schedule, per_group, Anneal(resolved, levels)
+
+
+def _weighted_emissions(packed: PackedDemos, means: Tensor, scale_tril: Tensor, weights: Optional[Tensor],
+                        groups: Optional[Dict[str, List[int]]]) -> Tensor:
+    """(R, N, Tmax, K) emission log-densities multiplied by the E-step weights (R, G) (None: untempered)."""
+    if weights is None:
+        return _padded_emissions(packed, means, scale_tril)
+    if groups is None:
+        return _padded_emissions(packed, means, scale_tril) * weights[:, 0, None, None, None]
+    cov = scale_tril @ scale_tril.transpose(-1, -2)
+    out = 0.0
+    for g, dims in enumerate(groups.values()):
+        idx = torch.tensor(dims)
+        Lg = torch.linalg.cholesky(cov[..., idx[:, None], idx[None, :]])
+        part = emission_log_prob(packed.X[:, idx], means[..., idx], Lg)[..., packed.index, :]
+        out = out + weights[:, g, None, None, None] * part
+    return out
+
+
 def _reseed_collapsed(X, means, cov, Nk, threshold, generator, global_cov, restarts):
     """Move states whose total weight fell below ``threshold`` to random data points, with a warning."""
     collapsed = Nk < threshold
@@ -296,8 +417,10 @@ class Stats(NamedTuple):
         return Stats(*(None if p is None else p[idx] for p in self))
 
 
-def _posterior(packed: PackedDemos, params: Params, max_duration: int, censored: bool):
-    log_emit = _padded_emissions(packed, params.means, params.scale_tril)
+def _posterior(packed: PackedDemos, params: Params, max_duration: int, censored: bool,
+               weights: Optional[Tensor] = None, groups: Optional[Dict[str, List[int]]] = None):
+    """Forward-backward of every restart; ``weights`` (R, G) temper the emissions (E-step only)."""
+    log_emit = _weighted_emissions(packed, params.means, params.scale_tril, weights, groups)
     log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
     R = params.log_init.shape[0]
     return forward_backward(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
@@ -352,12 +475,24 @@ def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_m
 
 def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Optional[Tensor], block_mask, max_iter: int,
            tol: float, generator: torch.Generator, procedure: str = "hsmm", min_dur_std: float = 1.0,
-           censored: bool = True, verbose: bool = True, prior=None) -> FitResult:
+           censored: bool = True, verbose: bool = True, prior=None,
+           emission_weights: Optional[EmissionWeights] = None) -> FitResult:
     """EM over all restarts at once; converged restarts leave the batch.
 
     With ``prior`` (HSMM procedure only) this is MAP-EM: the M-step is the prior's MAP update, no
     state is re-seeded, and the objective recorded in ``history`` is (log-likelihood + log-prior)
     per point. Convergence: ``|ΔL| ≤ tol · |L|`` for that objective per point L (relative tolerance).
+
+    ``emission_weights`` (HSMM procedure only; :class:`EmissionWeights`) multiply the emission
+    log-densities of the E-step by w (per group): the posterior is ∝ p(z) p(x | z)^w, and the
+    (untempered) M-step maximises E_q[log p(z)] + w E_q[log p(x | z)] exactly (w scales the
+    emission term only, so its maximiser is unchanged). EM is then monotone in the *tempered*
+    log-likelihood ``log Σ_z p(z) p(x | z)^w`` (the forward-backward normaliser), which is what
+    ``history`` holds; it is not maximum likelihood. Under MAP-EM the emission log-prior of each
+    group is weighted by the same w (the MAP update is exact for that objective). Annealing
+    schedules move a restart to its next level when it converges (or after ``max_iter``
+    iterations at a level); the last level is w = 1. ``FitResult.log_likelihood`` is always the
+    untempered log-likelihood of the final parameters.
     """
     from tqdm.auto import tqdm
 
@@ -368,6 +503,23 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     hmm = procedure == "hmm-then-count"
     if prior is not None and hmm:
         raise ValueError("prior works with procedure='hsmm' only; got procedure='hmm-then-count'")
+    tempered = emission_weights is not None and not bool((emission_weights.schedule == 1).all())
+    if tempered and hmm:
+        raise ValueError("emission_weight != 1 works with procedure='hsmm' only; got procedure='hmm-then-count'")
+    if tempered:
+        schedule = emission_weights.schedule.to(dtype)
+        if schedule.shape[0] != R:
+            raise ValueError(f"emission_weights.schedule has {schedule.shape[0]} rows; expected one per restart ({R})")
+        n_levels = schedule.shape[1]
+        # a row's last level: later ones repeat it (padding of a shorter schedule)
+        changed = (schedule[:, 1:] != schedule[:, :-1]).any(-1)
+        last_level = (changed * torch.arange(1, n_levels)).amax(-1) if n_levels > 1 else torch.zeros(R, dtype=torch.long)
+        w_groups = emission_weights.groups
+    else:
+        n_levels, last_level = 1, torch.zeros(R, dtype=torch.long)
+    level = torch.zeros(R, dtype=torch.long)  # annealing level of each restart
+    at_level = torch.zeros(R, dtype=torch.long)  # iterations run at that level
+    history_level: List[List[int]] = [[] for _ in range(R)]
     if prior is None:
         _, g_cov, _ = gaussian_m_step(X, torch.ones(1, 1, M, dtype=dtype), reg_var, block_mask)
         g_cov = g_cov[0, 0]
@@ -390,39 +542,54 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     active = torch.arange(R)
     bar = tqdm(total=max_iter, desc=f"EM ({procedure}, {R} restarts)", disable=not verbose, leave=False)
     lengths_b = lengths.expand(1, -1)
-    for it in range(max_iter):
+    for it in range(max_iter * n_levels):
         cur = Params(*(p[active] for p in state))
+        w_cur = schedule[active, level[active]] if tempered else None  # (A, G)
         if hmm:
             log_emit = _padded_emissions(packed, cur.means, cur.scale_tril)
             post = hmm_forward_backward(cur.log_init[:, None], cur.log_trans[:, None], log_emit,
                                         lengths=lengths_b.expand(len(active), -1))
         else:
-            post = _posterior(packed, cur, max_duration, censored)
-        ll = post.log_likelihood.sum(-1)
+            post = _posterior(packed, cur, max_duration, censored, w_cur, w_groups if tempered else None)
+        ll = post.log_likelihood.sum(-1)  # tempered when tempered
         if not torch.isfinite(ll).all():
             raise ValueError("the data has zero likelihood under the current parameters (a demo longer than "
                              f"max_duration × n_states allows?); got log-likelihood {ll.tolist()}")
-        lp = prior.log_prob(cur) if prior is not None else torch.zeros_like(ll)
+        if prior is None:
+            lp = torch.zeros_like(ll)
+        elif tempered:
+            lp = prior.log_prob(cur, block_weights={name: w_cur[:, list(w_groups).index(name) if w_groups else 0]
+                                                    for name in prior.blocks})
+        else:
+            lp = prior.log_prob(cur)
         objective = ll + lp
         done = torch.zeros(len(active), dtype=torch.bool)
         for i, r in enumerate(active.tolist()):
             value = objective[i].item() / M
-            if history[r]:
+            conv = False
+            if at_level[r] > 0:  # the objective changes with the level: compare within one only
                 prev = history[r][-1]
                 delta = value - prev
                 if delta < -1e-9 * max(1.0, abs(prev)):
                     decreased[r] = True
-                if abs(delta) <= tol * abs(prev):
-                    done[i] = True
+                conv = abs(delta) <= tol * abs(prev)
             history[r].append(value)
+            history_level[r].append(int(level[r]))
+            at_level[r] += 1
             final_ll[r] = ll[i]
             final_lp[r] = lp[i]
             n_iter[r] = it + 1
-        converged[active[done]] = True
+            if conv or at_level[r] >= max_iter:
+                if level[r] < last_level[r]:
+                    level[r] += 1
+                    at_level[r] = 0
+                else:
+                    done[i] = True
+                    converged[r] = conv
         bar.update(1)
         bar.set_postfix(active=int((~done).sum()), best=f"{max(h[-1] for h in history if h):.4f}")
         keep = ~done
-        if it == max_iter - 1 or not keep.any():
+        if not keep.any():
             break
         # ---- M-step for the restarts still running
         sel = keep.nonzero().flatten()
@@ -445,8 +612,29 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     result_params = Params(*state)
     score = final_ll + final_lp
     best = int(score.argmax())
-    return FitResult(best, final_ll, history, n_iter, converged, decreased, result_params,
-                     final_lp if prior is not None else None)
+    objective_name = "log-likelihood + log-prior" if prior is not None else "log-likelihood"
+    log_lik, log_prior = final_ll, final_lp
+    specs = emission_weights.specs if emission_weights is not None else None
+    if tempered:
+        final_w = schedule[torch.arange(R), level]
+        if (final_w != 1).any():
+            objective_name = "tempered log-likelihood" + (" + tempered log-prior" if prior is not None else "")
+        log_lik = _log_likelihood(packed, result_params, max_duration, censored)
+        if prior is not None:
+            log_prior = prior.log_prob(result_params)
+    return FitResult(best, log_lik, history, n_iter, converged, decreased, result_params,
+                     log_prior if prior is not None else None, objective=objective_name, objective_value=score,
+                     emission_weight=specs, history_level=history_level if tempered and n_levels > 1 else None)
+
+
+def _log_likelihood(packed: PackedDemos, params: Params, max_duration: int, censored: bool) -> Tensor:
+    """(R,) untempered total log p(demos) of every restart (one forward pass)."""
+    log_emit = _padded_emissions(packed, params.means, params.scale_tril)
+    log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
+    R = params.log_init.shape[0]
+    out = filter_messages(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
+                          lengths=packed.lengths.expand(R, -1), censored=censored)
+    return out.log_likelihood.sum(-1)
 
 
 def _count_from_viterbi(packed: PackedDemos, state, max_duration: int, min_std: float):

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from . import messages
 from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
-from .em import FitResult, Params, pack_demos, params_from_labels, run_em
+from .em import Anneal, EmissionWeights, FitResult, Params, emission_weight_schedule, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob
 from .init import INIT_METHODS, initial_labels
 from .selection import SELECT_METHODS, demo_folds, heldout_log_likelihood
@@ -276,10 +276,36 @@ class HSMM(nn.Module):
             out.append(d.to(self.means.dtype))
         return out
 
+    def _emission_weights(self, spec, select: str, n_restarts: int, mean_length: float) -> Optional[EmissionWeights]:
+        """``fit(emission_weight=...)`` resolved for the restart batch; None for plain EM (w = 1 everywhere)."""
+        grid = isinstance(spec, list) or (isinstance(spec, tuple) and not isinstance(spec, Anneal))
+        if grid:
+            if select != "heldout":
+                raise ValueError(f"emission_weight as a list (a grid of settings) needs select='heldout' "
+                                 f"(training objectives of different weights are not comparable); got select={select!r}")
+            if not spec:
+                raise ValueError("emission_weight is an empty list; expected at least one setting")
+        specs = list(spec) if grid else [spec]
+        block = self.covariance == "block"
+        resolved = [emission_weight_schedule(s, self.groups, block, self.n_states, mean_length) for s in specs]
+        if all(bool((sched == 1).all()) for sched, _, _ in resolved) and len(specs) == 1:
+            return None
+        per_group = any(pg for _, pg, _ in resolved)
+        G = len(self.groups) if per_group else 1
+        L = max(sched.shape[0] for sched, _, _ in resolved)
+        rows = []
+        for sched, _, _ in resolved:
+            sched = sched.expand(-1, G)
+            rows.append(torch.cat([sched, sched[-1:].expand(L - sched.shape[0], -1)]))  # pad: repeat the last level
+        schedule = torch.stack(rows).repeat_interleave(n_restarts, 0)  # (C·R, L, G), setting-major
+        return EmissionWeights(schedule, dict(self.groups) if per_group else None,
+                               [r for _, _, r in resolved for _ in range(n_restarts)])
+
     def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
             max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
             procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None) -> FitResult:
+            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None,
+            emission_weight=1.0) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
 
         Args:
@@ -307,6 +333,20 @@ class HSMM(nn.Module):
                 all-demo fit of the winning initialisation. Costs about ``folds − 1`` more fits.
             folds: with ``select="heldout"``: None for leave-one-demo-out, or an int k for k
                 contiguous folds over the demos.
+            emission_weight: E-step stream weight w multiplying the emission log-densities in the
+                forward-backward pass only (the M-step, :meth:`log_prob`, the filter and the policy
+                stay untempered), so that durations and transitions, not one demo's exact
+                positions, decide the segmentation (samples along a smooth trajectory are far
+                from independent). 1.0 (default): plain EM, maximum likelihood. A float in (0, 1]:
+                EM on the *tempered* likelihood ``Σ_z p(z) p(x | z)^w`` (not ML; ``history`` and
+                the choice of restart use it, ``FitResult.objective`` says so). "auto":
+                w = K / mean demo length, about one sample's worth of evidence per segment. A
+                dict group → w (or "auto"; unnamed groups keep 1): one weight per covariance
+                block (needs ``covariance="block"``). :class:`~torchhsmm.em.Anneal` (start,
+                levels): deterministic annealing EM (Ueda & Nakano 1998), w rising from ``start``
+                to 1, ending in plain EM (an ML fit). With ``select="heldout"`` also a list of
+                such settings: a grid, every setting × restart scored by the held-out
+                log-likelihood of the *untempered* model, the model keeping the winner.
 
         Returns: :class:`~torchhsmm.em.FitResult` with every restart; the model takes the selected one.
         Afterwards ``censored_only_states`` lists the states seen only censored (e.g. a waiting
@@ -348,16 +388,22 @@ class HSMM(nn.Module):
         packed = pack_demos(demos)
         if packed.X.shape[0] < self.n_states:
             raise ValueError(f"demos hold {packed.X.shape[0]} points in all; need at least n_states = {self.n_states}")
+        weights = self._emission_weights(emission_weight, select, n_restarts, float(packed.lengths.double().mean()))
+        if weights is not None and procedure != "hsmm":
+            raise ValueError(f"emission_weight != 1 works with procedure='hsmm' only; got procedure={procedure!r}")
         labels = initial_labels(init, packed.X, packed.lengths.tolist(), self.n_states, n_restarts, generator)
         start = params_from_labels(packed, labels, self.n_states, reg_var, self.block_mask(), min_duration_std,
                                    prior=prior)
+        if weights is not None:  # a grid of settings: every setting runs every restart (rows setting-major)
+            start = Params(*(p.repeat(len(weights.specs) // n_restarts, *[1] * (p.ndim - 1)) for p in start))
         result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
                         procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose,
-                        prior=prior)
+                        prior=prior, emission_weights=weights)
         if fold_sets is not None:
             scores = heldout_log_likelihood(demos, labels, self.n_states, self.max_duration, reg_var, self.block_mask(),
                                             fold_sets, max_iter, tol, generator, procedure=procedure,
-                                            min_duration_std=min_duration_std, censored=censored, prior=prior)
+                                            min_duration_std=min_duration_std, censored=censored, prior=prior,
+                                            emission_weights=weights)
             result = result._replace(best=int(scores.total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))
         self.censored_only_states: List[int] = []

@@ -85,7 +85,8 @@ def _predictive_log_prob(params: Params, demos: Sequence[Tensor], max_duration: 
 def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: int, max_duration: int,
                            reg_var: Tensor, block_mask: Optional[Tensor], folds: List[List[int]], max_iter: int,
                            tol: float, generator: torch.Generator, procedure: str = "hsmm",
-                           min_duration_std: float = 1.0, censored: bool = True, prior=None) -> HeldoutScores:
+                           min_duration_std: float = 1.0, censored: bool = True, prior=None,
+                           emission_weights=None) -> HeldoutScores:
     """Score every restart's initialisation by held-out predictive log-likelihood (module docstring).
 
     Args:
@@ -95,13 +96,20 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
         folds: held-out demo indices per fold (:func:`demo_folds`).
         other arguments: as in :func:`torchhsmm.em.run_em` (``prior``: MAP-EM in the folds too,
             ``reg_var`` then None).
+        emission_weights: the :class:`~torchhsmm.em.EmissionWeights` of the fit, C·R rows for C
+            settings (setting-major); each fold fits every setting × restart, and the score is
+            the held-out log-likelihood under the *untempered* fitted model (the weight only
+            chooses how EM segments; what is scored is the model the user gets).
+
+    Returns scores with one row per setting × restart (R rows without ``emission_weights``).
 
     EM's RuntimeWarnings inside the fold fits (a re-seeded state) concern those auxiliary fits,
     not the model returned, and are not re-issued.
     """
     lengths = [int(d.shape[0]) for d in demos]
     offsets = torch.cumsum(torch.tensor([0] + lengths), 0).tolist()
-    R = labels.shape[0]
+    repeats = 1 if emission_weights is None else emission_weights.schedule.shape[0] // labels.shape[0]
+    R = labels.shape[0] * repeats
     per_demo = torch.full((R, len(demos)), float("nan"), dtype=demos[0].dtype)
     for held in folds:
         train = [n for n in range(len(demos)) if n not in held]
@@ -115,9 +123,10 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
             warnings.simplefilter("ignore", RuntimeWarning)
             start = params_from_labels(packed, fold_labels, n_states, reg_var, block_mask, min_duration_std,
                                        prior=prior)
+            start = Params(*(p.repeat(repeats, *[1] * (p.ndim - 1)) for p in start))
             fitted = run_em(packed, start, max_duration, reg_var, block_mask, max_iter, tol, generator,
                             procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=False,
-                            prior=prior)
+                            prior=prior, emission_weights=emission_weights)
         ll = _predictive_log_prob(fitted.params, [demos[n] for n in held], max_duration, censored)
         per_demo[:, held] = torch.nan_to_num(ll, nan=float("-inf"))  # a demo the fold fit cannot explain at all
     total = per_demo.sum(-1)

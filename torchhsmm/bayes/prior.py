@@ -302,8 +302,13 @@ class HSMMPrior:
 
     # ------------------------------------------------------------------ density
 
-    def log_prob(self, params: Params) -> Tensor:
-        """log p(θ) of (batched) parameters, shape (...,) for leading dimensions of ``params``."""
+    def log_prob(self, params: Params, block_weights: Optional[Mapping[str, Tensor]] = None) -> Tensor:
+        """log p(θ) of (batched) parameters, shape (...,) for leading dimensions of ``params``.
+
+        ``block_weights``: optional dict block → weight (a float or a (...,) tensor) multiplying
+        that block's emission (NIW) log-prior: the objective of MAP-EM with E-step emission
+        weights (:func:`torchhsmm.em.run_em`).
+        """
         if not self.proper:
             raise ValueError("log_prob needs a proper prior (kappa > 0, df > d - 1, positive definite scale, "
                              "dur_kappa, dur_shape, dur_rate > 0); this one is improper, e.g. eq. 19's equivalent")
@@ -326,6 +331,8 @@ class HSMMPrior:
             mu = params.means[..., idx]
             lp = (inverse_wishart_log_prob(Lg, psi, df) - 0.5 * d * math.log(2 * math.pi)
                   + 0.5 * d * torch.log(kappa) - 0.5 * _logdet(Lg) - 0.5 * kappa * _mvn_quad(Lg, mu - m0))
+            if block_weights is not None:
+                lp = lp * torch.as_tensor(block_weights[name], dtype=lp.dtype).unsqueeze(-1)
             total = total + lp.sum(-1)
         return total
 
