@@ -31,15 +31,16 @@ __all__ = ["FIT_WARNINGS", "Settings", "clearance_cm", "demo_spread_cm", "durati
 
 
 class Settings:
-    """Model and policy settings of one data set (``select``, ``folds``: see :meth:`HSMM.fit`)."""
+    """Model and policy settings of one data set (``select``, ``folds``, ``emission_weight``: see :meth:`HSMM.fit`)."""
 
     def __init__(self, n_states: int, max_duration: int, reg_motor: float, reg_sensory: float, restarts: int,
                  control_weight: float, horizon: int, init: str = "bins", select: str = "likelihood",
-                 folds: Optional[int] = None):
+                 folds: Optional[int] = None, emission_weight=1.0):
         self.n_states, self.max_duration, self.init = n_states, max_duration, init
         self.reg_motor, self.reg_sensory = reg_motor, reg_sensory
         self.restarts, self.control_weight, self.horizon = restarts, control_weight, horizon
         self.select, self.folds = select, folds
+        self.emission_weight = emission_weight
 
 
 def duration_bound(demos: Demos) -> int:
@@ -65,7 +66,8 @@ def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, se
     result, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
                                          n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False,
                                          select=cfg.select if len(train) > 1 else "likelihood",  # one demo: nothing to hold out
-                                         folds=min(cfg.folds, len(train)) if cfg.folds else None)
+                                         folds=min(cfg.folds, len(train)) if cfg.folds else None,
+                                         emission_weight=cfg.emission_weight)
     FIT_WARNINGS.extend(notes)
     phase = fit_phase(model, ys, reg=cfg.reg_motor)
     model.fit_result = result  # for the structure summary
