@@ -39,6 +39,7 @@ EXPERIMENTS = [
     ("shoe", "sec. 4.3: shoe with an obstacle, Table 2, Fig. 18-22"),
     ("priors", "Bayesian priors on the HSMM parameters"),
     ("hsmm_recovery", "EM recovers a known HSMM (a check of the learner, not in the paper)"),
+    ("stream_weights", "E-step emission weights: every candidate on the same folds (not in the paper)"),
 ]
 
 

@@ -236,6 +236,8 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     t0 = time.time()
     torch.set_num_threads(1)
+    if args.quick and args.data == list(DATA):
+        args.data = ["dressing"]  # a smoke run: the synthetic data only
     data = [d for d in args.data if d != "pbdlib" or pbdlib_root() is not None]
     skipped = {d: pbdlib_missing() for d in args.data if d not in data}
     seeds = list(range(args.seed, args.seed + (1 if args.quick else args.seeds)))
@@ -255,9 +257,35 @@ def main(argv=None) -> dict:
                "candidates": {k: repr(v[0]) for k, v in CANDIDATES.items() if k in candidates},
                "heldout_grid": [repr(w) for w in HELDOUT_GRID], "n_cells": len(cells),
                "cells_computed": sweep["computed"], "fit_warnings": warnings, "seconds": time.time() - t0}
+    metrics["seed"] = args.seed
     write_outputs(args.out, metrics, text, "E-step stream weights: every candidate on the same folds")
+    _figure(table, args.out / "stream_weights.png")
     print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")
     return metrics
+
+
+def _figure(table: dict, path) -> None:
+    """Leave-one-out RMSE of every candidate (sensorimotor under (i), only motor under (ii)), one panel per data set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(table), figsize=(6 * len(table), 4), squeeze=False)
+    for ax, (d, by_p) in zip(axes[0], table.items()):
+        cands = [c for c in CANDIDATES if any(c in by_c for by_c in by_p.values())]
+        for j, (p, key) in enumerate((("all_demos", "sm_loo"), ("dressing_only", "mo_loo"))):
+            vals = [[r.get(key) for r in by_p.get(p, {}).get(c, {}).values()] for c in cands]
+            means = [stats([v for v in vs if v is not None])["mean"] if any(v is not None for v in vs) else float("nan")
+                     for vs in vals]
+            ax.bar([i + 0.4 * j for i in range(len(cands))], means, width=0.4,
+                   label=f"{PROTOCOLS[p]}: {'sensorimotor' if key == 'sm_loo' else 'only motor'}")
+        ax.set_xticks([i + 0.2 for i in range(len(cands))], cands, rotation=30, ha="right")
+        ax.set(title=d, ylabel="leave-one-out RMSE [cm]")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-QUICK_RUN = ["hsmm_recovery", "dressing", "structure"]  # run by test_quick_run below
+QUICK_RUN = ["hsmm_recovery", "dressing", "structure", "stream_weights"]  # run by test_quick_run below
 OWN_TEST = ["priors", "shoe", "baxter_dressing"]  # each has its own quick test below (one run, values checked)
 DRIVERS = ["paper"]  # scripts that run the experiments, not experiments themselves
 
@@ -62,8 +62,22 @@ def _check_structure(metrics, out):
     assert metrics["sweep"]["computed"] == 2 and len(list((out / "cells").glob("*.json"))) == 2
 
 
-CHECKS = {"dressing": _check_dressing, "structure": _check_structure}
-EXTRA_ARGS = {"structure": ["--backend", "serial"]}  # the process backend is tested in test_sweep.py
+def _check_stream_weights(m, out):
+    """The quick stream-weight run: both candidates scored on both protocols, finite values, the weight reported."""
+    import math
+
+    rows = m["table"]["dressing"]
+    for protocol, key in (("all_demos", "sm_loo"), ("dressing_only", "mo_loo")):
+        for cand in ("w = 1", "auto"):
+            row = rows[protocol][cand]["0"]
+            assert math.isfinite(row[key]) and row[key] > 0, (protocol, cand, row)
+    assert rows["all_demos"]["auto"]["0"]["weights_chosen"][0] < 1.0
+    assert rows["all_demos"]["w = 1"]["0"]["weights_chosen"][0] == 1.0
+    assert "oracle_loo" in rows["all_demos"]["auto"]["0"] and m["selection"]
+
+
+CHECKS = {"dressing": _check_dressing, "structure": _check_structure, "stream_weights": _check_stream_weights}
+EXTRA_ARGS = {"structure": ["--backend", "serial"], "stream_weights": ["--backend", "serial"]}  # the process backend is tested in test_sweep.py
 
 
 def test_dressing_run_fails_on_an_unexpected_em_note():
