@@ -2,7 +2,8 @@
 
 __version__ = "0.1.0"
 
+from .em import Anneal  # noqa: E402
 from .hsmm import HSMM  # noqa: E402
 from .online import Filter  # noqa: E402
 
-__all__ = ["HSMM", "Filter", "__version__"]
+__all__ = ["HSMM", "Filter", "Anneal", "__version__"]

@@ -31,7 +31,8 @@ from .duration import duration_moments, gaussian_log_durations
 from .gaussian import emission_log_prob
 from .messages import filter_messages, forward_backward, hmm_forward_backward, hmm_viterbi
 
-__all__ = ["Params", "FitResult", "Anneal", "EmissionWeights", "emission_weight_schedule", "PackedDemos", "Stats", "pack_demos", "gaussian_stats", "tikhonov_covariance",
+__all__ = ["Params", "FitResult", "Anneal", "EmissionWeights", "emission_weight_schedule", "PackedDemos", "Stats",
+           "pack_demos", "gaussian_stats", "tikhonov_covariance",
            "gaussian_m_step", "e_step", "summarise", "m_step", "run_em", "params_from_labels"]
 
 
