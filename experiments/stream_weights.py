@@ -154,16 +154,16 @@ def summarise(cells: List[dict], results: List[dict]) -> dict:
         if c["model"] == "sm":
             e.setdefault(f"oracle_{split}", []).extend(r["oracle"].values())
             e.setdefault(f"wait_{split}", []).extend(r["waiting"].values())
-            if r["heldout_nats_per_point"] is not None:
-                e.setdefault("heldout_nats", []).append(r["heldout_nats_per_point"])
-            if split == "loo":
-                e.setdefault("weights", []).append(r["emission_weight"])
+        if r["heldout_nats_per_point"] is not None:
+            e.setdefault(f"{c['model']}_heldout_nats", []).append(r["heldout_nats_per_point"])
+        if split == "loo":
+            e.setdefault(f"{c['model']}_weights", []).append(r["emission_weight"])
         e.setdefault("fit_warnings", []).extend(r["fit_warnings"])
     table: Dict[str, dict] = {}
     for (d, p, cand, seed), e in per_seed.items():
         row = {k: (max(v) if k.startswith("wait") else _mean(v)) for k, v in e.items()
-               if k not in ("weights", "fit_warnings") and v}
-        row["weights_chosen"] = e.get("weights", [])
+               if not k.endswith("weights") and k != "fit_warnings" and v}
+        row["weights_chosen"] = e.get("sm_weights", []) + e.get("mo_weights", [])
         row["n_fit_warnings"] = len(e.get("fit_warnings", []))
         table.setdefault(d, {}).setdefault(p, {}).setdefault(cand, {})[str(seed)] = row
     return table
@@ -178,13 +178,17 @@ def selection(table: dict) -> dict:
             seeds = sorted({s for rows in by_c.values() for s in rows}, key=int)
             for seed in seeds:
                 rows = {c: v[seed] for c, v in by_c.items() if seed in v and c != "held-out grid"}
-                scored = {c: r for c, r in rows.items() if r.get("heldout_nats") is not None and r.get("sm_loo") is not None}
-                if not scored:
-                    continue
-                by_ll = max(scored, key=lambda c: scored[c]["heldout_nats"])
-                by_rmse = min(scored, key=lambda c: scored[c]["sm_loo"])
-                out[f"{d}/{p}/seed{seed}"] = {"by_heldout_likelihood": by_ll, "its_sm_loo": scored[by_ll]["sm_loo"],
-                                              "by_loo_rmse": by_rmse, "its_sm_loo_best": scored[by_rmse]["sm_loo"]}
+                for m in MODELS:
+                    scored = {c: r for c, r in rows.items()
+                              if r.get(f"{m}_heldout_nats") is not None and r.get(f"{m}_loo") is not None}
+                    if len(scored) < 2:
+                        continue
+                    by_ll = max(scored, key=lambda c: scored[c][f"{m}_heldout_nats"])
+                    by_rmse = min(scored, key=lambda c: scored[c][f"{m}_loo"])
+                    out[f"{d}/{p}/{m}/seed{seed}"] = {
+                        "by_heldout_likelihood": by_ll, "its_loo_rmse": scored[by_ll][f"{m}_loo"],
+                        "by_loo_rmse": by_rmse, "best_loo_rmse": scored[by_rmse][f"{m}_loo"],
+                        "candidates": sorted(scored)}
     return out
 
 
@@ -198,7 +202,7 @@ def _fmt(values: List[Optional[float]], spec: str = ".2f") -> str:
 
 def render(table: dict, sel: dict) -> str:
     parts = []
-    header = ["candidate", "sm train", "sm LOO", "sm oracle LOO", "waiting LOO [cm]", "mo train", "mo LOO",
+    header = ["candidate", "seeds", "sm train", "sm LOO", "sm oracle LOO", "waiting LOO [cm]", "mo train", "mo LOO",
               "held-out nats/pt", "w chosen (LOO fits)"]
     for d, by_p in table.items():
         for p, by_c in by_p.items():
@@ -210,17 +214,17 @@ def render(table: dict, sel: dict) -> str:
                 col = lambda k: [r.get(k) for r in seeds.values()]
                 chosen = sorted({str(w if isinstance(w, str) else round(w, 4)) for r in seeds.values()
                                  for w in r["weights_chosen"]})
-                rows.append([cand, _fmt(col("sm_train")), _fmt(col("sm_loo")), _fmt(col("oracle_loo")),
+                m = "sm" if any(r.get("sm_loo") is not None for r in seeds.values()) else "mo"
+                rows.append([cand, len(seeds), _fmt(col("sm_train")), _fmt(col("sm_loo")), _fmt(col("oracle_loo")),
                              _fmt(col("wait_loo"), ".1f"), _fmt(col("mo_train")), _fmt(col("mo_loo")),
-                             _fmt(col("heldout_nats"), ".3f"), ", ".join(chosen) if cand == "held-out grid" else ""])
-            n_seeds = max(len(v) for v in by_c.values())
-            parts.append(f"### {d}, {PROTOCOLS[p]} — RMSE [cm], mean ± std over {n_seeds} seed(s) of the demo means\n\n"
+                             _fmt(col(f"{m}_heldout_nats"), ".3f"), ", ".join(chosen) if cand == "held-out grid" else ""])
+            parts.append(f"### {d}, {PROTOCOLS[p]} — RMSE [cm], mean ± std over seeds of the demo means\n\n"
                          + markdown_table(header, rows))
-    srows = [[k, v["by_heldout_likelihood"], f"{v['its_sm_loo']:.2f}", v["by_loo_rmse"], f"{v['its_sm_loo_best']:.2f}"]
-             for k, v in sel.items()]
-    parts.append("### Selection criteria (outer leave-one-out): the candidate each picks and its sm LOO RMSE\n\n"
-                 + markdown_table(["data / protocol / seed", "best held-out likelihood", "its sm LOO",
-                                   "best sm LOO RMSE", "its sm LOO"], srows))
+    srows = [[k, v["by_heldout_likelihood"], f"{v['its_loo_rmse']:.2f}", v["by_loo_rmse"], f"{v['best_loo_rmse']:.2f}",
+              len(v["candidates"])] for k, v in sel.items()]
+    parts.append("### Selection criteria (outer leave-one-out): the candidate each picks and its LOO RMSE\n\n"
+                 + markdown_table(["data / protocol / model / seed", "best held-out likelihood", "its LOO RMSE",
+                                   "best LOO RMSE", "its LOO RMSE", "candidates compared"], srows))
     return "\n\n".join(parts)
 
 
