@@ -33,14 +33,14 @@ __all__ = ["FIT_WARNINGS", "Settings", "clearance_cm", "demo_spread_cm", "durati
 class Settings:
     """Model and policy settings of one data set (``select``, ``folds``, ``emission_weight``: see :meth:`HSMM.fit`).
 
-    ``emission_weight`` defaults to "auto" (w = K / mean demo length in the E-step), chosen by the
-    candidate table of ``experiments/stream_weights.py``: better by leave-one-out than w = 1 on
-    every seed and protocol of the synthetic dressing data and on the recorded pbdlib demos.
+    ``emission_weight`` defaults to 1.0 (plain EM); :mod:`experiments.dressing` sets "auto", where
+    ``experiments/stream_weights.py`` measured it (not a default for every task: with "auto" the
+    S-shape options task chose the wrong option in 7 of 8 training reproductions).
     """
 
     def __init__(self, n_states: int, max_duration: int, reg_motor: float, reg_sensory: float, restarts: int,
                  control_weight: float, horizon: int, init: str = "bins", select: str = "likelihood",
-                 folds: Optional[int] = None, emission_weight="auto"):
+                 folds: Optional[int] = None, emission_weight=1.0):
         self.n_states, self.max_duration, self.init = n_states, max_duration, init
         self.reg_motor, self.reg_sensory = reg_motor, reg_sensory
         self.restarts, self.control_weight, self.horizon = restarts, control_weight, horizon

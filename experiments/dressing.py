@@ -70,6 +70,11 @@ PAPER_TABLE1 = {"only_motor": ("1.37 ± 0.21", "1.51 ± 0.16"), "sensorimotor": 
 # dressing demo 0): "likelihood" 7.21 cm, "heldout" with 4 folds 10.06 cm (its full-data fit chose
 # the same restart), at four times the fitting cost; so the default stays "likelihood".
 DEFAULT_SELECT = "likelihood"
+# E-step emission weight (HSMM.fit emission_weight=): "auto" (w = K / mean demo length). Measured by
+# experiments/stream_weights.py, leave-one-out RMSE: synthetic dressing, 3 seeds, sensorimotor (i)
+# 8.01 ± 1.96 (w = 1) → 2.69 ± 0.14 cm, only motor (ii) 4.97 ± 0.15 → 2.79 ± 0.06; pbdlib test_wait
+# (i) 12.28 → 11.60, (ii) 13.89 → 11.15.
+EMISSION_WEIGHT = "auto"
 DEFAULT_FOLDS = 4  # folds of the held-out selection (leave-one-out inside leave-one-out costs N - 1 fits per fit)
 PROTOCOLS = {
     # name: (which demos both models learn from, description for the tables)
@@ -266,7 +271,8 @@ def main(argv=None) -> dict:
         source = "synthetic"
     folds = 3 if quick else DEFAULT_FOLDS
     cfg = Settings(n_states=10, max_duration=duration_bound(demos), reg_motor=0.01, reg_sensory=0.3,
-                   restarts=3 if quick else 10, control_weight=1e-3, horizon=100, select=args.select, folds=folds)
+                   restarts=3 if quick else 10, control_weight=1e-3, horizon=100, select=args.select, folds=folds,
+                   emission_weight=EMISSION_WEIGHT)
     print(f"data: {source}, {demos.n_demos} demonstrations ({', '.join(demos.labels or [])}), dt = {demos.dt} s")
     title = "synthetic dressing" if args.demos is None else source
     # quick: one protocol, leave out one dressing and one waiting demo
@@ -306,7 +312,7 @@ def main(argv=None) -> dict:
             rec = load_pbdlib_test_wait(root)
             rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
                                restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
-                               folds=folds)
+                               folds=folds, emission_weight=EMISSION_WEIGHT)
             rec_res = evaluate(rec, rec_cfg, args.seed, protocol="all_demos", loo=[0, 4] if quick else None,
                                label="pbdlib")
             rec_models = rec_res.pop("models")

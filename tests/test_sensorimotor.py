@@ -37,9 +37,8 @@ def test_one_identity_frame_is_the_plain_model():
     raw = [torch.cat([x, s], -1) for x, s in data]
     for y, r in zip(ys, raw):
         torch.testing.assert_close(y, r, rtol=0, atol=1e-15)
-    settings = dict(n_restarts=2, max_iter=15, verbose=False, emission_weight="auto")
+    settings = dict(n_restarts=2, max_iter=15, verbose=False)
     fit = model.fit(ys, reg=model.regularisation(0.01, 0.02), generator=torch.Generator().manual_seed(0), **settings)
-    assert fit.objective == "tempered log-likelihood"  # SensorimotorHSMM.fit's default
     plain = HSMM(K, 4, D, groups={"motor": [0, 1], "sensory": [2, 3]})
     ref = plain.fit(raw, reg={"motor": 0.01, "sensory": 0.02}, generator=torch.Generator().manual_seed(0), **settings)
     torch.testing.assert_close(fit.log_likelihood, ref.log_likelihood, rtol=1e-12, atol=1e-9)

@@ -158,25 +158,17 @@ class SensorimotorHSMM(nn.Module):
         sigma = block * self.n_frames + [float(sensory)] * self.sensory_dim
         return torch.tensor(sigma, dtype=self.hsmm.means.dtype)
 
-    def fit(self, demos, reg: Union[float, Mapping[str, float], None] = None, emission_weight="auto",
-            **kwargs) -> FitResult:
+    def fit(self, demos, reg: Union[float, Mapping[str, float], None] = None, **kwargs) -> FitResult:
         """Fit the HSMM by EM on the observations of ``demos`` (a ``Demos`` or a list of y tensors).
 
         ``reg`` as in :meth:`HSMM.fit` (σ per group; see :meth:`regularisation`), 0.01 when neither
-        ``reg`` nor a ``prior`` is given. ``emission_weight`` as in :meth:`HSMM.fit`; the default
-        here is "auto" (E-step emission weight w = K / mean demo length, the tempered likelihood,
-        not ML): demonstrations sampled along smooth paths otherwise let one demo's exact
-        positions decide the segmentation, and the states specialise to situations. Measured by
-        leave-one-out (``experiments/stream_weights.py``): synthetic dressing, 3 seeds,
-        sensorimotor (i) 8.01 ± 1.96 → 2.69 ± 0.14 cm, only motor (ii) 4.97 ± 0.15 → 2.79 ±
-        0.06; recorded pbdlib test_wait 12.28 → 11.60 and 13.89 → 11.15. Pass 1.0 for plain
-        maximum-likelihood EM. Other keyword arguments go to :meth:`HSMM.fit`.
+        ``reg`` nor a ``prior`` is given. Other keyword arguments go to :meth:`HSMM.fit`.
         """
         # a Demos is itself a (named) tuple: recognise it first
         ys = self.demo_observations(demos) if hasattr(demos, "demo") else demos
         if reg is None and kwargs.get("prior") is None:
             reg = 0.01
-        return self.hsmm.fit(ys, reg=reg, emission_weight=emission_weight, **kwargs)
+        return self.hsmm.fit(ys, reg=reg, **kwargs)
 
     def sensory_log_emissions(self, s: Tensor) -> Tensor:
         """Sensory-only emission log-densities (eq. 13). Shapes: s (..., T, ds) → (..., T, K)."""
