@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-QUICK_RUN = ["hsmm_recovery", "dressing", "structure"]  # run by test_quick_run below
+QUICK_RUN = ["hsmm_recovery", "dressing", "structure", "stream_weights"]  # run by test_quick_run below
 OWN_TEST = ["priors", "shoe", "baxter_dressing"]  # each has its own quick test below (one run, values checked)
 DRIVERS = ["paper"]  # scripts that run the experiments, not experiments themselves
 
@@ -96,19 +96,34 @@ def test_structure_claims():
 
     paper_like = [row(5, 0.225, 0.6, 0.3, 0.1), row(5, 0.1, 0.3, 0.5, 0.2), row(5, 0.025, 0.0, 0.3, 0.7),
                   row(10, 0.225, 0.9, 0.1, 0.0)]
-    got = claims(paper_like)
+    got = claims(paper_like)[0]
     assert got["less_reg_more_b_then_c"] is True and got["more_demos_more_a"] is True
     assert got["sigma_centroid_5_demos"]["a"] == pytest.approx((0.225 * 0.6 + 0.1 * 0.3) / 0.9)
     reversed_ = [row(5, 0.225, 0.0, 0.3, 0.7), row(5, 0.1, 0.3, 0.5, 0.2), row(5, 0.025, 0.6, 0.3, 0.1),
                  row(10, 0.225, 0.0, 0.2, 0.8)]
-    got = claims(reversed_)
+    got = claims(reversed_)[0]
     assert got["less_reg_more_b_then_c"] is False and got["more_demos_more_a"] is False
     no_a = [row(5, 0.225, 0.0, 0.5, 0.5), row(5, 0.025, 0.0, 0.2, 0.8)]  # no (a) at all: no centroid, no claim
-    assert claims(no_a)["less_reg_more_b_then_c"] is False and claims(no_a)["more_demos_more_a"] is False
+    assert claims(no_a)[0]["less_reg_more_b_then_c"] is False and claims(no_a)[0]["more_demos_more_a"] is False
 
 
-CHECKS = {"dressing": _check_dressing, "structure": _check_structure, "hsmm_recovery": _check_hsmm_recovery}
-EXTRA_ARGS = {"structure": ["--backend", "serial"]}  # the process backend is tested in test_sweep.py
+def _check_stream_weights(m, out):
+    """The quick stream-weight run: both candidates scored on both protocols, finite values, the weight reported."""
+    import math
+
+    rows = m["table"]["dressing"]
+    for protocol, key in (("all_demos", "sm_loo"), ("dressing_only", "mo_loo")):
+        for cand in ("w = 1", "auto"):
+            row = rows[protocol][cand]["0"]
+            assert math.isfinite(row[key]) and row[key] > 0, (protocol, cand, row)
+    assert rows["all_demos"]["auto"]["0"]["weights_chosen"][0] < 1.0
+    assert rows["all_demos"]["w = 1"]["0"]["weights_chosen"][0] == 1.0
+    assert "oracle_loo" in rows["all_demos"]["auto"]["0"] and m["selection"]
+
+
+CHECKS = {"dressing": _check_dressing, "structure": _check_structure, "hsmm_recovery": _check_hsmm_recovery,
+          "stream_weights": _check_stream_weights}
+EXTRA_ARGS = {"structure": ["--backend", "serial"], "stream_weights": ["--backend", "serial"]}  # the process backend is tested in test_sweep.py
 
 
 def test_dressing_run_fails_on_an_unexpected_em_note():
