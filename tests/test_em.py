@@ -63,7 +63,7 @@ def test_run_em_drops_a_restart_with_zero_likelihood(kernel_backend):
     labels = initial_labels("bins", packed.X, packed.lengths.tolist(), 3, 3, g)
     reg_var = torch.full((2,), 0.01, dtype=F64)
     start = params_from_labels(packed, labels, 3, reg_var, None, 1.0)
-    fresh = lambda: Params(*(p.clone() for p in start))  # noqa: E731 (run_em updates its start in place)
+    fresh = lambda: Params(*(None if p is None else p.clone() for p in start))  # noqa: E731 (run_em updates its start in place)
     clean = run_em(packed, fresh(), 30, reg_var, None, 5, 1e-300, torch.Generator().manual_seed(1), verbose=False)
     assert not clean.dropped.any()
     with pytest.warns(RuntimeWarning, match=r"1 of 3 restart\(s\) dropped, \[1\]: their log-likelihood was -inf"):
