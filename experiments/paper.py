@@ -49,8 +49,12 @@ EXPERIMENTS = [
     ("shoe", "sec. 4.3: shoe with an obstacle, Table 2, Fig. 18-22"),
     ("priors", "Bayesian priors on the HSMM parameters"),
     ("hsmm_recovery", "EM recovers a known HSMM (a check of the learner, not in the paper)"),
-    ("stream_weights", "E-step emission weights: every candidate on the same folds (not in the paper)"),
+    ("stream_weights", "E-step emission weights on the same folds, w = 1 against 'auto' and annealing (not in the paper)"),
 ]
+
+#: arguments of an experiment's full run here, where its own full default does not fit a paper run:
+#: the whole candidate table of stream_weights (7 candidates, 3 seeds, both data sets) takes hours
+FULL_ARGS = {"stream_weights": ["--candidates", "w = 1", "auto", "anneal auto → 1", "--pbdlib-seeds", "1"]}
 
 
 class PaperRow(NamedTuple):
@@ -103,8 +107,7 @@ def run_one(name: str, out: Path, quick: bool, seed: int) -> Outcome:
         return Outcome(name, "missing", None, out)
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", f"experiments.{name}", "--out", str(out), "--seed", str(seed)]
-    if quick:
-        cmd.append("--quick")
+    cmd += ["--quick"] if quick else FULL_ARGS.get(name, [])
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     start = time.perf_counter()
