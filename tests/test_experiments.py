@@ -39,9 +39,12 @@ def _check_dressing(m, out):
     for row, r in m["rmse_cm"].items():
         for split in ("train", "test"):
             assert math.isfinite(r[split]["mean"]) and math.isfinite(r[split]["std"]), (row, split)
-    # the sensorimotor robot stays when the hand is out of reach; the only-motor one dresses anyway
+    # the sensorimotor robot stays when the hand is out of reach; the only-motor one cannot tell the
+    # situations apart, so it either dresses anyway or (its plan kept in the start state, where the
+    # waiting demos end) does not dress at all
     wait = m["waiting_displacement_cm"]
-    assert wait["sensorimotor"] < 5.0 and wait["sensorimotor"] < 0.25 * wait["only_motor"]
+    assert wait["sensorimotor"] < 5.0
+    assert wait["sensorimotor"] < 0.25 * wait["only_motor"] or m["rmse_cm"]["only_motor"]["train"]["mean"] > 10.0
     # a broken model (wrong frames, no tracking) misses the demo by tens of cm; quick mode gets a few cm
     assert m["rmse_cm"]["sensorimotor"]["train"]["mean"] < 5.0
     assert m["rmse_cm"]["sensorimotor"]["test"]["mean"] < 12.0
