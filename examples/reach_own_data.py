@@ -101,9 +101,9 @@ def main(quick: bool = False, out: Path = Path("reach_own_data"), seed: int = 0,
     final_cm = float(to_target[-1])
     approach = target + R @ torch.tensor([0.12, 0.0], dtype=torch.float64)
     via_cm = 100 * float((x - approach).norm(dim=-1).min())
-    # the final distance is reported apart from the closest one: the last state has no end (the
-    # demos stop while holding), so its transition row points back to earlier states and after
-    # its expected duration the plan may step back towards them
+    # the final distance is reported apart from the closest one: with an end state learned (every
+    # demo ends in the last state, fit(end=True)) the plan keeps it and the two agree; a model
+    # fitted with end=False would follow the last state's transition row back to earlier states
     print(f"new situation (target at 70, -5 cm, outside the demos' 25-55 × 10-40 cm): closest to the target "
           f"{float(to_target[closest]):.2f} cm at {closest * demos.dt:.2f} s, {final_cm:.2f} cm at the end "
           f"({(n_steps - 1) * demos.dt:.2f} s); closest pass to the approach point 12 cm in front of it "
