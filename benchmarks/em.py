@@ -113,7 +113,7 @@ def policy_filter():
 
     data, model, _ = fitted_model()
     dims = model.sensory_dims
-    filt = Filter(model.hsmm, dims=dims, predict_dims=dims)
+    filt = Filter(model, dims=dims, predict_dims=dims)
     stream = torch.cat([y[:, dims] for y in model.demo_observations(data.demos)])
     return filt, stream
 

@@ -125,7 +125,7 @@ def main(argv=None):
     ms = 1e3
     out = {
         "n_states": model.n_states,
-        "max_duration": model.hsmm.max_duration,
+        "max_duration": model.max_duration,
         "horizon": HORIZON,
         "n_frames": model.n_frames,
         "motor_dim": model.motor_dim,

@@ -132,7 +132,7 @@ def timing_path(model, demos: Demos, n: int) -> torch.Tensor:
     """
     demo = demos.demo(n)
     y = model.observations(demo.x, demo.s if model.sensory_dim else None, demo.A, demo.b, dt=demos.dt)
-    return model.hsmm.viterbi(y).path
+    return model.viterbi(y).path
 
 
 class _TimingOraclePolicy(ReplanningPolicy):

@@ -521,11 +521,11 @@ class GMRPolicy:
         from torchhsmm.lqt import LQTSolver, double_integrator
 
         self.model, self.dt, self.horizon = model, dt, horizon
-        self.dtype = model.hsmm.means.dtype
+        self.dtype = model.means.dtype
         system = double_integrator(model.motor_dim, dt, dtype=self.dtype)
         self.solver = LQTSolver(system.A, system.B, control_weight)
         with torch.no_grad():
-            occupancy = sum(model.hsmm.posterior(y).state_marginals.sum(0) for y in ys)
+            occupancy = sum(model.posterior(y).state_marginals.sum(0) for y in ys)
         self.log_prior = (occupancy / occupancy.sum()).clamp(min=1e-12).log()
 
     def reset(self) -> None:
@@ -575,7 +575,7 @@ def segment_states(model, ys, phase: torch.Tensor) -> dict:
     counts = torch.zeros(model.n_states, len(DRESSING_PHASES), dtype=F64)
     with torch.no_grad():
         for n in range(phase.shape[0]):
-            path = model.hsmm.viterbi(ys[n]).path
+            path = model.viterbi(ys[n]).path
             labels = phase[n, : path.shape[0]]
             valid = labels >= 0
             counts.index_put_((path[valid], labels[valid]), torch.ones(int(valid.sum()), dtype=F64),

@@ -92,7 +92,7 @@ def structure_summary(model, ys: List[Tensor], train: List[int]) -> dict:
 
     Per-demo branches and broad durations are the overfitting that costs leave-one-out accuracy.
     """
-    h, res = model.hsmm, getattr(model, "fit_result", None)
+    h, res = model, getattr(model, "fit_result", None)  # the model is the HSMM
     st = analyse(h, ys)
     return {
         "restart": None if res is None else res.best,
@@ -388,7 +388,7 @@ def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
     model = models["sm"][0]
     means, covs = model.frame_gaussians()
     sens = model.sensory_dims
-    cov_all = model.hsmm.covariances
+    cov_all = model.covariances
     colors = plt.cm.tab10.colors
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.5))
     titles = ["(a) end-effector, robot frame", "(b) end-effector, hand frame", "(c) hand, robot frame (sensory)"]
@@ -397,7 +397,7 @@ def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
         for j in range(2):
             ellipse(axes[j], means[k, j][:2], covs[k, j][:2, :2], c, n_std=2.0)
             axes[j].plot(*means[k, j, :2].tolist(), "+", color=c)
-        ms = model.hsmm.means[k, sens]
+        ms = model.means[k, sens]
         ellipse(axes[2], ms[:2], cov_all[k][sens][:, sens][:2, :2], c, alpha=0.15, n_std=2.0)
         axes[2].plot(*ms[:2].tolist(), "+", color=c)
         axes[2].annotate(str(k), ms[:2].tolist(), color=c)

@@ -152,7 +152,7 @@ def state_usage(model, ys: List[torch.Tensor], groups: List[str]) -> Dict[str, L
     """Per situation, the states covering >= USED_FRACTION of its demos' steps on their Viterbi paths."""
     counts: Dict[str, torch.Tensor] = {}
     for y, grp in zip(ys, groups):
-        path = model.hsmm.viterbi(y).path
+        path = model.viterbi(y).path
         c = torch.bincount(path, minlength=model.n_states).to(torch.float64)
         counts[grp] = counts.get(grp, torch.zeros_like(c)) + c
     return {grp: [k for k in range(model.n_states) if float(c[k] / c.sum()) >= USED_FRACTION]
@@ -166,7 +166,7 @@ def exclusive_states(usage: Dict[str, List[int]]) -> Dict[str, List[int]]:
 
 def planned_messages(model, s0: torch.Tensor, horizon: int) -> torch.Tensor:
     """Eq. 13 from the first reading: p(z_{1..horizon} | s_0), the sensory part held constant. (horizon, K)."""
-    f = Filter(model.hsmm, dims=model.sensory_dims, predict_dims=model.sensory_dims)
+    f = Filter(model, dims=model.sensory_dims, predict_dims=model.sensory_dims)
     f.step(s0)
     return f.predict(horizon, mode="sensory-constant")
 
@@ -468,7 +468,7 @@ def _figure(setup: TaskSetup, res: dict, path: Path) -> None:
     width = 0.8 / len(groups)
     for i, g in enumerate(groups):
         ys = [y for y, s in zip(model.demo_observations(demos), setup.situation) if s == g]
-        occ = sum(torch.bincount(model.hsmm.viterbi(y).path, minlength=model.n_states) for y in ys).to(torch.float64)
+        occ = sum(torch.bincount(model.viterbi(y).path, minlength=model.n_states) for y in ys).to(torch.float64)
         ax.bar(torch.arange(model.n_states) + i * width, (occ / occ.sum()).tolist(), width=width,
                color=line_colors.get(g), label=g)
     ax.set(xlabel="state", ylabel="share of steps (Viterbi)", title="primitives used per situation")

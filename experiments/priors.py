@@ -143,7 +143,8 @@ def dressing_study(quick: bool, seed: int, step: int = 5) -> dict:
     K = 6
 
     def factory():
-        return SensorimotorHSMM(K, data.demos.n_frames, data.demos.dim, data.demos.s.shape[-1], D).hsmm
+        # a plain HSMM over eq. 1's observations (its fit takes the list of y, with HSMM.fit's defaults)
+        return HSMM(K, probe.n_dims, D, groups=probe.groups, covariance="block")
 
     sigmas = probe.regularisation(motor=0.01, sensory=0.3)
     restarts = 2 if quick else 5

@@ -116,7 +116,7 @@ def cell(s: dict) -> dict:
             out["oracle"][str(n)] = rmse_cm(reproduce_oracle(model, phase, demos, n, cfg=cfg)[1], demo.x)
     if fold >= 0:
         y = model.demo_observations(demos)[fold]
-        out["heldout_nats_per_point"] = float(model.hsmm.log_prob(y)) / y.shape[0]
+        out["heldout_nats_per_point"] = float(model.log_prob(y)) / y.shape[0]
     return out
 
 

@@ -268,7 +268,7 @@ def test_priors_of_a_sensorimotor_model_from_its_demos():
     n_bar = sum(y.shape[0] for y in ys) / 3
     torch.testing.assert_close(p.niw["sensory"].scale, 0.09 * (n_bar + 8) * torch.eye(2, dtype=F64))
     with pytest.raises(TypeError, match=r"demos is a Demos; pass a SensorimotorHSMM"):
-        weak_prior(sm.hsmm, data.demos)
+        weak_prior(HSMM(sm.n_states, sm.n_dims, sm.max_duration, groups=sm.groups), data.demos)
 
 
 def test_prior_errors_name_the_field():

@@ -121,7 +121,7 @@ def test_timing_oracle_follows_the_demos_own_viterbi_runs():
     path = timing_path(model, demos, n)
     demo = demos.demo(n)
     y = model.observations(demo.x, demo.s, demo.A, demo.b)
-    assert torch.equal(path, model.hsmm.viterbi(y).path)  # the demo's own Viterbi path under the model
+    assert torch.equal(path, model.viterbi(y).path)  # the demo's own Viterbi path under the model
     assert len(set(path.tolist())) > 1  # a path with runs to follow
     out, x = reproduce_oracle(model, phase, demos, n, cfg=cfg)
     T, H = path.shape[0], cfg.horizon

@@ -376,7 +376,7 @@ def test_policy_filters_on_what_it_has_and_predicts_with_the_held_reading(dressi
     demos, cfg, model, phase = dressing
     demo = demos.demo(0)
     policy = ReplanningPolicy(model, phase, horizon=30, observe="sensorimotor")
-    twin = Filter(model.hsmm, predict_dims=model.sensory_dims)
+    twin = Filter(model, predict_dims=model.sensory_dims)
     x, v = demo.x[0], torch.zeros(2, dtype=F64)
     for t in range(12):
         s = demo.s[t].clone()

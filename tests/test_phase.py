@@ -123,7 +123,7 @@ def linear_model():
     """K = 3, P = 2, d = 2, one sensory dim that identifies the state (0 → s = 0, 1 → s = 10);
     state 2 (s = 100) is never visited."""
     m = SensorimotorHSMM(3, 2, 2, 1, 80)
-    h = m.hsmm
+    h = m
     h.log_init.copy_(torch.tensor([0.5, 0.5, 0.0], dtype=F64).log())
     inf = float("-inf")
     h.log_trans.copy_(torch.tensor([[inf, 0.0, inf], [0.0, inf, inf], [0.0, inf, inf]], dtype=F64))
@@ -171,14 +171,14 @@ def test_fit_phase_recovers_a_line_in_phi():
     model = linear_model()
     ys, paths = linear_demos([(20, 25, 18), (30, 15), (22, 27, 31)])
     for y, path in zip(ys, paths):  # the segmentation fit_phase will use
-        assert torch.equal(model.hsmm.viterbi(y).path, path)
+        assert torch.equal(model.viterbi(y).path, path)
     reg = 1e-3
     phase = fit_phase(model, ys, reg=reg, reg_phase=0.0)
     assert phase.loc.shape == (3, 2, 3) and phase.cov.shape == (3, 2, 3, 3)
     # the clock: mean complete run lengths (each demo's last run left out); state 2 is never visited
     torch.testing.assert_close(phase.durations, torch.stack([torch.tensor((20 + 30 + 22) / 3, dtype=F64),
                                                              torch.tensor((25 + 27) / 2, dtype=F64),
-                                                             model.hsmm.dur_mean[2]]))
+                                                             model.dur_mean[2]]))
     torch.testing.assert_close(phase.counts, torch.tensor([20 + 18 + 30 + 22 + 31, 25 + 15 + 27, 0], dtype=F64))
     phi = torch.linspace(-1, 1, 9, dtype=F64)
     for k in (0, 1):

@@ -39,20 +39,20 @@ def fitted():
 
 def motor_only(model):
     """The motor block of a sensorimotor model as a sensory_dim = 0 model (its marginal)."""
-    out = SensorimotorHSMM(model.n_states, model.n_frames, model.motor_dim, 0, model.hsmm.max_duration)
+    out = SensorimotorHSMM(model.n_states, model.n_frames, model.motor_dim, 0, model.max_duration)
     motor = model.motor_dims
-    means, L = model.hsmm.marginal(motor)
+    means, L = model.marginal(motor)
     for name in ("log_init", "log_trans", "dur_mean", "dur_std"):
-        getattr(out.hsmm, name).copy_(getattr(model.hsmm, name))
-    out.hsmm.means.copy_(means)
-    out.hsmm.scale_tril.copy_(L)
+        getattr(out, name).copy_(getattr(model, name))
+    out.means.copy_(means)
+    out.scale_tril.copy_(L)
     return out
 
 
 def moved_sensory(model, R, t):
     """The model with its world-frame sensory Gaussians moved by x → R x + t (frame blocks untouched)."""
     out = copy.deepcopy(model)
-    h = out.hsmm
+    h = out
     sens = torch.tensor(model.sensory_dims)
     cov = h.covariances
     cov[:, sens[:, None], sens[None, :]] = R @ cov[:, sens[:, None], sens[None, :]] @ R.mT
@@ -118,7 +118,7 @@ def test_replan_is_the_composition_of_its_documented_steps(fitted):
     data, model, phase = fitted
     demo = data.demos.demo(1)
     policy = ReplanningPolicy(model, phase, horizon=100)  # long enough to see the next state
-    reference_filter = Filter(model.hsmm, predict_dims=model.sensory_dims)
+    reference_filter = Filter(model, predict_dims=model.sensory_dims)
     solver = LQTSolver(policy.system.A, policy.system.B, 1e-3, block_size=1)
     x, v = demo.x[0].clone(), torch.zeros(2, dtype=F64)
     current, elapsed, seen = None, 0, set()
@@ -179,10 +179,10 @@ def test_static_targets_without_a_phase_model(fitted):
 def one_state_model(mean, cov, A=None, b=None):
     """K = 1, one frame, motor only: the policy's target is the frame Gaussian moved to the world."""
     model = SensorimotorHSMM(1, 1, 2, 0, 1000)
-    model.hsmm.dur_mean.fill_(900.0)  # the single segment outlasts every rollout here
-    model.hsmm.dur_std.fill_(20.0)
-    model.hsmm.means.copy_(mean[None])
-    model.hsmm.scale_tril.copy_(torch.linalg.cholesky(cov)[None])
+    model.dur_mean.fill_(900.0)  # the single segment outlasts every rollout here
+    model.dur_std.fill_(20.0)
+    model.means.copy_(mean[None])
+    model.scale_tril.copy_(torch.linalg.cholesky(cov)[None])
     return model
 
 
@@ -276,7 +276,7 @@ def test_bad_input_errors_name_the_argument(fitted):
     with pytest.raises(ValueError, match=r"n_ticks must be an int >= 1; got 0"):
         rollout(policy, PointMass(x), 0, lambda _: s, lambda _: (A, b))
     # the filter behind the policy: readings of the wrong size
-    filt = Filter(model.hsmm, predict_dims=model.sensory_dims)
+    filt = Filter(model, predict_dims=model.sensory_dims)
     with pytest.raises(ValueError, match=r"y has shape \(2,\); expected \(6,\) for dims"):
         filt.step(torch.zeros(2, dtype=F64))
     filt.step(model.observations(x[None], s[None], A, b)[0])
@@ -293,7 +293,7 @@ def _clock_case():
     exactly), with HSMM duration means twice the demonstrated runs (what censored EM does to
     states the demos end in), and state 2 an end state; four demos with runs 40 / 50 / hold 60 ± 2."""
     m = SensorimotorHSMM(3, 2, 2, 1, 300)
-    h = m.hsmm
+    h = m
     inf = float("-inf")
     h.log_init.copy_(torch.tensor([0.0, inf, inf], dtype=F64))
     h.log_trans.copy_(torch.tensor([[inf, 0.0, inf], [inf, inf, 0.0], [0.0, inf, inf]], dtype=F64))
@@ -348,7 +348,7 @@ def _crossings(policy, demos, A, b):
 def test_phi_crosses_one_where_the_demos_runs_end():
     model, A, b, demos, ys, runs = _clock_case()
     for y, r in zip(ys, runs):  # the sensory reading fixes the segmentation
-        assert torch.equal(model.hsmm.viterbi(y).path, torch.cat([torch.full((l,), k) for k, l in enumerate(r)]))
+        assert torch.equal(model.viterbi(y).path, torch.cat([torch.full((l,), k) for k, l in enumerate(r)]))
     phase = fit_phase(model, ys)
     # complete runs: their means; the end state's runs: their motion without the last few steps
     # within HOLD_FRACTION of the final position (the ramp has no hold; 5 % of it reads as one)

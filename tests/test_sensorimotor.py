@@ -43,10 +43,10 @@ def test_one_identity_frame_is_the_plain_model():
     ref = plain.fit(raw, reg={"motor": 0.01, "sensory": 0.02}, generator=torch.Generator().manual_seed(0), **settings)
     torch.testing.assert_close(fit.log_likelihood, ref.log_likelihood, rtol=1e-12, atol=1e-9)
     for name in ("log_init", "log_trans", "dur_mean", "dur_std", "means", "scale_tril"):
-        torch.testing.assert_close(getattr(model.hsmm, name), getattr(plain, name), rtol=1e-9, atol=1e-10)
+        torch.testing.assert_close(getattr(model, name), getattr(plain, name), rtol=1e-9, atol=1e-10)
     for y, r in zip(ys, raw):
-        torch.testing.assert_close(model.hsmm.log_prob(y), plain.log_prob(r), rtol=1e-12, atol=1e-9)
-    assert model.hsmm.dur_mean.min() > 1.0  # a real fit: segments of several steps
+        torch.testing.assert_close(model.log_prob(y), plain.log_prob(r), rtol=1e-12, atol=1e-9)
+    assert model.dur_mean.min() > 1.0  # a real fit: segments of several steps
 
 
 def test_observations_are_the_data_seen_from_every_frame(gen):
@@ -75,7 +75,7 @@ def test_observations_are_the_data_seen_from_every_frame(gen):
 def test_motor_only_model_and_groups():
     model = SensorimotorHSMM(3, 2, 3, 0, 20)
     assert model.sensory_dims == [] and model.motor_dims == list(range(6))
-    assert set(model.hsmm.groups) == {"frame1", "frame2"}
+    assert set(model.groups) == {"frame1", "frame2"}
     assert model.regularisation(0.01, 0.5) == {"frame1": 0.01, "frame2": 0.01}
     x = torch.zeros(5, 3, dtype=F64)
     y = model.observations(x, None, torch.eye(3, dtype=F64).expand(2, 3, 3), torch.ones(2, 3, dtype=F64))
@@ -87,20 +87,20 @@ def test_motor_only_model_and_groups():
 
 def test_frame_gaussians_are_the_blocks_of_the_emissions(gen):
     model = SensorimotorHSMM(2, 2, 2, 1, 10)
-    L = torch.randn(2, 5, 5, generator=gen, dtype=F64).tril() * model.hsmm.block_mask()
+    L = torch.randn(2, 5, 5, generator=gen, dtype=F64).tril() * model.block_mask()
     L.diagonal(dim1=-2, dim2=-1).copy_(1.0 + torch.rand(2, 5, generator=gen, dtype=F64))
-    model.hsmm.scale_tril.copy_(L)
-    model.hsmm.means.copy_(torch.randn(2, 5, generator=gen, dtype=F64))
+    model.scale_tril.copy_(L)
+    model.means.copy_(torch.randn(2, 5, generator=gen, dtype=F64))
     means, covs = model.frame_gaussians()
     assert means.shape == (2, 2, 2) and covs.shape == (2, 2, 2, 2)
     full = L @ L.mT
     for j in range(2):
-        torch.testing.assert_close(means[:, j], model.hsmm.means[:, 2 * j:2 * j + 2], rtol=0, atol=0)
+        torch.testing.assert_close(means[:, j], model.means[:, 2 * j:2 * j + 2], rtol=0, atol=0)
         torch.testing.assert_close(covs[:, j], full[:, 2 * j:2 * j + 2, 2 * j:2 * j + 2], rtol=0, atol=1e-15)
     # eq. 13: the sensory log-density alone
     s = torch.randn(4, 1, generator=gen, dtype=F64)
     var = full[:, 4, 4]
-    ref = -0.5 * ((s - model.hsmm.means[:, 4]) ** 2 / var + var.log() + math.log(2 * math.pi))
+    ref = -0.5 * ((s - model.means[:, 4]) ** 2 / var + var.log() + math.log(2 * math.pi))
     torch.testing.assert_close(model.sensory_log_emissions(s), ref, rtol=0, atol=1e-13)
 
 

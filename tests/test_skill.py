@@ -88,11 +88,11 @@ def test_round_trip_is_bit_identical(skill, demos, tmp_path, kernel_backend):
         assert torch.equal(getattr(loaded.phase, f), getattr(skill.phase, f)), f
     ys = skill.model.demo_observations(demos)
     for y in ys:
-        assert torch.equal(skill.hsmm.log_prob(y), loaded.hsmm.log_prob(y))
+        assert torch.equal(skill.model.log_prob(y), loaded.model.log_prob(y))
     assert torch.equal(skill.log_prob(demos), loaded.log_prob(demos)) and skill.log_prob(demos).shape == (3,)
     assert all(torch.equal(a, b) for a, b in zip(skill.state_sequences(demos), loaded.state_sequences(demos)))
     # filter steps
-    f1, f2 = Filter(skill.hsmm), Filter(loaded.hsmm)
+    f1, f2 = Filter(skill.model), Filter(loaded.model)
     for t in range(ys[0].shape[0]):
         a, b = f1.step(ys[0][t]), f2.step(ys[0][t])
         assert torch.equal(a.probs, b.probs) and torch.equal(a.log_increment, b.log_increment)
@@ -136,9 +136,26 @@ def test_float32_model_round_trip(demos, tmp_path):
     d32 = demos._replace(x=demos.x.float(), s=demos.s.float(), A=demos.A.float(), b=demos.b.float())
     skill = Skill.fit(d32, n_states=2, n_restarts=1, max_iter=5, seed=0)
     loaded = Skill.load(skill.save(tmp_path / "f32.pt"))
-    assert loaded.hsmm.means.dtype == torch.float32
+    assert loaded.model.means.dtype == torch.float32
     y = skill.model.demo_observations(d32)[0]
-    assert torch.equal(skill.hsmm.log_prob(y), loaded.hsmm.log_prob(y))
+    assert torch.equal(skill.model.log_prob(y), loaded.model.log_prob(y))
+
+
+def test_version_1_file_with_wrapped_buffers_loads(skill, demos, tmp_path):
+    # format 1 stored a SensorimotorHSMM's buffers as "hsmm.<name>" (the model wrapped an HSMM then)
+    raw = torch.load(skill.save(tmp_path / "skill.pt"), weights_only=True)
+    raw["version"] = 1
+    raw["model"]["state"] = {f"hsmm.{k}": v for k, v in raw["model"]["state"].items()}
+    torch.save(raw, tmp_path / "v1.pt")
+    loaded = Skill.load(tmp_path / "v1.pt")
+    for k, v in skill.model.state_dict().items():
+        assert torch.equal(loaded.model.state_dict()[k], v), k
+    y = skill.model.demo_observations(demos)[0]
+    assert torch.equal(loaded.model.log_prob(y), skill.model.log_prob(y))
+    raw["version"] = 2  # the same prefixed keys under version 2 are not this model's buffers
+    torch.save(raw, tmp_path / "v2_prefixed.pt")
+    with pytest.raises(ValueError, match=r"the saved buffers do not fit a SensorimotorHSMM"):
+        Skill.load(tmp_path / "v2_prefixed.pt")
 
 
 def test_unknown_version_and_foreign_files(skill, tmp_path):
@@ -146,7 +163,7 @@ def test_unknown_version_and_foreign_files(skill, tmp_path):
     raw = torch.load(path, weights_only=True)
     raw["version"] = 99
     torch.save(raw, tmp_path / "future.pt")
-    with pytest.raises(ValueError, match=r"future\.pt' has skill format version 99; .* reads version 1"):
+    with pytest.raises(ValueError, match=r"future\.pt' has skill format version 99; .* reads versions \[1, 2\]"):
         Skill.load(tmp_path / "future.pt")
     torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match=r"other\.pt' is not a torchhsmm skill file \(no format"):
@@ -197,10 +214,10 @@ def test_bad_arguments(demos, skill):
 
 def test_config_round_trip_and_errors():
     sm = SensorimotorHSMM(3, 2, 2, 1, 20, velocity=True, dtype=torch.float32)
-    sm.hsmm.censored_only_states = [2]
+    sm.censored_only_states = [2]
     back = SensorimotorHSMM.from_config(sm.config())
-    assert back.config() == sm.config() and back.hsmm.groups == sm.hsmm.groups
-    assert back.hsmm.covariance == "block" and back.hsmm.means.dtype == torch.float32
+    assert back.config() == sm.config() and back.groups == sm.groups
+    assert back.covariance == "block" and back.means.dtype == torch.float32
     with pytest.raises(ValueError, match="config\\['dtype'\\] must name a floating torch dtype"):
         HSMM.from_config({**HSMM(2, 2, 5).config(), "dtype": "int64"})
     with pytest.raises(ValueError, match="config does not describe an HSMM"):

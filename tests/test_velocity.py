@@ -72,7 +72,7 @@ def test_sigma_p_and_sigma_v_land_on_their_diagonal_entries(gen):
     reg = model.regularisation(0.01, 0.3, velocity=0.05)
     torch.testing.assert_close(reg, torch.tensor([0.01, 0.01, 0.05, 0.05, 0.3], dtype=F64))
     model.fit([y], reg=reg, n_restarts=1, max_iter=2, verbose=False)
-    cov = model.hsmm.covariances[0]
+    cov = model.covariances[0]
     empirical = torch.cov(y.mT, correction=0)
     block = torch.zeros(5, 5, dtype=torch.bool)
     block[:4, :4] = block[4, 4] = True  # position and velocity share the frame block
@@ -97,13 +97,13 @@ def test_common_rigid_transform_moves_the_velocity_reproduction_rigidly(fitted, 
     data, model, phase = fitted
     demo = data.demos.demo(1)  # demo 1: this fit reproduces it with motion (demos 0 and 2 wait at the start)
     R, t = rotation(0.7), torch.tensor([0.3, -0.2], dtype=F64)
-    moved = SensorimotorHSMM(model.n_states, 2, 2, 2, model.hsmm.max_duration, velocity=True)
+    moved = SensorimotorHSMM(model.n_states, 2, 2, 2, model.max_duration, velocity=True)
     moved.load_state_dict(model.state_dict())
     sens = torch.tensor(model.sensory_dims)
-    cov = moved.hsmm.covariances
+    cov = moved.covariances
     cov[:, sens[:, None], sens[None, :]] = R @ cov[:, sens[:, None], sens[None, :]] @ R.mT
-    moved.hsmm.means[:, sens] = moved.hsmm.means[:, sens] @ R.mT + t
-    moved.hsmm.scale_tril.copy_(torch.linalg.cholesky(cov))
+    moved.means[:, sens] = moved.means[:, sens] @ R.mT + t
+    moved.scale_tril.copy_(torch.linalg.cholesky(cov))
     v0 = torch.tensor([0.05, -0.02], dtype=F64)
     ticks = 300
     # the hand moves as in the demo (held at its start, the model learned to wait: an end state)

@@ -252,7 +252,7 @@ def _load_situation(args, skill):
         if unit not in LENGTH_UNITS:
             raise SystemExit(f"error: --situation {path}: length_unit = {unit!r}; expected one of {sorted(LENGTH_UNITS)}")
         scale = LENGTH_UNITS[unit]
-        dtype = skill.hsmm.means.dtype
+        dtype = skill.model.means.dtype
         arr = {k: torch.as_tensor(archive[k].astype(np.float64)).to(dtype) for k in names if k != "length_unit"}
     d, P = skill.model.motor_dim, skill.model.n_frames
     for key, shape in (("start", (d,)), ("A", (P, d, d)), ("b", (P, d)), ("s", (skill.model.sensory_dim,))):
@@ -339,7 +339,7 @@ def _fit_figures(skill, demos, labels, paths, out: Path) -> List[str]:
             sens = model.sensory_dims[:2]
             for y in ys:
                 ax.plot(y[:, sens[0]], y[:, sens[1]], ".", color="0.75", ms=2)
-            plot.gaussians(ax, skill.hsmm.means[:, sens], skill.hsmm.covariances[:, sens][:, :, sens], colors=colors)
+            plot.gaussians(ax, skill.model.means[:, sens], skill.model.covariances[:, sens][:, :, sens], colors=colors)
             ax.set(title="sensory data", xlabel="s1", ylabel="s2")
         plot.state_key(axes[0, 0], model.n_states, colors, loc="upper center", bbox_to_anchor=(0.5, -0.18),
                        frameon=False)

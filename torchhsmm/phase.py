@@ -83,13 +83,13 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
     if not ys:
         raise ValueError("ys is empty; expected the observation sequences of the demonstrations")
     K, P, d = model.n_states, model.n_frames, getattr(model, "frame_dim", model.motor_dim)
-    dtype = model.hsmm.means.dtype
+    dtype = model.means.dtype
     motor, states = [], []
-    paths = [model.hsmm.viterbi(y).path for y in ys]
+    paths = [model.viterbi(y).path for y in ys]
     # the motion part of each demo's last run: a final hold (the robot at rest until the
     # recording stops) says nothing about how long the state's motion lasts
     moving = [_motion_length(y[:, :model.motor_dim].to(dtype), path) for y, path in zip(ys, paths)]
-    durations = run_durations(paths, model.hsmm.dur_mean.detach().to(dtype), moving)
+    durations = run_durations(paths, model.dur_mean.detach().to(dtype), moving)
     phis = [path_phase(path, durations).to(dtype) for path in paths]
     for y, path in zip(ys, paths):
         motor.append(y[:, : P * d].to(dtype))

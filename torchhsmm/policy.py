@@ -129,17 +129,17 @@ class ReplanningPolicy:
         d = model.motor_dim
         D = getattr(model, "frame_dim", d)  # d, or 2d with velocity blocks
         self._blocks = D // d
-        self.dtype = model.hsmm.means.dtype
+        self.dtype = model.means.dtype
         predict_dims = model.sensory_dims or None
         dims = model.sensory_dims if observe == "sensory" and mode != "time-only" else None
-        self.filter = Filter(model.hsmm, dims=dims, predict_dims=predict_dims)
+        self.filter = Filter(model, dims=dims, predict_dims=predict_dims)
         self.system = double_integrator(d, dt, dtype=self.dtype)
         self.solver = LQTSolver(self.system.A, self.system.B, control_weight)
         # φ's clock: the run lengths fit_phase put φ on (PhaseModel.durations), not the HSMM's
         # duration means, which censored EM makes long for states the demos end in
         durations = None if phase is None else getattr(phase, "durations", None)
-        source = model.hsmm.dur_mean if durations is None else durations
-        self.expected = source.detach().to(model.hsmm.means.dtype).clone()
+        source = model.dur_mean if durations is None else durations
+        self.expected = source.detach().to(model.means.dtype).clone()
         if phase is not None:
             K, P = model.n_states, model.n_frames
             if tuple(phase.loc.shape) != (K, P, 1 + D) or tuple(phase.cov.shape) != (K, P, 1 + D, 1 + D):
@@ -159,12 +159,12 @@ class ReplanningPolicy:
         if model.sensory_dim and mode != "time-only":
             idx = torch.tensor(model.sensory_dims)
             with torch.no_grad():
-                cov = model.hsmm.covariances[:, idx[:, None], idx[None, :]]
+                cov = model.covariances[:, idx[:, None], idx[None, :]]
                 L, info = torch.linalg.cholesky_ex(cov)
                 if not bool(info.any()):  # a singular block (a hand-made model): nothing to measure against
                     eye = torch.eye(len(idx), dtype=cov.dtype).expand_as(cov)
                     whiten = torch.linalg.solve_triangular(L, eye, upper=False)
-                    self._sensory_whiten = (model.hsmm.means.detach()[:, idx].clone(), whiten)
+                    self._sensory_whiten = (model.means.detach()[:, idx].clone(), whiten)
         self.reset()
 
     def reset(self) -> None:

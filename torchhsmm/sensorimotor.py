@@ -16,7 +16,7 @@ from __future__ import annotations
 from typing import Dict, List, Mapping, Optional, Union
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from .em import FitResult
 from .frames import project, validate_frames
@@ -25,8 +25,12 @@ from .hsmm import HSMM, _dtype
 __all__ = ["SensorimotorHSMM"]
 
 
-class SensorimotorHSMM(nn.Module):
+class SensorimotorHSMM(HSMM):
     """HSMM over the motor data seen from P frames plus sensory data (eq. 1).
+
+    It *is* an :class:`HSMM` (every inference method, the buffers, :class:`~torchhsmm.online.Filter`
+    take it as is) with an observation layout: the frames, the motor dimension, velocity blocks
+    and the sensory dimension, which :meth:`observations` turns world data into.
 
     Args:
         n_states: K.
@@ -37,27 +41,26 @@ class SensorimotorHSMM(nn.Module):
         velocity: each frame block is [position, velocity] (module docstring); the demos' velocity
             is their finite-difference derivative at the demos' ``dt``.
 
-    Dimension groups of the underlying :class:`HSMM`: ``"frame1" … "frameP"`` (each of
+    Dimension groups (:attr:`HSMM.groups`): ``"frame1" … "frameP"`` (each of
     :attr:`frame_dim` = d, or 2d with velocity: position first) and ``"sensory"``.
     """
 
     def __init__(self, n_states: int, n_frames: int, motor_dim: int, sensory_dim: int, max_duration: int,
                  dtype=torch.float64, velocity: bool = False):
-        super().__init__()
         for name, value, low in (("n_frames", n_frames, 1), ("motor_dim", motor_dim, 1), ("sensory_dim", sensory_dim, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{name} must be an int >= {low}; got {value!r}")
         if not isinstance(velocity, bool):
             raise TypeError(f"velocity must be a bool; got {type(velocity).__name__}")
-        self.n_frames, self.motor_dim, self.sensory_dim = n_frames, motor_dim, sensory_dim
-        self.velocity = velocity
-        D = self.frame_dim
+        D = motor_dim * (2 if velocity else 1)
         groups = {f"frame{j + 1}": list(range(j * D, (j + 1) * D)) for j in range(n_frames)}
         if sensory_dim:
             start = n_frames * D
             groups["sensory"] = list(range(start, start + sensory_dim))
-        self.hsmm = HSMM(n_states, n_frames * D + sensory_dim, max_duration, groups=groups,
-                         covariance="block", dtype=dtype)
+        super().__init__(n_states, n_frames * D + sensory_dim, max_duration, groups=groups, covariance="block",
+                         dtype=dtype)
+        self.n_frames, self.motor_dim, self.sensory_dim = n_frames, motor_dim, sensory_dim
+        self.velocity = velocity
 
     def config(self) -> dict:
         """What rebuilds this model's structure, as JSON-able values (:meth:`from_config`).
@@ -67,9 +70,9 @@ class SensorimotorHSMM(nn.Module):
         parameters are the buffers (``state_dict()``).
         """
         return {"n_states": self.n_states, "n_frames": self.n_frames, "motor_dim": self.motor_dim,
-                "sensory_dim": self.sensory_dim, "max_duration": self.hsmm.max_duration,
-                "dtype": str(self.hsmm.means.dtype).removeprefix("torch."), "velocity": self.velocity,
-                "censored_only_states": list(self.hsmm.censored_only_states)}
+                "sensory_dim": self.sensory_dim, "max_duration": self.max_duration,
+                "dtype": str(self.means.dtype).removeprefix("torch."), "velocity": self.velocity,
+                "censored_only_states": list(self.censored_only_states)}
 
     @classmethod
     def from_config(cls, config: Mapping) -> "SensorimotorHSMM":
@@ -81,12 +84,8 @@ class SensorimotorHSMM(nn.Module):
             model = cls(**config)
         except TypeError as err:
             raise ValueError(f"config does not describe a SensorimotorHSMM ({err}); got keys {sorted(config)}") from None
-        model.hsmm.censored_only_states = [int(k) for k in censored]
+        model.censored_only_states = [int(k) for k in censored]
         return model
-
-    @property
-    def n_states(self) -> int:
-        return self.hsmm.n_states
 
     @property
     def frame_dim(self) -> int:
@@ -99,14 +98,14 @@ class SensorimotorHSMM(nn.Module):
 
     @property
     def sensory_dims(self) -> List[int]:
-        return self.hsmm.groups.get("sensory", [])
+        return self.groups.get("sensory", [])
 
     def frame_gaussians(self):
         """Per-state Gaussians of each frame block: means (K, P, D), covariances (K, P, D, D), D = :attr:`frame_dim`."""
         K, P, d = self.n_states, self.n_frames, self.frame_dim
-        cov = self.hsmm.covariances
+        cov = self.covariances
         idx = torch.arange(P * d).view(P, d)
-        means = self.hsmm.means[:, : P * d].reshape(K, P, d)
+        means = self.means[:, : P * d].reshape(K, P, d)
         covs = cov[:, idx[:, :, None], idx[:, None, :]]  # (K, P, d, d)
         return means, covs
 
@@ -184,22 +183,23 @@ class SensorimotorHSMM(nn.Module):
         d = self.motor_dim
         block = [float(motor)] * d + [float(velocity)] * d
         sigma = block * self.n_frames + [float(sensory)] * self.sensory_dim
-        return torch.tensor(sigma, dtype=self.hsmm.means.dtype)
+        return torch.tensor(sigma, dtype=self.means.dtype)
 
     def fit(self, demos, reg: Union[float, Mapping[str, float], None] = None, **kwargs) -> FitResult:
         """Fit the HSMM by EM on the observations of ``demos`` (a ``Demos`` or a list of y tensors).
 
         ``reg`` as in :meth:`HSMM.fit` (σ per group; see :meth:`regularisation`), 0.01 when neither
         ``reg`` nor a ``prior`` is given. Other keyword arguments go to :meth:`HSMM.fit`.
+        Returns the :class:`~torchhsmm.em.FitResult`; the model takes the selected restart.
         """
         # a Demos is itself a (named) tuple: recognise it first
         ys = self.demo_observations(demos) if hasattr(demos, "demo") else demos
         if reg is None and kwargs.get("prior") is None:
             reg = 0.01
-        return self.hsmm.fit(ys, reg=reg, **kwargs)
+        return super().fit(ys, reg=reg, **kwargs)
 
     def sensory_log_emissions(self, s: Tensor) -> Tensor:
         """Sensory-only emission log-densities (eq. 13). Shapes: s (..., T, ds) → (..., T, K)."""
         if not self.sensory_dim:
             raise ValueError("this model has no sensory dimensions (sensory_dim = 0)")
-        return self.hsmm.log_emissions(s, dims=self.sensory_dims)
+        return self.log_emissions(s, dims=self.sensory_dims)

@@ -10,7 +10,7 @@ weights_only=True)`` accepts: tensors and JSON-able values only, never pickled o
 
 File layout (a dict), format version :data:`FORMAT_VERSION`::
 
-    {"format": "torchhsmm.skill", "version": 1,
+    {"format": "torchhsmm.skill", "version": 2,
      "model": {"class": "SensorimotorHSMM" | "HSMM", "config": model.config(), "state": model.state_dict()},
      "phase": None | {name: tensor for each PhaseModel field},
      "settings": FitSettings as a dict | None, "provenance": dict}
@@ -46,15 +46,22 @@ from .sensorimotor import SensorimotorHSMM
 __all__ = ["FORMAT", "FORMAT_VERSION", "FitSettings", "Skill", "data_digest", "default_max_duration"]
 
 FORMAT = "torchhsmm.skill"
-FORMAT_VERSION = 1
-"""Version of the file layout written by :meth:`Skill.save`; :meth:`Skill.load` reads this one only."""
+FORMAT_VERSION = 2
+"""Version of the file layout written by :meth:`Skill.save`. :meth:`Skill.load` reads it and
+version 1, whose SensorimotorHSMM buffers were stored under an ``hsmm.`` prefix (the model then
+wrapped an HSMM; it now is one)."""
+
+READ_VERSIONS = (1, FORMAT_VERSION)
 
 MODEL_CLASSES = {"SensorimotorHSMM": SensorimotorHSMM, "HSMM": HSMM}
 
 
-def _hsmm(model) -> HSMM:
-    """The HSMM that holds the parameters: the one place here that knows SensorimotorHSMM wraps one."""
-    return model.hsmm if isinstance(model, SensorimotorHSMM) else model
+def _state_v1(spec: dict) -> dict:
+    """A version-1 model state in the version-2 layout: ``hsmm.means`` → ``means`` for a SensorimotorHSMM."""
+    state = spec["state"]
+    if spec.get("class") != "SensorimotorHSMM":
+        return state
+    return {k.removeprefix("hsmm."): v for k, v in state.items()}
 
 
 @dataclass(frozen=True)
@@ -236,11 +243,6 @@ class Skill:
 
     # ------------------------------------------------------------------ the model on data
 
-    @property
-    def hsmm(self) -> HSMM:
-        """The :class:`~torchhsmm.hsmm.HSMM` holding the parameters (the model itself for a plain HSMM)."""
-        return _hsmm(self.model)
-
     def observations(self, demos) -> list:
         """The model's observation sequences of a :class:`~torchhsmm.data.Demos` (eq. 1), each (T_n, n)."""
         if isinstance(self.model, SensorimotorHSMM):
@@ -249,11 +251,11 @@ class Skill:
 
     def log_prob(self, demos) -> Tensor:
         """log p(demo) of each demonstration under the model (forward pass, censored end). Shape (N,)."""
-        return torch.stack([self.hsmm.log_prob(y) for y in self.observations(demos)])
+        return torch.stack([self.model.log_prob(y) for y in self.observations(demos)])
 
     def state_sequences(self, demos) -> list:
         """Each demonstration's most probable state sequence (Viterbi), a list of (T_n,) int tensors."""
-        return [self.hsmm.viterbi(y).path for y in self.observations(demos)]
+        return [self.model.viterbi(y).path for y in self.observations(demos)]
 
     # ------------------------------------------------------------------ reproduction
 
@@ -360,15 +362,16 @@ class Skill:
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
             raise ValueError(f"path {str(path)!r} is not a torchhsmm skill file (no format {FORMAT!r} marker)")
         version = payload.get("version")
-        if version != FORMAT_VERSION:
+        if version not in READ_VERSIONS:
             raise ValueError(f"path {str(path)!r} has skill format version {version!r}; this torchhsmm "
-                             f"({versions()['torchhsmm']}) reads version {FORMAT_VERSION}")
+                             f"({versions()['torchhsmm']}) reads versions {list(READ_VERSIONS)}")
         spec = payload["model"]
         if spec.get("class") not in MODEL_CLASSES:
             raise ValueError(f"path {str(path)!r}: model class {spec.get('class')!r} is not one of {list(MODEL_CLASSES)}")
         model = MODEL_CLASSES[spec["class"]].from_config(spec["config"])
+        state = _state_v1(spec) if version == 1 else spec["state"]
         try:
-            model.load_state_dict(spec["state"], strict=True)
+            model.load_state_dict(state, strict=True)
         except RuntimeError as err:
             raise ValueError(f"path {str(path)!r}: the saved buffers do not fit a {spec['class']} of this "
                              f"torchhsmm ({err})") from None
@@ -393,8 +396,7 @@ class Skill:
     # ------------------------------------------------------------------ display
 
     def __repr__(self) -> str:
-        m = self.model
-        h = self.hsmm
+        m = h = self.model
         if isinstance(m, SensorimotorHSMM):
             what = (f"SensorimotorHSMM(K={m.n_states}, frames={m.n_frames}, d={m.motor_dim}, "
                     f"sensory={m.sensory_dim}, velocity={m.velocity}, Dmax={h.max_duration})")

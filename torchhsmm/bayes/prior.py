@@ -67,7 +67,7 @@ class NIW(NamedTuple):
 
 def model_blocks(model) -> Dict[str, List[int]]:
     """The covariance blocks of an HSMM (or SensorimotorHSMM): its groups, or ``{"all": 0..n-1}``."""
-    hsmm = getattr(model, "hsmm", model)
+    hsmm = model
     if hsmm.covariance == "block":
         return {k: list(v) for k, v in hsmm.groups.items()}
     return {"all": list(range(hsmm.n_dims))}
@@ -225,7 +225,7 @@ class HSMMPrior:
 
     def check(self, model) -> None:
         """Raise a ValueError naming the field when this prior does not fit ``model``."""
-        hsmm = getattr(model, "hsmm", model)
+        hsmm = model
         if hsmm.n_states != self.n_states:
             raise ValueError(f"prior.n_states is {self.n_states}; the model has n_states = {hsmm.n_states}")
         if hsmm.n_dims != self.n_dims:
@@ -384,7 +384,7 @@ def weak_prior(model, demos, init_mask: Optional[Tensor] = None, trans_mask: Opt
       an unvisited state is σ_d = 1 step (the default ``min_duration_std``) and which acts as a
       soft floor for visited ones.
     """
-    hsmm = getattr(model, "hsmm", model)
+    hsmm = model
     ys = hsmm._check_demos(_observations(model, demos))
     X = torch.cat(ys, 0)
     dtype, K = hsmm.means.dtype, hsmm.n_states
@@ -415,7 +415,7 @@ def prior_from_sigmas(model, demos, sigmas, init_mask: Optional[Tensor] = None,
     N̄/(N̄ + 2d + 4) on the data term, with a fixed Ψ₀ instead of eq. 19's N_k-dependent one.
     Dirichlet and duration priors as :func:`weak_prior`.
     """
-    hsmm = getattr(model, "hsmm", model)
+    hsmm = model
     ys = hsmm._check_demos(_observations(model, demos))
     X = torch.cat(ys, 0)
     dtype, K = hsmm.means.dtype, hsmm.n_states
@@ -440,7 +440,7 @@ def tikhonov_prior(model, reg_var: Tensor, Nk: Tensor) -> HSMMPrior:
     ``reg_var`` (n,) σ_g² per dimension; ``Nk`` (K,) the current E-step's state weights. Only the
     emission part matters; the other factors are flat (α = 1, κ₀ = a₀ = b₀ = 0).
     """
-    hsmm = getattr(model, "hsmm", model)
+    hsmm = model
     K, dtype = hsmm.n_states, hsmm.means.dtype
     blocks = model_blocks(hsmm)
     niw = {}

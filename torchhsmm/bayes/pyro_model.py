@@ -73,9 +73,8 @@ class HSMMDistribution(TorchDistribution):
             self.params = model_or_params
             self.max_duration = int(max_duration)
         elif hasattr(model_or_params, "params") and hasattr(model_or_params, "max_duration"):
-            hsmm = getattr(model_or_params, "hsmm", model_or_params)
-            self.params = hsmm.params()
-            self.max_duration = hsmm.max_duration if max_duration is None else int(max_duration)
+            self.params = model_or_params.params()
+            self.max_duration = model_or_params.max_duration if max_duration is None else int(max_duration)
         else:
             raise TypeError(f"HSMMDistribution takes an HSMM or Params; got {type(model_or_params).__name__}")
         p = self.params
@@ -167,7 +166,7 @@ class BayesianHSMM:
     """
 
     def __init__(self, model, prior: HSMMPrior, latent: Iterable[str] = LATENT, censored: bool = True):
-        self.hsmm = getattr(model, "hsmm", model)
+        self.hsmm = model
         if not isinstance(prior, HSMMPrior):
             raise TypeError(f"prior must be an HSMMPrior; got {type(prior).__name__}")
         prior.check(self.hsmm)
@@ -392,7 +391,7 @@ def as_models(model, samples: Params) -> list:
     out = []
     for s in range(samples.means.shape[0]):
         m = copy.deepcopy(model)
-        getattr(m, "hsmm", m).set_params(samples.index(s))
+        m.set_params(samples.index(s))
         out.append(m)
     return out
 
