@@ -141,7 +141,7 @@ class _TimingOraclePolicy(ReplanningPolicy):
     At tick i the plan covers steps i+1 … i+H (as the prediction does): the states of ``path`` and
     φ = :func:`~torchhsmm.phase.path_phase` of it (what :func:`~torchhsmm.phase.fit_phase`
     fitted φ on: linspace in complete runs, the phase model's clock in the last one), both held at the path's last step once it ends. Steps 3-4 (targets, gains) are
-    the policy's own (:meth:`ReplanningPolicy._plan`).
+    the policy's own (:meth:`ReplanningPolicy.plan_from`).
     """
 
     def __init__(self, model, phase, path: torch.Tensor, **kwargs):
@@ -168,8 +168,8 @@ class _TimingOraclePolicy(ReplanningPolicy):
         self._tick += 1
         steps = torch.arange(i + 1, i + 1 + self.horizon).clamp(max=T - 1)
         self.current = int(self._path[min(i, T - 1)])
-        return self._plan(self._onehot[min(i, T - 1)], self._onehot[steps], self._path[steps], self._phi[steps],
-                          A.to(self.dtype), b.to(self.dtype))
+        return self.plan_from(self._path[steps], self._phi[steps], A.to(self.dtype), b.to(self.dtype),
+                              filtered=self._onehot[min(i, T - 1)], probs=self._onehot[steps])
 
 
 def reproduce_oracle(model, phase, demos: Demos, n: int, *, path: Optional[torch.Tensor] = None,

@@ -10,6 +10,7 @@ from torchhsmm.lqt import (
     LQTSolver,
     double_integrator,
     feedback_control,
+    stacked_feedback,
     lqt_batch,
     lqt_cost,
     lqt_riccati,
@@ -352,3 +353,14 @@ def test_remaining_input_errors_name_the_argument(gen):
         feedback_control(gains.K_P[0], gains.K_V[0], x0, [0.0] * 4)
     with pytest.raises(ValueError, match=r"K_V has shape \(2, 1\); expected \(\.\.\., 2, 2\) like K_P"):
         feedback_control(gains.K_P[0], gains.K_V[0][:, :1], x0, x0)
+
+
+def test_stacked_feedback_is_feedback_control_and_broadcasts(gen):
+    K_P = torch.randn(4, 3, 3, generator=gen, dtype=DTYPE)
+    K_V = torch.randn(3, 3, generator=gen, dtype=DTYPE)  # shared by the batch of four
+    ref = torch.randn(4, 6, generator=gen, dtype=DTYPE)
+    x = torch.randn(6, generator=gen, dtype=DTYPE)
+    expected = (K_P @ (ref[:, :3] - x[:3]).unsqueeze(-1)).squeeze(-1) + (K_V @ (ref[:, 3:] - x[3:]).T).T
+    torch.testing.assert_close(feedback_control(K_P, K_V, ref, x), expected, rtol=1e-13, atol=1e-13)
+    gain = torch.cat([K_P[0], K_V], -1)
+    torch.testing.assert_close(stacked_feedback(gain, ref[0], x), expected[0], rtol=1e-13, atol=1e-13)

@@ -159,3 +159,33 @@ def test_blocked_prediction_follows_changing_factors_and_tables():
         for y_s in (x[t, 2:], x[max(t - 3, 0), 2:] + 0.5):
             le = f.log_emission(y_s, (2,))
             torch.testing.assert_close(f.predict(45, y=y_s), _oracle(m, x[:t + 1], le, 45), rtol=0, atol=1e-10)
+
+
+def test_public_per_step_api_equals_the_checked_calls():
+    # what the policy drives per tick: step(validate=False) with a mask, emission_factor, predict_from
+    groups = {"motor": [0, 1], "sensory": [2]}
+    m = random_model(groups=groups)
+    _, x = m.sample(12, generator=torch.Generator().manual_seed(5))
+    checked, fast = Filter(m), Filter(m)
+    for t in range(12):
+        y = x[t].clone()
+        observed = torch.tensor([True, True, t % 3 != 0])
+        if t % 3 == 0:
+            y[2] = float("nan")
+        a = checked.step(y, observed)
+        b = fast.step(y, tuple(observed.tolist()), validate=False)
+        assert torch.equal(a.probs, b.probs) and torch.equal(a.log_increment, b.log_increment)
+    assert torch.equal(checked.last_y, fast.last_y)  # t = 11 observed every entry
+    s = x[-1, 2:]
+    factor = fast.emission_factor(s)
+    torch.testing.assert_close(factor, m.log_emissions(s[None], dims=[2])[0], rtol=1e-12, atol=1e-12)
+    assert torch.equal(fast.emission_factor(s, validate=False), factor)
+    assert torch.equal(fast.emission_factor(torch.tensor([float("nan")], dtype=F64)), torch.zeros(4, dtype=F64))
+    assert torch.equal(fast.predict_from(factor, 7), checked.predict(7, y=s))
+    assert torch.equal(fast.predict_from(None, 7), checked.predict(7, mode="transitions"))
+    with pytest.raises(ValueError, match=r"dims \[0\] are neither the filter's dims"):
+        fast.emission_factor(x[0, :1], dims=[0])
+    with pytest.raises(ValueError, match=r"y has shape \(2,\); expected \(1,\)"):
+        fast.emission_factor(x[0, :2])
+    fast.reset()
+    assert fast.t == 0 and fast.table is None

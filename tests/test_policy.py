@@ -368,3 +368,21 @@ def test_phi_crosses_one_where_the_demos_runs_end():
         plan = policy.replan(x[t], torch.zeros(2, dtype=F64), s[t], A, b)
     assert policy.current == 2 and (plan.states == 2).all() and (plan.phi == 1).all()
     assert float(plan.phi.max()) <= 1.0
+
+
+def test_policy_uses_only_public_names_of_the_filter_lqt_phase_and_model():
+    # the seams of issue 16: the policy drives Filter, lqt, phase and the model through public names
+    import ast
+    import inspect
+
+    import torchhsmm.policy as policy_module
+
+    tree = ast.parse(inspect.getsource(policy_module))
+    private = [(node.module, a.name) for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)
+               and node.module in ("online", "sensorimotor", "lqt", "phase") for a in node.names
+               if a.name.startswith("_")]
+    assert private == []
+    reached = [ast.unparse(node) for node in ast.walk(tree) if isinstance(node, ast.Attribute)
+               and node.attr.startswith("_") and not node.attr.startswith("__")
+               and ast.unparse(node.value) in ("self.filter", "self.model", "model", "self.solver")]
+    assert reached == []

@@ -139,3 +139,34 @@ def test_bad_input_errors_name_the_argument():
         args.update(kwargs)
         with pytest.raises(ValueError, match=pattern):
             SensorimotorHSMM(**args)
+
+
+@pytest.mark.parametrize("velocity", [False, True])
+def test_motor_observations_is_the_projection_of_observations(gen, velocity):
+    # the one copy of eq. 1's projection: observations (checked) and the policy's tick call it
+    model = SensorimotorHSMM(3, 2, 2, 1, 20, velocity=velocity)
+    T = 5
+    x = torch.randn(T, 2, generator=gen, dtype=F64)
+    v = torch.randn(T, 2, generator=gen, dtype=F64)
+    s = torch.randn(T, 1, generator=gen, dtype=F64)
+    A = torch.stack([rotation(0.7) * 0.9, torch.tensor([[1.0, 0.4], [0.0, 0.8]], dtype=F64)])
+    b = torch.randn(2, 2, generator=gen, dtype=F64)
+    y = model.observations(x, s, A, b, v=v if velocity else None)
+    xi = model.motor_observations(x, A, b, v if velocity else None)
+    assert torch.equal(y[:, :-1], xi)
+    for j in range(2):  # frame j's block: A_j⁻¹ (x − b_j), then A_j⁻¹ v (rotated, not translated)
+        D = model.frame_dim
+        torch.testing.assert_close(xi[:, D * j:D * j + 2], torch.linalg.solve(A[j], (x - b[j]).T).T, rtol=0, atol=1e-14)
+        if velocity:
+            torch.testing.assert_close(xi[:, D * j + 2:D * j + 4], torch.linalg.solve(A[j], v.T).T, rtol=0, atol=1e-14)
+    # one tick, as the policy calls it: (1, d) data, (P, d, d) frames
+    one = model.motor_observations(x[2:3], A, b, v[2:3] if velocity else None)[0]
+    assert torch.equal(one, xi[2])
+
+
+def test_the_model_is_an_hsmm_with_its_buffers():
+    model = SensorimotorHSMM(3, 2, 2, 1, 20)
+    plain = HSMM(3, 5, 20, groups=model.groups, covariance="block")
+    assert isinstance(model, HSMM) and not hasattr(model, "hsmm")
+    assert list(model.state_dict()) == list(plain.state_dict())  # no "hsmm." prefix: the same buffers
+    assert model.n_dims == 5 and model.max_duration == 20 and model.covariance == "block"

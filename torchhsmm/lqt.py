@@ -57,6 +57,7 @@ __all__ = [
     "LinearSystem",
     "double_integrator",
     "feedback_control",
+    "stacked_feedback",
     "lqt_batch",
     "lqt_cost",
     "lqt_riccati",
@@ -572,5 +573,18 @@ def feedback_control(K_P: torch.Tensor, K_V: torch.Tensor, reference: torch.Tens
     for name, value in (("reference", reference), ("x", x)):
         if value.shape[-1] != 2 * d:
             raise ValueError(f"{name} has shape {tuple(value.shape)}; expected (..., {2 * d}) = [position; velocity]")
-    error = (reference - x).unsqueeze(-1)
-    return (K_P @ error[..., :d, :] + K_V @ error[..., d:, :]).squeeze(-1)
+    return stacked_feedback(torch.cat(torch.broadcast_tensors(K_P, K_V), -1), reference, x)
+
+
+def stacked_feedback(gain: torch.Tensor, reference: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Eq. 16 with the gains side by side, ``u = [K^P K^V] ([x̂^P; x̂^V] − [x^P; x^V])``, unchecked.
+
+    The one copy of eq. 16: :func:`feedback_control` (checked, gains apart) and the policy's
+    controller tick (:meth:`~torchhsmm.policy.ReplanningPolicy.control`, with the plan's
+    contiguous first-step gain) call it. Shapes: gain (..., m, 2d); reference, x (..., 2d)
+    (batch dimensions broadcast). Returns u (..., m).
+    """
+    error = reference - x
+    if error.ndim == 1:  # one state: a matrix-vector product (the 500 Hz controller tick)
+        return gain @ error
+    return (gain @ error.unsqueeze(-1)).squeeze(-1)

@@ -232,7 +232,7 @@ class Filter:
         return y.to(self.dtype), mask
 
     @torch.no_grad()
-    def step(self, y: Optional[Tensor], observed: Optional[Tensor] = None) -> FilterStep:
+    def step(self, y: Optional[Tensor], observed=None, validate: bool = True) -> FilterStep:
         """Absorb observation ``y`` (len(dims),) at the next time step (eq. 14).
 
         Missing readings (sensor dropout, occlusion) are marginalised: the emission of each state
@@ -242,8 +242,12 @@ class Filter:
         ``observed=None`` the NaN entries of y are the missing ones. inf is always an error.
         With nothing observed, and with ``y=None``, the step is the duration-only propagation
         (durations and transitions, log_increment 0: also the time-only baseline).
+        ``validate=False`` skips the checks for a trusted per-tick loop (the policy): y must then
+        have the right shape and dtype and no inf, and ``observed`` may also be a tuple of bools.
         Returns :class:`FilterStep` with probs (K,) and log_increment ().
         """
+        if not validate:
+            return self._step(y, None if observed is None else tuple(bool(o) for o in observed))
         if y is None:
             if observed is not None:
                 raise ValueError("observed was given without y; pass y=None alone for a step without observation")
@@ -308,6 +312,31 @@ class Filter:
                 y = self._check_y(y, self.predict_dims, allow_nan=True)
             log_factor = self._masked_emission(y, self.predict_dims)
         return self._predict(log_factor, horizon)
+
+    def emission_factor(self, y: Tensor, dims: Optional[Sequence[int]] = None, validate: bool = True) -> Tensor:
+        """(K,) emission log-densities of the observed (non-NaN) entries of ``y`` over ``dims``.
+
+        ``dims``: the filter's ``dims`` or ``predict_dims`` (default); a missing entry's
+        marginal is taken (:meth:`step`), and with nothing observed the factor is 0 (durations
+        alone). The factor :meth:`predict_from` holds over a horizon (eq. 13). Shapes:
+        y (len(dims),) → (K,). ``validate=False`` skips the checks (trusted y of the filter's dtype).
+        """
+        dims = self.predict_dims if dims is None else tuple(int(d) for d in dims)
+        if dims not in (self.dims, self.predict_dims):
+            raise ValueError(f"dims {list(dims)} are neither the filter's dims {list(self.dims)} "
+                             f"nor its predict_dims {list(self.predict_dims)}")
+        return self._masked_emission(self._check_y(y, dims, allow_nan=True) if validate else y, dims)
+
+    @torch.no_grad()
+    def predict_from(self, log_factor: Optional[Tensor], horizon: int) -> Tensor:
+        """State probabilities over the next ``horizon`` steps from the current table, with the
+        (K,) log emission factor ``log_factor`` applied at every predicted step.
+
+        ``log_factor`` None: durations and transitions alone (eq. 12); a reading's
+        :meth:`emission_factor` held constant: eq. 13. No checks (a per-tick call of the policy;
+        :meth:`predict` is the checked entry). The table is not changed. Returns (horizon, K).
+        """
+        return self._predict(self._zeros if log_factor is None else log_factor, horizon)
 
     def _predict(self, log_factor: Tensor, horizon: int) -> Tensor:
         """(horizon, K) predicted state probabilities with constant per-state log-factors (K,).

@@ -19,7 +19,8 @@ from torch import Tensor
 
 from .gaussian import condition
 
-__all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "path_phase", "gmr", "static_targets", "phase_schedule"]
+__all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "path_phase", "gmr", "static_targets", "phase_schedule",
+           "phase_schedule_numpy"]
 
 
 class PhaseModel(NamedTuple):
@@ -228,7 +229,7 @@ def phase_schedule(states: Tensor, expected: Tensor, elapsed: Optional[int] = No
                          f"durations); got values in {int(states.min())}..{int(states.max())}")
     if elapsed is not None and (isinstance(elapsed, bool) or not isinstance(elapsed, numbers.Integral) or elapsed < 0):
         raise ValueError(f"elapsed must be None or an int >= 0; got {elapsed!r}")
-    return torch.from_numpy(_schedule(states.cpu().numpy(), expected.detach().cpu().numpy(),
+    return torch.from_numpy(phase_schedule_numpy(states.cpu().numpy(), expected.detach().cpu().numpy(),
                                       None if elapsed is None else int(elapsed)))
 
 
@@ -238,8 +239,9 @@ def _describe(value) -> str:
     return type(value).__name__
 
 
-def _schedule(states: np.ndarray, expected: np.ndarray, elapsed: Optional[int]) -> np.ndarray:
-    """:func:`phase_schedule` on numpy arrays (a dozen small array operations per replanning tick)."""
+def phase_schedule_numpy(states: np.ndarray, expected: np.ndarray, elapsed: Optional[int]) -> np.ndarray:
+    """:func:`phase_schedule` on numpy arrays, unchecked (a dozen small array operations per
+    replanning tick; the policy calls it). states (H,) int, expected (K,) float → φ (H,) of expected's dtype."""
     H = states.shape[0]
     change = np.empty(H, dtype=bool)
     change[0] = True

@@ -25,12 +25,12 @@ from typing import Callable, List, NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from .frames import frame_gaussians_to_world, lift_frames, project, validate_frames
+from .frames import frame_gaussians_to_world, lift_frames, validate_frames
 from .gaussian import condition
 from .kernels import _warn_at_caller
-from .lqt import LQTGains, LQTSolver, double_integrator, tracking_reference
+from .lqt import LQTGains, LQTSolver, double_integrator, stacked_feedback, tracking_reference
 from .online import Filter
-from .phase import PhaseModel, _schedule
+from .phase import PhaseModel, phase_schedule_numpy
 
 __all__ = ["Plan", "ReplanningPolicy", "PointMass", "Rollout", "rollout", "POLICY_MODES"]
 
@@ -239,7 +239,7 @@ class ReplanningPolicy:
         """(K,) sensory log-densities of eq. 13 for the reading held constant over the horizon."""
         if self._sensory_for is None or not torch.equal(s, self._sensory_for):
             # NaN entries (never observed yet): their marginal; none observed: durations alone
-            self._sensory_factor = self.filter._masked_emission(s, self.filter.predict_dims)
+            self._sensory_factor = self.filter.emission_factor(s, validate=False)
             self._sensory_for = s.clone()
         return self._sensory_factor
 
@@ -275,39 +275,37 @@ class ReplanningPolicy:
                 ~nan, s, s.new_full(s.shape, math.nan) if self._held_s is None else self._held_s)
         # 1. filter (eq. 9-11, 14) on the observation of eq. 1: ξ_j = A_j⁻¹ (x − b_j), then s
         if self.mode == "time-only":
-            step = self.filter._step(None)
+            step = self.filter.step(None, validate=False)
         elif self.observe == "sensory":
-            step = self.filter._step(s, s_seen)
+            step = self.filter.step(s, s_seen, validate=False)
         else:
-            if self._blocks == 1:
-                xi = torch.linalg.solve(A, (x - b).unsqueeze(-1)).reshape(-1)
-            else:  # [ξ_P, ξ_V] per frame: velocities rotated, not translated
-                xi = project(torch.cat([x, v.to(dtype)]).unsqueeze(0), A, b, validate=False).reshape(-1)
+            xi = self.model.motor_observations(x.unsqueeze(0), A, b, v.to(dtype).unsqueeze(0))[0]  # (P·D,)
             seen = None if s_seen is None else (True,) * xi.shape[0] + s_seen
-            step = self.filter._step(xi if s is None else torch.cat([xi, s]), seen)
+            step = self.filter.step(xi if s is None else torch.cat([xi, s]), seen, validate=False)
         current = int(step.probs.argmax())
         self.elapsed = self.elapsed + 1 if current == self.current else 0
         self.current = current
         # 2. plan (eq. 12 or 13) and the most probable state per step
-        factor = self._prediction_factor(self._held_s) if self.mode == "sensory-constant" else self.filter._zeros
-        probs = self.filter._predict(factor, self.horizon)
+        factor = self._prediction_factor(self._held_s) if self.mode == "sensory-constant" else None
+        probs = self.filter.predict_from(factor, self.horizon)
         states = probs.argmax(-1)
         # 3. targets: φ per step, GMR (eq. 3-4), frames and their product (eq. 5-8)
         planned = states.numpy()
         continues = int(planned[0]) == current
-        phi = torch.from_numpy(_schedule(planned, self._expected_np, self.elapsed + 1 if continues else None))
+        phi = torch.from_numpy(phase_schedule_numpy(planned, self._expected_np, self.elapsed + 1 if continues else None))
         if (self.mode != "time-only" and self._max_missing_ticks is not None
                 and self.missing_ticks > self._max_missing_ticks):
             cov = self._frame_targets(A, b)[2]
             return self._safe_hold(step.probs, probs, states, phi, cov.index_select(0, states), x)
-        return self._plan(step.probs, probs, states, phi, A, b)
+        return self.plan_from(states, phi, A, b, filtered=step.probs, probs=probs)
 
-    def _plan(self, filtered: Tensor, probs: Tensor, states: Tensor, phi: Tensor, A: Tensor, b: Tensor) -> Plan:
+    def plan_from(self, states: Tensor, phi: Tensor, A: Tensor, b: Tensor, *, filtered: Tensor, probs: Tensor) -> Plan:
         """Steps 3-4 for a given state sequence and φ: targets (eq. 3-8), gains (eq. 15-17).
 
-        Shapes: filtered (K,), probs (H, K) (recorded only); states (H,) int; phi (H,); A (P, d, d),
-        b (P, d) in the policy's dtype. Also used by a reproduction that follows a given timing
-        (the experiments' timing oracle) instead of the filter and the prediction.
+        Shapes: states (H,) int; phi (H,); A (P, d, d), b (P, d) in the policy's dtype (unchecked);
+        filtered (K,), probs (H, K) are recorded in the Plan only. :meth:`replan` calls it with
+        the filter's prediction; a reproduction that follows a given timing (the experiments'
+        timing oracle) calls it with that timing instead.
         """
         m0, m1, cov, precision = self._frame_targets(A, b)
         target = torch.addcmul(m0.index_select(0, states), m1.index_select(0, states), phi.unsqueeze(-1))
@@ -336,11 +334,10 @@ class ReplanningPolicy:
 
     @staticmethod
     def control(plan: Plan, x: Tensor, v: Tensor) -> Tensor:
-        """Eq. 16 with the first step's gains: u = K^P (x̂^P − x) + K^V (x̂^V − v). Shapes (d,) → (d,)."""
-        if plan.gain is not None:  # [K^P K^V] ([x̂^P; x̂^V] − [x; v]) in one product
-            return plan.gain @ (plan.reference - torch.cat([x, v]))
-        d = x.shape[-1]
-        return plan.K_P[0] @ (plan.reference[:d] - x) + plan.K_V[0] @ (plan.reference[d:] - v)
+        """Eq. 16 with the first step's gains: u = K^P (x̂^P − x) + K^V (x̂^V − v)
+        (:func:`~torchhsmm.lqt.stacked_feedback`). Shapes (d,) → (d,)."""
+        gain = plan.gain if plan.gain is not None else torch.cat([plan.K_P[0], plan.K_V[0]], -1)
+        return stacked_feedback(gain, plan.reference, torch.cat([x, v]))
 
 
 def _local_targets(model, phase: Optional[PhaseModel]):

@@ -126,20 +126,33 @@ class SensorimotorHSMM(HSMM):
         if not isinstance(x, Tensor) or x.ndim < 2 or x.shape[-1] != self.motor_dim:
             raise ValueError(f"x has shape {tuple(getattr(x, 'shape', ()))}; expected (..., T, {self.motor_dim})")
         validate_frames(A, b)
-        if self.velocity:
-            x = torch.cat([x, self._velocity(x, dt, v)], -1)
+        v = self._velocity(x, dt, v) if self.velocity else None
         if A.shape[-3] != self.n_frames or A.shape[-1] != self.motor_dim:
             raise ValueError(f"A has shape {tuple(A.shape)}; expected (..., {self.n_frames}, {self.motor_dim}, "
                              f"{self.motor_dim}) for this model")
         if A.ndim == x.ndim + 1:  # constant frames (..., P, d, d): broadcast over time
             A, b = A.unsqueeze(-4), b.unsqueeze(-3)
-        xi = project(x, A, b, validate=False).flatten(-2)  # (..., T, P·d)
+        xi = self.motor_observations(x, A, b, v)  # (..., T, P·D)
         if self.sensory_dim:
             if s is None or not isinstance(s, Tensor) or s.shape[-1] != self.sensory_dim or s.shape[:-1] != x.shape[:-1]:
                 raise ValueError(f"s has shape {tuple(getattr(s, 'shape', ()))}; expected {tuple(x.shape[:-1])} + "
                                  f"({self.sensory_dim},) for this model's sensory dimension")
             return torch.cat([xi, s.to(xi.dtype)], -1)
         return xi
+
+    def motor_observations(self, x: Tensor, A: Tensor, b: Tensor, v: Optional[Tensor] = None) -> Tensor:
+        """The motor part of eq. 1, ``[ξ⁽¹⁾ … ξ⁽ᴾ⁾]``, from trusted world data (no checks).
+
+        ``ξ⁽ʲ⁾ = A_j⁻¹ (x − b_j)``, and with ``velocity=True`` ``[A_j⁻¹ (x − b_j), A_j⁻¹ v]``
+        (velocities rotated, not translated; :func:`~torchhsmm.frames.project`). The one place
+        eq. 1's projection is written: :meth:`observations` (checked, whole recordings) and the
+        policy's per-tick observation (:class:`~torchhsmm.policy.ReplanningPolicy`) both call it.
+        Shapes: x, v (..., T, d) in the dtype of A; A (..., T or 1, P, d, d) or (P, d, d);
+        b (..., T or 1, P, d) or (P, d). Returns (..., T, P·D), D = :attr:`frame_dim`.
+        """
+        if self.velocity:
+            x = torch.cat([x, v], -1)
+        return project(x, A, b, validate=False).flatten(-2)
 
     def _velocity(self, x: Tensor, dt: Optional[float], v: Optional[Tensor]) -> Tensor:
         if v is not None:
