@@ -242,3 +242,23 @@ def test_remaining_input_errors_name_the_argument():
         condition(loc, cov, [0], torch.zeros(1))
     with pytest.raises(ValueError, match=r"batch shapes do not broadcast: loc \(2,\), cov \(\), value \(3,\)"):
         condition(torch.zeros(2, 3, dtype=DTYPE), cov, [0], torch.zeros(3, 1, dtype=DTYPE))
+
+
+def test_one_log_density_behind_every_entry_point():
+    # whitened_log_prob is the only copy; each entry point must agree with a direct evaluation
+    g = torch.Generator().manual_seed(3)
+    K, n, M = 3, 4, 7
+    L = torch.randn(K, n, n, generator=g, dtype=torch.float64).tril() * 0.3
+    L.diagonal(dim1=-2, dim2=-1).copy_(0.5 + torch.rand(K, n, generator=g, dtype=torch.float64))
+    mu = torch.randn(K, n, generator=g, dtype=torch.float64)
+    X = torch.randn(M, n, generator=g, dtype=torch.float64)
+    cov = L @ L.mT
+    direct = torch.stack([torch.distributions.MultivariateNormal(mu[k], cov[k]).log_prob(X) for k in range(K)], -1)
+    from torchhsmm.gaussian import emission_log_prob, whitened_log_prob
+
+    torch.testing.assert_close(emission_log_prob(X, mu, L), direct, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(mvn_log_prob(X[:, None], mu, L), direct, rtol=1e-12, atol=1e-12)
+    cols = (X[None] - mu[:, None]).mT  # (K, n, M)
+    half = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+    assert torch.equal(whitened_log_prob(cols, L, half), whitened_log_prob(cols, L))
+    torch.testing.assert_close(whitened_log_prob(cols, L).mT, direct, rtol=1e-12, atol=1e-12)

@@ -9,7 +9,7 @@ product of Gaussians (information form, eq. 6-8) through ``cholesky_inverse`` of
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 
@@ -25,7 +25,27 @@ __all__ = [
     "masked_emission_log_prob",
     "mvn_log_prob",
     "product",
+    "whitened_log_prob",
 ]
+
+
+def whitened_log_prob(diff: torch.Tensor, scale_tril: torch.Tensor,
+                      half_logdet: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """The Gaussian log-density, written once: ``−½ (‖L⁻¹ δ‖² + n log 2π) − log det L`` per column δ.
+
+    :func:`mvn_log_prob`, :func:`emission_log_prob` (and through it
+    :func:`masked_emission_log_prob`) and :class:`~torchhsmm.online.Filter`'s per-step emissions
+    all call it. One triangular solve against all M columns at once; ``half_logdet`` (...,) =
+    ``Σ log diag L`` may be passed when the factor is reused (the online filter caches it).
+
+    Shapes: diff (..., n, M) columns x − μ; scale_tril (..., n, n) lower triangular with a
+    positive diagonal (batch shapes equal). Returns (..., M).
+    """
+    white = torch.linalg.solve_triangular(scale_tril, diff, upper=False)
+    if half_logdet is None:
+        half_logdet = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)
+    n = diff.shape[-2]
+    return -0.5 * (white.pow(2).sum(-2) + n * math.log(2 * math.pi)) - half_logdet.unsqueeze(-1)
 
 
 def mvn_log_prob(x: torch.Tensor, loc: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
@@ -37,12 +57,8 @@ def mvn_log_prob(x: torch.Tensor, loc: torch.Tensor, scale_tril: torch.Tensor) -
     """
     diff = (x - loc).unsqueeze(-1)
     batch = torch.broadcast_shapes(diff.shape[:-2], scale_tril.shape[:-2])
-    white = torch.linalg.solve_triangular(
-        scale_tril.expand(*batch, *scale_tril.shape[-2:]), diff.expand(*batch, *diff.shape[-2:]), upper=False
-    ).squeeze(-1)
-    half_logdet = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)
-    d = x.shape[-1]
-    return -0.5 * (white.pow(2).sum(-1) + d * math.log(2 * math.pi)) - half_logdet
+    return whitened_log_prob(diff.expand(*batch, *diff.shape[-2:]),
+                             scale_tril.expand(*batch, *scale_tril.shape[-2:])).squeeze(-1)
 
 
 def emission_log_prob(X: torch.Tensor, means: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
@@ -54,11 +70,7 @@ def emission_log_prob(X: torch.Tensor, means: torch.Tensor, scale_tril: torch.Te
     Shapes: X (M, n); means (..., K, n); scale_tril (..., K, n, n) → (..., M, K).
     """
     diff = (X.unsqueeze(-3) - means.unsqueeze(-2)).transpose(-1, -2)  # (..., K, n, M)
-    white = torch.linalg.solve_triangular(scale_tril, diff, upper=False)
-    half_logdet = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)  # (..., K)
-    n = X.shape[-1]
-    out = -0.5 * (white.pow(2).sum(-2) + n * math.log(2 * math.pi)) - half_logdet.unsqueeze(-1)
-    return out.transpose(-1, -2)
+    return whitened_log_prob(diff, scale_tril).transpose(-1, -2)
 
 
 def _check_observed(observed, n: int, name: str = "observed") -> torch.Tensor:

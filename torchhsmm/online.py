@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import kernels
-from .gaussian import _check_observed, marginal
+from .gaussian import _check_observed, marginal, whitened_log_prob
 from .kernels import emit_step
 
 __all__ = ["Filter", "FilterStep", "PREDICT_MODES", "MIN_END"]
@@ -128,7 +128,7 @@ class Filter:
             self._constants: "OrderedDict[Tuple[int, ...], Tuple[Tensor, ...]]" = OrderedDict()  # _block_constants
             self._drifts: Dict[Tuple[int, int, int], int] = {}  # see _predict_blocked
             self._constants_for: Optional[Tensor] = None
-            self._emission: Dict[Tuple[int, ...], tuple] = {}  # dims → (means, scale_tril, (n log 2π, ½ log det))
+            self._emission: Dict[Tuple[int, ...], tuple] = {}  # dims → (means, scale_tril, ½ log det)
             self.dims = tuple(range(model.n_dims)) if dims is None else tuple(model._check_dims(dims))
             if predict_dims is None:
                 predict_dims = model.groups.get("sensory", self.dims)
@@ -139,7 +139,7 @@ class Filter:
                 else:
                     means, L = (t.detach().clone() for t in model.marginal(d))
                 half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (K,)
-                self._emission[d] = (means, L, (len(d) * math.log(2 * math.pi), half_logdet))
+                self._emission[d] = (means, L, half_logdet)
             self._zeros = torch.zeros(self.n_states, dtype=self.dtype)
             self._zero_column = torch.zeros(self.n_states, 1, dtype=self.dtype)
         self.reset()
@@ -177,7 +177,7 @@ class Filter:
             with torch.no_grad():
                 means, L = marginal(means, L, mask)
             half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
-            self._emission[sub] = (means, L, (len(sub) * math.log(2 * math.pi), half_logdet))
+            self._emission[sub] = (means, L, half_logdet)
         return sub
 
     def _masked_emission(self, y: Tensor, dims: Tuple[int, ...], observed=None) -> Tensor:
@@ -202,10 +202,9 @@ class Filter:
         if dims not in self._emission:
             raise ValueError(f"dims {list(dims)} are neither the filter's dims {list(self.dims)} "
                              f"nor its predict_dims {list(self.predict_dims)}")
-        means, L, constant = self._emission[dims]
-        # the expression of gaussian.emission_log_prob, with the log-determinant term computed once
-        white = torch.linalg.solve_triangular(L, (y - means).unsqueeze(-1), upper=False)
-        return -0.5 * (white.pow(2).sum((-2, -1)) + constant[0]) - constant[1]
+        means, L, half_logdet = self._emission[dims]
+        # the log-determinant term is computed once per dims, at construction
+        return whitened_log_prob((y - means).unsqueeze(-1), L, half_logdet)[:, 0]
 
     def _check_observed_y(self, y, observed) -> Tuple[Tensor, Optional[Tuple[bool, ...]]]:
         """Validate ``y`` and its mask for :meth:`step`; returns y and the mask (None: all observed)."""
