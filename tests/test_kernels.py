@@ -189,3 +189,29 @@ def test_compiled_online_step_and_prediction_equal_the_reference(dtype):
         for backend in ("torch", "cpp"):
             with kernels.use_backend(backend):
                 torch.testing.assert_close(kernels.predict_steps(cut_table, trans, cut_dur, log_emit[0], H), ref, **tol)
+
+
+@pytest.mark.parametrize("dtype", [F64, F32])
+@pytest.mark.parametrize("block", [1, 4, kernels.PREDICT_BLOCK])
+def test_blocked_prediction_equals_its_plain_reference(dtype, block):
+    """kernels.BlockedPredictor (the pure-torch fast path) against predict_steps on the torch
+    backend (the plain reference: H steps of propagate + emit_step), on the same filtered table:
+    horizons shorter and longer than Dmax and the block, ordinary and far (out-of-range) factors."""
+    tol = dict(rtol=0, atol=1e-10) if dtype == F64 else dict(rtol=0, atol=2e-5)
+    log_init, log_trans, log_dur, log_emit = random_params(5, 12, 8, seed=11, dtype=dtype)
+    init, trans, dur = log_init.exp(), log_trans.exp(), log_dur.exp()
+    with kernels.use_backend("torch"):
+        table = None
+        for t in range(8):
+            table, _, _ = kernels.filter_step(table, init, trans, dur, log_emit[t])
+    before = table.clone()
+    blocked = kernels.BlockedPredictor(trans.contiguous(), dur.contiguous(), block_size=block)
+    torch.testing.assert_close(blocked.surv, dur.flip(-1).cumsum(-1).flip(-1), rtol=0, atol=0)
+    for factor in (log_emit[0], torch.zeros(5, dtype=dtype), 300.0 * log_emit[1]):
+        for H in (1, 7, 30):
+            with kernels.use_backend("torch"):
+                ref = kernels.predict_steps(table, trans, dur, factor, H)
+            got = blocked.predict(table, factor, H)
+            assert got.shape == (H, 5)
+            torch.testing.assert_close(got, ref, **tol)
+    assert torch.equal(table, before)  # the table is not changed

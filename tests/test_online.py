@@ -132,7 +132,7 @@ def test_blocked_prediction_equals_the_exact_forward_recursion(D, block):
         m = random_model(D=D, seed=seed, groups=groups)
         _, x = m.sample(12, generator=torch.Generator().manual_seed(10 + seed))
         f = Filter(m)
-        f._block_size = block
+        f._predictor.block_size = block
         for t in range(12):
             f.step(x[t])
         table = f.table.clone()

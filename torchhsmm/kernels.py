@@ -7,7 +7,9 @@ the HMM baseline) is built from the functions here:
 * :func:`propagate` — one step of the residual-time shift register (eq. 10-11);
 * :func:`backward_step` — one step of the matching scaled backward pass;
 * :func:`viterbi_step` — one max-product step over the elapsed-time table;
-* :func:`predict_steps` — the renewal prediction over a horizon (eq. 12-13).
+* :func:`predict_steps` — the renewal prediction over a horizon (eq. 12-13), and
+  :class:`BlockedPredictor`, the same solved a block of steps at a time (the pure-torch fast path
+  of the online filter, with :func:`predict_steps` as its plain reference).
 
 The loops over time (:func:`forward_pass`, :func:`backward_pass`, :func:`viterbi_pass`,
 :func:`filter_step`, :func:`predict_steps`) have two backends. ``"torch"`` is the plain
@@ -41,11 +43,13 @@ import tempfile
 import threading
 import time
 import warnings
+from collections import OrderedDict
 from collections.abc import MutableMapping
 from pathlib import Path
-from typing import NamedTuple, Optional
+from typing import Dict, NamedTuple, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = [
@@ -67,6 +71,8 @@ __all__ = [
     "filter_step",
     "prediction_tables",
     "predict_steps",
+    "BlockedPredictor",
+    "PREDICT_BLOCK",
     "counters",
 ]
 
@@ -753,3 +759,231 @@ def predict_steps(table: Tensor, trans: Tensor, dur: Tensor, log_factor: Tensor,
         table, mass, _ = emit_step(pred, log_factor)
         out.append(mass)
     return torch.stack(out)
+
+
+# ------------------------------------------------------------------------------ blocked renewal prediction
+
+PREDICT_BLOCK = 34  # steps per block of the renewal prediction (3 blocks for a 100-step horizon)
+_CONSTANTS_KEPT = 32  # per-factor block constants kept (least recently used dropped), ~0.6 MB each at K = 8
+
+
+class _RenewalBlocks(NamedTuple):
+    """Constants of the blocked prediction for one block size B (they depend on the durations only)."""
+
+    size: int
+    dur: Tensor  # (K, B) p_k(d), d = 1..B (zero beyond Dmax)
+    surv: Tensor  # (K, B) S_k(l) = P(d ≥ l), l = 1..B
+    exponents: Tensor  # (B + 1,) 0, 1, …, B
+    lag_end: Tensor  # (B, B) column of kern[h-1-j] for j < h, else B (a zero slot)
+    lag_surv: Tensor  # (B, B) column of S(h-m+1) g^(h-m+1) for m ≤ h, else B
+
+
+def _renewal_blocks(dur: Tensor, surv: Tensor, B: int) -> _RenewalBlocks:
+    D = dur.shape[-1]
+    h = torch.arange(B).unsqueeze(-1)
+    j = torch.arange(B).unsqueeze(0)
+    return _RenewalBlocks(B, F.pad(dur, (0, max(0, B - D)))[:, :B].contiguous(),
+                          F.pad(surv, (0, max(0, B - D)))[:, :B].contiguous(), torch.arange(B + 1, dtype=dur.dtype),
+                          torch.where(j < h, h - 1 - j, B), torch.where(j <= h, h - j, B))
+
+
+
+class BlockedPredictor:
+    """The renewal prediction of :func:`predict_steps` (eq. 12-13) solved a block of steps at a
+    time: the pure-torch fast path of :class:`~torchhsmm.online.Filter`, whose few large
+    operations beat ``horizon`` small steps of Python. :func:`predict_steps` (torch backend) is
+    its plain reference: the same numbers to rounding (tests/test_kernels.py holds them together).
+
+    Args:
+        trans (R, R) and dur (R, D): the transition and duration probabilities of the table's
+            rows (K, or K + E with the ended copies of :mod:`torchhsmm.online`).
+        block_size: steps per block (:data:`PREDICT_BLOCK`).
+
+    It keeps the constants that depend on the durations only, and those of the last factors
+    (least recently used dropped), between calls: a replanning loop asks for the same factors
+    and horizon tick after tick.
+    """
+
+    def __init__(self, trans: Tensor, dur: Tensor, block_size: int = PREDICT_BLOCK):
+        self._trans = trans
+        self._dur = dur
+        self._rows, self.max_duration = dur.shape
+        # survival S(j) = Σ_{d ≥ j} p(d), j = 1..D, for the state marginals of a prediction
+        self.surv = self._surv = dur.flip(-1).cumsum(-1).flip(-1)
+        self._trans_t = trans.T.contiguous()
+        self._neg_trans_t = -self._trans_t  # [a, c] = −p(c → a)
+        self.block_size = block_size
+        tiny = torch.finfo(dur.dtype).tiny
+        self._band = (tiny ** (1 / 3), tiny ** (-1 / 3))  # 1e±102 in float64, 1e±12 in float32
+        self._blocks: Dict[int, _RenewalBlocks] = {}
+        self._hankels: Dict[Tuple[int, int], Tensor] = {}
+        self._gather_indices: Dict[Tuple[str, int, int], Tensor] = {}
+        self._constants: "OrderedDict[Tuple[int, ...], Tuple[Tensor, ...]]" = OrderedDict()  # _block_constants
+        self._drifts: Dict[Tuple[int, int, int], int] = {}  # see predict
+        self._constants_for: Optional[Tensor] = None
+
+    def _blocks_for(self, size: int) -> _RenewalBlocks:
+        blocks = self._blocks.get(size)
+        if blocks is None:
+            blocks = self._blocks[size] = _renewal_blocks(self._dur, self._surv, size)
+        return blocks
+
+    def _durations_to(self, width: int) -> Tensor:
+        """(K, width + 1): p(1) … p(width), then the tail S(width + 1) = P(d > width)."""
+        dur = F.pad(self._dur, (0, max(0, width - self.max_duration)))[:, :width]
+        surv = F.pad(self._surv, (0, max(0, width + 1 - self.max_duration)))
+        return torch.cat([dur, surv[:, width:width + 1]], -1)
+
+    def _hankel(self, B: int, width: int) -> Tensor:
+        """(K, width + 1, B): p(B − m + r) for a segment entered at block step m = 1..B with residual
+        r = 1..width after the block, then the tail S(B − m + width + 1) = P(residual > width) (cached)."""
+        hankel = self._hankels.get((B, width))
+        if hankel is None:
+            D = self.max_duration
+            m = torch.arange(1, B + 1).unsqueeze(-1)
+            dur = F.pad(self._dur, (0, max(0, B + width - D)))
+            surv = F.pad(self._surv, (0, max(0, B + width + 1 - D)))
+            body = dur[:, (B - m) + torch.arange(width)]  # column d - 1 = B - m + r - 1
+            hankel = torch.cat([body, surv[:, B - m + width]], -1).transpose(1, 2).contiguous()
+            self._hankels[(B, width)] = hankel
+        return hankel
+
+    def _block_constants(self, blk: _RenewalBlocks, log_factor: Tensor, ref: int, drift: int, n: int):
+        """What a block needs besides the table, for factors g = e / e_ref · exp(−drift) (cached).
+
+        Returns powers (K, B + 1) = g^0 … g^B; the n·K × n·K system whose strict lower part holds
+        the blocks −diag(p(l) g^l) Aᵀ at lag l (layout (h, a, j, c)); the survival Toeplitz
+        (K, n, n) S(h−m+1) g^(h−m+1); and g^(B−m+1) for m = 1..B. The cache is cleared by
+        :meth:`predict` whenever the factors change.
+        """
+        key = (ref, drift, blk.size, n)
+        constants = self._constants.get(key)
+        if constants is not None:
+            self._constants.move_to_end(key)
+            return constants
+        K = self._rows
+        powers = ((log_factor - (log_factor[ref] + drift)).unsqueeze(-1) * blk.exponents).exp()
+        g = powers[:, 1:]
+        kern = F.pad(blk.dur * g, (0, 1))  # (K, B + 1): p(d) g^d for d = 1..B, then a zero slot
+        blocks = kern.unsqueeze(-1) * self._neg_trans_t.unsqueeze(1)  # (K, B + 1, K): [a, l, c]
+        system = blocks.view(-1).index_select(0, self._gather_index("system", blk, n)).view(n * K, n * K)
+        survival = F.pad(blk.surv * g, (0, 1))  # (K, B + 1): S(l) g^l for l = 1..B, then a zero slot
+        toeplitz = survival.view(-1).index_select(0, self._gather_index("survival", blk, n)).view(K, n, n)
+        constants = (powers, system, toeplitz, g.flip(-1))
+        self._constants[key] = constants
+        if len(self._constants) > _CONSTANTS_KEPT:
+            self._constants.popitem(last=False)
+        return constants
+
+    def _gather_index(self, name: str, blk: _RenewalBlocks, n: int) -> Tensor:
+        """Flat gather indices (cached; index_select is much faster than advanced indexing here).
+
+        "system": into the (K, B + 1, K) lag blocks [a, l, c], giving the (h, a, j, c) layout;
+        "survival": into the (K, B + 1) survival powers [k, l], giving (k, h, m).
+        """
+        index = self._gather_indices.get((name, blk.size, n))
+        if index is None:
+            K, L = self._rows, blk.size + 1
+            k = torch.arange(K)
+            if name == "system":
+                lag = blk.lag_end[:n, :n].view(n, 1, n, 1)
+                index = (k.view(1, K, 1, 1) * L + lag) * K + k.view(1, 1, 1, K)
+            else:
+                index = k.view(K, 1, 1) * L + blk.lag_surv[:n, :n]
+            index = self._gather_indices[(name, blk.size, n)] = index.reshape(-1)
+        return index
+
+    def predict(self, table: Tensor, log_factor: Tensor, H: int) -> Tensor:
+        """Renewal form of the prediction, solved ``block_size`` steps at a time.
+
+        Shapes: table (R, D) filtered residual-time table; log_factor (R,) constant per-row
+        log-factors; returns (H, R), row h-1 = the row probabilities h steps ahead (what
+        :func:`predict_steps` returns on the same table). The table is not changed.
+
+        With constant per-state emission factors e_k, a segment of state k lasting d steps carries
+        p_k(d) e_k^d. Inside a block of B steps the masses of segments ending at each step solve
+        one unit lower-triangular system of size B·K (ends = pending + Σ kern ∘ Aᵀ ends); the
+        state marginals follow from the survival function, and the residual-time table after the
+        block (renormalised) starts the next one. Only residual times within the rest of the
+        horizon are kept one by one; a last column sums the longer ones.
+
+        Range. The factors of a block are taken relative to its most probable state. The block's
+        unnormalised totals must stay within 1e±102 in float64 (the middle third of the exponent
+        range), so that a mass 1e-200 times smaller than the dominant one, which may become the
+        dominant one later, is kept. The factors are also divided by exp(drift) per step, the
+        drift that kept the same block in range at the previous call (0 at first). A block
+        outside the band is redone once with the drift corrected by its mean decay per step,
+        then halved; at size 1, one exact step of the filter recursion (eq. 14) is taken.
+        """
+        if self._constants_for is None or not torch.equal(self._constants_for, log_factor):
+            self._constants.clear()
+            self._constants_for = log_factor.clone()
+        # (K, H + 1): residual times 1..H one by one, then all longer ones summed
+        D = self.max_duration
+        if D > H:
+            table = torch.cat([table[:, :H], table[:, H:].sum(-1, keepdim=True)], -1)
+        else:
+            table = F.pad(table, (0, H + 1 - D))
+        out = []
+        done, size = 0, min(self.block_size, H)
+        while done < H:
+            n = min(size, H - done)
+            blk, more = self._blocks_for(size), done + n < H
+            ref = int(table.sum(-1).argmax())
+            key = (done, size, ref)
+            drift = self._drifts.get(key, 0)  # what kept this block in range last time (ticks are alike)
+            probs, next_table, total = self._renewal_block(blk, table, log_factor, ref, drift, n, more)
+            if not self._in_band(total):
+                last = float(total[n - 1])
+                usable = 0 < last < math.inf
+                if usable:
+                    drift += round(math.log(last) / n)
+                    probs, next_table, total = self._renewal_block(blk, table, log_factor, ref, drift, n, more)
+                if not usable or not self._in_band(total):
+                    if size > 1:
+                        size = (size + 1) // 2
+                        continue
+                    probs, next_table = self._exact_step(table, log_factor)
+                else:
+                    self._drifts[key] = drift
+            out.append(probs)
+            table = next_table
+            done += n
+        return (torch.cat(out, -1) if len(out) > 1 else out[0]).T.contiguous()
+
+    def _in_band(self, total: Tensor) -> bool:
+        low, high = torch.aminmax(total)
+        return self._band[0] <= float(low) and float(high) <= self._band[1]  # False for NaN
+
+    def _renewal_block(self, blk: _RenewalBlocks, table: Tensor, log_factor: Tensor, ref: int, drift: int, n: int,
+                       more: bool):
+        """n ≤ B predicted steps from ``table`` (K, R + 1), R ≥ n the steps left in the horizon, as
+        probabilities (K, n); if ``more`` (then n = B), the renormalised table (K, R − B + 1) after
+        the block (else None); and the unnormalised totals of both, whose range shows whether the
+        block kept its precision."""
+        K = self._rows
+        powers, system, toeplitz, g_rev = self._block_constants(blk, log_factor, ref, drift, n)
+        pending = (table[:, :n] * powers[:, :n]).T.reshape(n * K, 1)  # segments of the table ending at h
+        ends = torch.linalg.solve_triangular(system, pending, upper=False, unitriangular=True)
+        starts = self._trans_t @ ends.view(n, K).T  # (K, n): mass entering each state at step m
+        running = table.flip(-1).cumsum(-1).flip(-1)  # column h: Σ_{r > h} table(k, r), still running at h
+        mass = torch.baddbmm((running[:, 1:n + 1] * powers[:, 1:n + 1]).unsqueeze(-1), toeplitz,
+                             starts.unsqueeze(-1)).squeeze(-1)
+        total = mass.sum(0)
+        probs = mass / total
+        if not more:
+            return probs, None, total
+        # table after the block: segments entered in it, and the pending ones shifted by B steps
+        after = torch.bmm(self._hankel(n, table.shape[-1] - 1 - n), (starts * g_rev).unsqueeze(-1)).squeeze(-1)
+        after += table[:, n:] * powers[:, n:]
+        after_total = after.sum()
+        return probs, after / after_total, torch.cat([total, after_total.unsqueeze(0)])
+
+    def _exact_step(self, table: Tensor, log_factor: Tensor):
+        """One step of the filter recursion (eq. 14) on a (K, R + 1) table whose last column sums
+        residual times > R: the range-safe fallback of :meth:`predict`."""
+        width = table.shape[-1] - 2  # exact residual times after the step
+        # propagate with durations cut at the new width (a zero column makes the table one shorter)
+        pred = propagate(table, self._trans, F.pad(self._durations_to(width), (0, 1)))[0][:, :-1]
+        new, mass, _ = emit_step(pred, log_factor)
+        return mass.unsqueeze(-1), new
