@@ -470,3 +470,41 @@ def test_nuts_matches_an_exact_grid_posterior():
     ess = pyro.ops.stats.effective_sample_size(mu.unsqueeze(0))
     mcse = mu.std(0) / ess.sqrt()
     assert ((mu.mean(0) - exact).abs() < 3 * mcse).all(), (mu.mean(0), exact, mcse)
+
+
+def test_bayes_imports_no_model_class():
+    # the one arrow back up is gone: bayes depends on Params and sampling.sample, never on hsmm
+    import ast
+    import inspect
+
+    import torchhsmm.bayes.prior as prior_module
+    import torchhsmm.bayes.pyro_model as pyro_module
+
+    for module in (prior_module, pyro_module):
+        tree = ast.parse(inspect.getsource(module))
+        imported = [node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)]
+        assert not [m for m in imported if m and m.split(".")[-1] in ("hsmm", "sensorimotor", "skill")], module
+
+
+def test_sampling_function_is_what_the_model_and_the_distribution_draw():
+    from torchhsmm.sampling import sample
+
+    model = HSMM(3, 2, 15)
+    model.dur_mean.copy_(torch.tensor([3.0, 5.0, 7.0], dtype=F64))
+    model.means.copy_(torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]], dtype=F64))
+    model.has_end.fill_(True)
+    model.log_end.copy_(torch.tensor([0.2, 0.5, 1.0], dtype=F64).log())
+    z, x = model.sample(50, generator=torch.Generator().manual_seed(1), n=3)
+    z2, x2 = sample(model.params(), 15, 50, generator=torch.Generator().manual_seed(1), n=3)
+    assert torch.equal(z, z2) and torch.equal(x, x2) and z.shape == (3, 50) and x.shape == (3, 50, 2)
+    # state 2 has p_end = 1: once entered, it absorbs until T
+    for row in z:
+        entered = (row == 2).nonzero()
+        if entered.numel():
+            assert bool((row[int(entered[0]):] == 2).all())
+    torch.manual_seed(4)
+    draws = HSMMDistribution(model, duration=20).sample((2,))
+    torch.manual_seed(4)
+    assert torch.equal(draws, torch.stack([sample(model.params(), 15, 20, n=2)[1]])[0])
+    with pytest.raises(ValueError, match="T must be a positive int; got 0"):
+        sample(model.params(), 15, 0)

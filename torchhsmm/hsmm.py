@@ -13,7 +13,7 @@ from typing import Dict, List, Mapping, Optional, Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from . import messages
+from . import messages, sampling
 from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
 from .em import Anneal, EmissionWeights, FitResult, Params, emission_weight_schedule, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob, marginal, masked_emission_log_prob
@@ -290,34 +290,12 @@ class HSMM(nn.Module):
         A state whose transition row is all zero (the last state of a left-to-right model) keeps
         the process until T. With an end event, a segment of ``k`` ends the skill with probability
         ``p_end[k]``: the process then stays in ``k`` until T (the end state is absorbing).
+        The draws are :func:`torchhsmm.sampling.sample` of :meth:`params`.
         """
-        if isinstance(T, bool) or not isinstance(T, int) or T < 1:
-            raise ValueError(f"T must be a positive int; got {T!r}")
         if n is None:
             z, x = self.sample(T, generator, n=1)
             return z[0], x[0]
-        dtype = self.means.dtype
-        dur_p = self.log_duration().exp()
-        trans_p = self.log_trans.exp()
-        end_p = self.log_end.exp() if bool(self.has_end) else None
-        states = torch.empty(n, T, dtype=torch.long)
-        for i in range(n):
-            t = 0
-            k = int(torch.multinomial(self.log_init.exp(), 1, generator=generator))
-            while t < T:
-                d = int(torch.multinomial(dur_p[k], 1, generator=generator)) + 1
-                if trans_p[k].sum() == 0:
-                    d = T - t  # a state without outgoing transitions (end of a left-to-right model) absorbs
-                elif end_p is not None and t + d < T and float(end_p[k]) > 0 and (
-                        float(end_p[k]) >= 1 or float(torch.rand((), generator=generator, dtype=dtype)) < float(end_p[k])):
-                    d = T - t  # the skill ends after this segment: its state absorbs
-                states[i, t:t + d] = k
-                t += d
-                if t < T:
-                    k = int(torch.multinomial(trans_p[k], 1, generator=generator))
-        noise = torch.randn(n, T, self.n_dims, generator=generator, dtype=dtype)
-        x = self.means[states] + (self.scale_tril[states] @ noise.unsqueeze(-1)).squeeze(-1)
-        return states, x
+        return sampling.sample(self.params(), self.max_duration, T, generator, n)
 
     # ------------------------------------------------------------------ learning
 

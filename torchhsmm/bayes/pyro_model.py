@@ -41,6 +41,7 @@ from .. import messages
 from ..duration import gaussian_log_durations
 from ..em import Params
 from ..gaussian import mvn_log_prob
+from ..sampling import sample
 from .prior import HSMMPrior
 
 __all__ = ["HSMMDistribution", "BayesianHSMM", "relabel", "LATENT", "as_models", "posterior_state_marginals",
@@ -115,8 +116,6 @@ class HSMMDistribution(TorchDistribution):
 
     @torch.no_grad()
     def sample(self, sample_shape=torch.Size()) -> Tensor:
-        from ..hsmm import HSMM
-
         if self.duration is None:
             raise ValueError("sample needs duration (the number of steps T); build with duration=T")
         shape = torch.Size(sample_shape) + self.batch_shape
@@ -125,10 +124,8 @@ class HSMMDistribution(TorchDistribution):
         n_batch = flat.log_init.shape[0]
         n_draw = int(torch.Size(sample_shape).numel())
         out = torch.empty(n_draw, n_batch, self.duration, self.n_dims, dtype=p.means.dtype)
-        m = HSMM(self.n_states, self.n_dims, self.max_duration, dtype=p.means.dtype)
         for b in range(n_batch):
-            m.set_params(flat.index(b))
-            out[:, b] = m.sample(self.duration, n=n_draw)[1]
+            out[:, b] = sample(flat.index(b), self.max_duration, self.duration, n=n_draw)[1]
         return out.reshape(*shape, self.duration, self.n_dims)
 
     def expand(self, batch_shape, _instance=None):
