@@ -57,8 +57,10 @@ def mvn_log_prob(x: torch.Tensor, loc: torch.Tensor, scale_tril: torch.Tensor) -
     """
     diff = (x - loc).unsqueeze(-1)
     batch = torch.broadcast_shapes(diff.shape[:-2], scale_tril.shape[:-2])
-    return whitened_log_prob(diff.expand(*batch, *diff.shape[-2:]),
-                             scale_tril.expand(*batch, *scale_tril.shape[-2:])).squeeze(-1)
+    # log det from the unexpanded factor: its gradient is then reduced over the broadcast dimensions once
+    half_logdet = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(-1)
+    return whitened_log_prob(diff.expand(*batch, *diff.shape[-2:]), scale_tril.expand(*batch, *scale_tril.shape[-2:]),
+                             half_logdet).squeeze(-1)
 
 
 def emission_log_prob(X: torch.Tensor, means: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
