@@ -386,3 +386,16 @@ def test_policy_uses_only_public_names_of_the_filter_lqt_phase_and_model():
                and node.attr.startswith("_") and not node.attr.startswith("__")
                and ast.unparse(node.value) in ("self.filter", "self.model", "model", "self.solver")]
     assert reached == []
+
+
+def test_plan_repr_is_a_summary():
+    from torchhsmm.policy import Plan
+
+    H, d = 6, 2
+    states = torch.tensor([0, 0, 1, 1, 1, 2])
+    plan = Plan(torch.tensor([0.9, 0.1, 0.0], dtype=F64), torch.zeros(H, 3, dtype=F64), states,
+                torch.linspace(-1, 1, H, dtype=F64), torch.full((H, d), 0.25, dtype=F64), torch.zeros(H, d, d, dtype=F64),
+                torch.zeros(H, d, d, dtype=F64), torch.zeros(H, d, d, dtype=F64), torch.zeros(H, d, dtype=F64),
+                torch.zeros(2 * d, dtype=F64), missing_ticks=3, hold=True)
+    assert repr(plan) == ("Plan(H=6, now=0 (p=0.900), planned states [0, 1, 2], phi -1.00..1.00, "
+                          "target[0]=[0.25, 0.25], missing_ticks=3, hold)")

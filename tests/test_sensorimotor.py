@@ -170,3 +170,15 @@ def test_the_model_is_an_hsmm_with_its_buffers():
     assert isinstance(model, HSMM) and not hasattr(model, "hsmm")
     assert list(model.state_dict()) == list(plain.state_dict())  # no "hsmm." prefix: the same buffers
     assert model.n_dims == 5 and model.max_duration == 20 and model.covariance == "block"
+
+
+def test_readable_reprs_of_the_model_and_the_fit():
+    model = SensorimotorHSMM(3, 2, 2, 0, 300)
+    demos = synthetic_dressing(2, 1, generator=torch.Generator().manual_seed(3)).demos
+    assert repr(model) == "SensorimotorHSMM(K=3, frames=2, d=2, sensory=0, velocity=False, Dmax=300, end=False)"
+    assert repr(HSMM(2, 3, 9)) == "HSMM(K=2, n_dims=3, Dmax=9, covariance='full', end=False)"
+    res = model.fit(demos, n_restarts=2, max_iter=3, init="bins", generator=torch.Generator().manual_seed(0))
+    text = repr(res)
+    assert text.startswith(f"FitResult(restarts=2, best={res.best}, log_likelihood=") and "K=3, n_dims=4" in text
+    assert len(text) < 300 and "tensor" not in text  # a summary, not the tensors
+    assert repr(model).endswith("end=True)")  # fit learns an end event by default

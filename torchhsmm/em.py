@@ -113,6 +113,23 @@ class FitResult(NamedTuple):
     emission_weight: Optional[list] = None
     history_level: Optional[List[List[int]]] = None
 
+    def __repr__(self) -> str:
+        """A summary (restarts, the kept one, its objective and iterations), not the tensors."""
+        R = int(self.log_likelihood.shape[0])
+        b = self.best
+        parts = [f"restarts={R}", f"best={b}", f"log_likelihood={float(self.log_likelihood[b]):.6g}"]
+        if self.log_prior is not None:
+            parts.append(f"log_prior={float(self.log_prior[b]):.6g}")
+        parts.append(f"objective={self.objective!r}")
+        parts.append(f"n_iter={int(self.n_iter[b])}, converged={bool(self.converged[b])}")
+        if self.dropped is not None and bool(self.dropped.any()):
+            parts.append(f"dropped={int(self.dropped.sum())}")
+        if self.heldout is not None:
+            parts.append("select='heldout'")
+        K, n = self.params.means.shape[-2:]
+        parts.append(f"K={K}, n_dims={n}")
+        return f"FitResult({', '.join(parts)})"
+
 
 class PackedDemos(NamedTuple):
     """Demos as a flat point matrix plus the padding map (never concatenated for messages).
@@ -526,7 +543,7 @@ def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_m
 
 def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Optional[Tensor], block_mask, max_iter: int,
            tol: float, generator: torch.Generator, procedure: str = "hsmm", min_dur_std: float = 1.0,
-           censored: bool = True, verbose: bool = True, prior=None,
+           censored: bool = True, verbose: bool = False, prior=None,
            emission_weights: Optional[EmissionWeights] = None) -> FitResult:
     """EM over all restarts at once; converged restarts leave the batch.
 

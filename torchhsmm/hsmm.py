@@ -112,6 +112,11 @@ class HSMM(nn.Module):
         self.register_buffer("has_end", torch.tensor(False))
         self.register_buffer("log_end", torch.full((K,), float("-inf"), dtype=dtype))
 
+    def extra_repr(self) -> str:
+        """What ``print(model)`` shows: the structure and whether it has an end event."""
+        return (f"K={self.n_states}, n_dims={self.n_dims}, Dmax={self.max_duration}, covariance={self.covariance!r}, "
+                f"end={bool(self.has_end)}")
+
     # ------------------------------------------------------------------ configuration
 
     def config(self) -> dict:
@@ -376,7 +381,7 @@ class HSMM(nn.Module):
     def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
             max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
             procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None,
+            verbose: bool = False, prior=None, select: str = "likelihood", folds: Optional[int] = None,
             missing: str = "error", end: bool = True, emission_weight=1.0) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
 
@@ -394,7 +399,7 @@ class HSMM(nn.Module):
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
             min_duration_std: floor of the duration standard deviation, in steps.
             censored: the last segment of each demo is right-censored (cut by the recording).
-            verbose: progress bar over EM iterations.
+            verbose: progress bar over EM iterations (off by default).
             prior: a :class:`torchhsmm.bayes.HSMMPrior` in place of ``reg``: MAP-EM with conjugate
                 priors (the objective in ``history`` is log-likelihood + log-prior per point; no
                 state is re-seeded and ``min_duration_std`` is replaced by the duration prior).

@@ -67,6 +67,18 @@ class Plan(NamedTuple):
     missing_ticks: int = 0
     hold: bool = False
 
+    def __repr__(self) -> str:
+        """A summary (horizon, current and planned states, φ range, hold), not the tensors."""
+        H = int(self.states.shape[0])
+        runs = torch.unique_consecutive(self.states).tolist()
+        shown = runs if len(runs) <= 8 else runs[:8] + ["…"]
+        phi = f"{float(self.phi.min()):.2f}..{float(self.phi.max()):.2f}" if H else "-"
+        text = (f"Plan(H={H}, now={int(self.filtered.argmax())} (p={float(self.filtered.max()):.3f}), "
+                f"planned states {shown}, phi {phi}, target[0]={[round(float(v), 4) for v in self.target[0]]}")
+        if self.missing_ticks:
+            text += f", missing_ticks={self.missing_ticks}"
+        return text + (", hold)" if self.hold else ")")
+
 
 FAR_READING_SD = 5.0  # a reading farther than this from every state's sensory Gaussian is warned about
 

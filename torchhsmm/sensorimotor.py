@@ -62,6 +62,10 @@ class SensorimotorHSMM(HSMM):
         self.n_frames, self.motor_dim, self.sensory_dim = n_frames, motor_dim, sensory_dim
         self.velocity = velocity
 
+    def extra_repr(self) -> str:
+        return (f"K={self.n_states}, frames={self.n_frames}, d={self.motor_dim}, sensory={self.sensory_dim}, "
+                f"velocity={self.velocity}, Dmax={self.max_duration}, end={bool(self.has_end)}")
+
     def config(self) -> dict:
         """What rebuilds this model's structure, as JSON-able values (:meth:`from_config`).
 
