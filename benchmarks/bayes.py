@@ -89,7 +89,7 @@ def main(argv=None):
     tiny.scale_tril.copy_(torch.full((2, 1, 1), 0.6, dtype=F64))
     tiny.dur_mean.copy_(torch.tensor([4.0, 6.0], dtype=F64))
     tiny.dur_std.copy_(torch.tensor([1.0, 1.5], dtype=F64))
-    tdemos = [tiny.sample(30, generator=gt)[1] for _ in range(2)]
+    tdemos = [tiny.sample(30, generator=gt).x for _ in range(2)]
     pyro.set_rng_seed(1)
     t0 = time.perf_counter()
     BayesianHSMM(tiny, weak_prior(tiny, tdemos), latent=("means",)).nuts(tdemos, num_samples=100, warmup_steps=100,

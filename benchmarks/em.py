@@ -61,7 +61,7 @@ def workload(seed=0):
     init = torch.full((K,), float("-inf"), dtype=torch.float64)
     init[0] = 0.0
     true.log_init.copy_(init)
-    return [true.sample(T, generator=g)[1] for T in LENGTHS]
+    return [true.sample(T, generator=g).x for T in LENGTHS]
 
 
 def timed(fn, repeats):

@@ -45,7 +45,7 @@ def main(argv=None) -> dict:
     n_demos, T = (4, 120) if args.quick else (8, 200)
     restarts = 4 if args.quick else 20
     true = true_model(K, n_dims, D, g)
-    demos = [true.sample(T + 10 * i, generator=g)[1] for i in range(n_demos)]
+    demos = [true.sample(T + 10 * i, generator=g).x for i in range(n_demos)]
     model = HSMM(K, n_dims, D)
     res = model.fit(demos, n_restarts=restarts, reg=1e-3, generator=g, verbose=True)
 

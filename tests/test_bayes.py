@@ -374,7 +374,7 @@ def test_distribution_equals_an_expanded_state_discrete_hmm():
     loc = torch.cat([torch.zeros(1, 1, dtype=F64), model.means.repeat_interleave(D, 0)])
     scale = torch.cat([torch.ones(1, 1, 1, dtype=F64), model.scale_tril.repeat_interleave(D, 0)])
     hmm = pdist.DiscreteHMM(init, A, pdist.MultivariateNormal(loc, scale_tril=scale))
-    x = model.sample(T, generator=g)[1]
+    x = model.sample(T, generator=g).x
     torch.testing.assert_close(HSMMDistribution(model).log_prob(x), hmm.log_prob(x), atol=1e-10, rtol=0)
 
 
@@ -444,7 +444,7 @@ def test_nuts_matches_an_exact_grid_posterior():
     true.scale_tril.copy_(torch.full((2, 1, 1), 0.6, dtype=F64))
     true.dur_mean.copy_(torch.tensor([4.0, 6.0], dtype=F64))
     true.dur_std.copy_(torch.tensor([1.0, 1.5], dtype=F64))
-    demos = [true.sample(20, generator=g)[1] for _ in range(2)]
+    demos = [true.sample(20, generator=g).x for _ in range(2)]
     model = HSMM(K, 1, D)
     model.load_state_dict(true.state_dict())
     prior = weak_prior(model, demos)
@@ -494,8 +494,8 @@ def test_sampling_function_is_what_the_model_and_the_distribution_draw():
     model.means.copy_(torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]], dtype=F64))
     model.has_end.fill_(True)
     model.log_end.copy_(torch.tensor([0.2, 0.5, 1.0], dtype=F64).log())
-    z, x = model.sample(50, generator=torch.Generator().manual_seed(1), n=3)
-    z2, x2 = sample(model.params(), 15, 50, generator=torch.Generator().manual_seed(1), n=3)
+    x, z = model.sample(50, generator=torch.Generator().manual_seed(1), n=3)
+    x2, z2 = sample(model.params(), 15, 50, generator=torch.Generator().manual_seed(1), n=3)
     assert torch.equal(z, z2) and torch.equal(x, x2) and z.shape == (3, 50) and x.shape == (3, 50, 2)
     # state 2 has p_end = 1: once entered, it absorbs until T
     for row in z:
@@ -505,6 +505,6 @@ def test_sampling_function_is_what_the_model_and_the_distribution_draw():
     torch.manual_seed(4)
     draws = HSMMDistribution(model, duration=20).sample((2,))
     torch.manual_seed(4)
-    assert torch.equal(draws, torch.stack([sample(model.params(), 15, 20, n=2)[1]])[0])
+    assert torch.equal(draws, sample(model.params(), 15, 20, n=2).x)
     with pytest.raises(ValueError, match="T must be a positive int; got 0"):
         sample(model.params(), 15, 0)

@@ -148,7 +148,7 @@ def test_bad_end_input_names_the_argument():
 
 def test_m_step_of_the_end_is_the_count_ratio():
     model = _chain_model()
-    demos = [model.sample(50, generator=torch.Generator().manual_seed(i))[1] for i in range(3)]
+    demos = [model.sample(50, generator=torch.Generator().manual_seed(i)).x for i in range(3)]
     packed = pack_demos(demos)
     labels = torch.cat([torch.arange(len(d)) * 4 // len(d) for d in demos])  # time bins
     start = params_from_labels(packed, labels[None], 4, torch.full((2,), 0.1, dtype=F64), None, 1.0, end=True)
@@ -265,7 +265,7 @@ def _chain_model(K=4, D=40):
 def chain_demos(n=6):
     g = torch.Generator().manual_seed(0)
     true = _chain_model()
-    return [true.sample(75 + 4 * i, generator=g)[1] for i in range(n)]
+    return [true.sample(75 + 4 * i, generator=g).x for i in range(n)]
 
 
 def heldout_chain_keeps_end(end: bool, n=6):
@@ -296,10 +296,10 @@ def test_sampling_stays_in_the_end_state():
                                         [float("-inf"), float("-inf"), 0.0, float("-inf")],
                                         [float("-inf"), float("-inf"), float("-inf"), 0.0],
                                         [0.0, float("-inf"), float("-inf"), float("-inf")]], dtype=F64))
-    looping, _ = model.sample(200, generator=torch.Generator().manual_seed(0))
+    _, looping = model.sample(200, generator=torch.Generator().manual_seed(0))
     assert (looping[100:] == 0).any()  # without an end the chain loops back to 0
     model.set_params(model.params()._replace(log_end=torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64).log()))
-    z, _ = model.sample(200, generator=torch.Generator().manual_seed(0))
+    _, z = model.sample(200, generator=torch.Generator().manual_seed(0))
     first = int((z == 3).nonzero()[0])
     assert (z[first:] == 3).all() and first < 80
 
@@ -320,7 +320,7 @@ def test_loop_model_still_loops():
     true.log_trans.copy_(torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], dtype=F64).log())
     true.log_init.copy_(torch.tensor([1.0, 0.0, 0.0], dtype=F64).log())
     g = torch.Generator().manual_seed(1)
-    demos = [true.sample(95 + 7 * i, generator=g)[1] for i in range(4)]
+    demos = [true.sample(95 + 7 * i, generator=g).x for i in range(4)]
     for end in (True, False):
         model = HSMM(K, 2, 30)
         model.fit(demos, n_restarts=3, reg=0.05, verbose=False, end=end)

@@ -34,7 +34,7 @@ def left_to_right_model(K=3, n=2, D=60, seed=0):
 
 def sample_demos(model, n=6, T=120, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return [model.sample(T + 7 * i, generator=g)[1] for i in range(n)]
+    return [model.sample(T + 7 * i, generator=g).x for i in range(n)]
 
 
 def match_states(true_means, means):
@@ -158,8 +158,8 @@ def test_inference_does_not_write_the_model():
 
 def test_sample_is_reproducible():
     model = left_to_right_model()
-    z1, x1 = model.sample(50, generator=torch.Generator().manual_seed(5))
-    z2, x2 = model.sample(50, generator=torch.Generator().manual_seed(5))
+    x1, z1 = model.sample(50, generator=torch.Generator().manual_seed(5))
+    x2, z2 = model.sample(50, generator=torch.Generator().manual_seed(5))
     assert torch.equal(z1, z2) and torch.equal(x1, x2)
     assert z1.shape == (50,) and x1.shape == (50, 2)
     assert z1[0] == 0  # the known model starts in state 0
@@ -167,7 +167,7 @@ def test_sample_is_reproducible():
 
 def test_viterbi_recovers_sampled_segmentation():
     model = left_to_right_model()
-    z, x = model.sample(150, generator=torch.Generator().manual_seed(6))
+    x, z = model.sample(150, generator=torch.Generator().manual_seed(6))
     path = model.viterbi(x).path
     assert (path == z).double().mean() > 0.95
 
@@ -284,3 +284,13 @@ def test_inference_errors():
         model.posterior(torch.zeros(2, 10, 2, dtype=F64), lengths=torch.tensor([3]))
     with pytest.raises(ValueError, match=r"T must be a positive int"):
         model.sample(0)
+
+
+def test_sample_is_observations_first_as_named_fields():
+    model = left_to_right_model()
+    draw = model.sample(30, generator=torch.Generator().manual_seed(2))
+    assert draw._fields == ("x", "states")
+    assert draw.x.shape == (30, model.n_dims) and draw.states.shape == (30,) and draw.states.dtype == torch.int64
+    batch = model.sample(30, generator=torch.Generator().manual_seed(2), n=2)
+    # the first sequence's states come first from the generator (the noise is drawn after all states)
+    assert batch.x.shape == (2, 30, model.n_dims) and torch.equal(batch.states[0], draw.states)

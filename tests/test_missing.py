@@ -78,13 +78,13 @@ def test_marginal_factor_is_the_cholesky_of_the_sub_covariance(dtype):
 
 def test_masked_emission_against_the_written_out_marginal_density_and_its_gradient():
     m = random_model(K=3, n=4, seed=2)
-    _, x = m.sample(12, generator=torch.Generator().manual_seed(3))
+    x, _ = m.sample(12, generator=torch.Generator().manual_seed(3))
     x = gappy(x)
     got = masked_emission_log_prob(torch.nan_to_num(x, nan=123.0), m.means, m.scale_tril, ~torch.isnan(x))
     torch.testing.assert_close(got, oracle_log_emit(m, x), rtol=0, atol=1e-11)
     assert bool((got[1] == 0).all())  # the fully missing step
     # with everything observed: the plain emission density
-    _, full = m.sample(5, generator=torch.Generator().manual_seed(4))
+    full, _ = m.sample(5, generator=torch.Generator().manual_seed(4))
     torch.testing.assert_close(masked_emission_log_prob(full, m.means, m.scale_tril, torch.ones(5, 4, dtype=torch.bool)),
                                emission_log_prob(full, m.means, m.scale_tril), rtol=0, atol=1e-13)
     # autograd through the QR marginal (the gradient of an inference objective with gaps)
@@ -114,7 +114,7 @@ def test_batch_inference_with_gaps_matches_enumeration_with_the_marginal_density
     """log_prob, posterior and viterbi with missing="marginalise" against enumeration over every
     state sequence (≡ segmentation) with the written-out marginal emission density."""
     m = random_model(K=3, n=3, D=3, seed=5)
-    _, x = m.sample(6, generator=torch.Generator().manual_seed(6))
+    x, _ = m.sample(6, generator=torch.Generator().manual_seed(6))
     x = gappy(x, seed=1)
     log_emit = oracle_log_emit(m, x)
     logz, marg, trans, dur, path, score = brute_force(m.log_init, m.log_trans, m.log_duration(), log_emit, censored=True)
@@ -160,7 +160,7 @@ def test_batch_nan_is_an_error_by_default_and_fit_takes_complete_data_only():
 @pytest.mark.usefixtures("kernel_backend")
 def test_filter_step_with_gaps_matches_enumeration_of_prefixes():
     m = random_model(K=3, n=3, D=3, seed=7)
-    _, x = m.sample(5, generator=torch.Generator().manual_seed(8))
+    x, _ = m.sample(5, generator=torch.Generator().manual_seed(8))
     x = gappy(x, seed=2)
     log_emit = oracle_log_emit(m, x)
     f = Filter(m)
@@ -179,7 +179,7 @@ def test_filter_step_with_gaps_matches_enumeration_of_prefixes():
 @pytest.mark.usefixtures("kernel_backend")
 def test_observed_mask_equals_nan_entries_and_the_pattern_is_cached():
     m = random_model(K=4, n=3, seed=9)
-    _, x = m.sample(10, generator=torch.Generator().manual_seed(10))
+    x, _ = m.sample(10, generator=torch.Generator().manual_seed(10))
     mask = torch.tensor([True, False, True])
     by_nan, by_mask = Filter(m), Filter(m)
     for t in range(10):
@@ -195,7 +195,7 @@ def test_observed_mask_equals_nan_entries_and_the_pattern_is_cached():
 @pytest.mark.usefixtures("kernel_backend")
 def test_a_fully_missing_step_is_the_duration_only_step():
     m = random_model(K=4, n=3, seed=11)
-    _, x = m.sample(8, generator=torch.Generator().manual_seed(12))
+    x, _ = m.sample(8, generator=torch.Generator().manual_seed(12))
     filters = [Filter(m) for _ in range(3)]
     for t in range(8):
         if t in (3, 4, 6):  # nothing observed: NaN everywhere, an all-False mask, or no observation at all
@@ -219,7 +219,7 @@ def test_a_fully_missing_step_is_the_duration_only_step():
 @pytest.mark.usefixtures("kernel_backend")
 def test_prediction_holds_the_last_valid_reading():
     m = random_model(groups={"motor": [0, 1], "sensory": [2]}, seed=13)
-    _, x = m.sample(10, generator=torch.Generator().manual_seed(14))
+    x, _ = m.sample(10, generator=torch.Generator().manual_seed(14))
     f = Filter(m)
     for t in range(10):
         y = x[t].clone()
@@ -261,7 +261,7 @@ def test_filter_mask_errors_name_the_argument():
 def test_float32_filter_and_batch_path_with_gaps():
     m64 = random_model(K=3, n=3, D=12, seed=15)
     m32 = random_model(K=3, n=3, D=12, seed=15).to(torch.float32)
-    _, x = m64.sample(30, generator=torch.Generator().manual_seed(16))
+    x, _ = m64.sample(30, generator=torch.Generator().manual_seed(16))
     x = gappy(x, seed=3)
     f64, f32 = Filter(m64), Filter(m32)
     for t in range(30):

@@ -40,7 +40,7 @@ def random_model(K=4, n=3, D=12, seed=0, groups=None):
 
 def test_step_equals_offline_forward_at_every_t():
     m = random_model()
-    _, x = m.sample(40, generator=torch.Generator().manual_seed(1))
+    x, _ = m.sample(40, generator=torch.Generator().manual_seed(1))
     offline = reference_filter(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x))
     f = Filter(m)
     for t in range(40):
@@ -54,7 +54,7 @@ def test_step_equals_offline_forward_at_every_t():
 def test_predict_equals_forward_on_extended_sequence(mode):
     groups = {"motor": [0, 1], "sensory": [2]}
     m = random_model(groups=groups)
-    _, x = m.sample(15, generator=torch.Generator().manual_seed(2))
+    x, _ = m.sample(15, generator=torch.Generator().manual_seed(2))
     f = Filter(m)
     for t in range(15):
         f.step(x[t])
@@ -75,7 +75,7 @@ def test_predict_equals_forward_on_extended_sequence(mode):
 def test_predict_with_explicit_sensory_reading_and_stepwise_fallback():
     m = random_model(groups={"motor": [0, 1], "sensory": [2]})
     f = Filter(m)
-    _, x = m.sample(5, generator=torch.Generator().manual_seed(3))
+    x, _ = m.sample(5, generator=torch.Generator().manual_seed(3))
     for t in range(5):
         f.step(x[t])
     y_s = torch.tensor([0.7], dtype=F64)
@@ -87,7 +87,7 @@ def test_predict_with_explicit_sensory_reading_and_stepwise_fallback():
 
 def test_sensory_only_filter():
     m = random_model(groups={"motor": [0, 1], "sensory": [2]})
-    _, x = m.sample(10, generator=torch.Generator().manual_seed(4))
+    x, _ = m.sample(10, generator=torch.Generator().manual_seed(4))
     f = Filter(m, dims=[2])
     offline = reference_filter(m.log_init, m.log_trans, m.log_duration(), m.log_emissions(x[:, 2:], dims=[2]))
     for t in range(10):
@@ -130,7 +130,7 @@ def test_blocked_prediction_equals_the_exact_forward_recursion(D, block):
     groups = {"motor": [0, 1], "sensory": [2]}
     for seed in range(3):
         m = random_model(D=D, seed=seed, groups=groups)
-        _, x = m.sample(12, generator=torch.Generator().manual_seed(10 + seed))
+        x, _ = m.sample(12, generator=torch.Generator().manual_seed(10 + seed))
         f = Filter(m)
         f._predictor.block_size = block
         for t in range(12):
@@ -152,7 +152,7 @@ def test_blocked_prediction_equals_the_exact_forward_recursion(D, block):
 def test_blocked_prediction_follows_changing_factors_and_tables():
     """Cached per-factor constants must not leak into a prediction with other factors or another table."""
     m = random_model(D=30, seed=5, groups={"motor": [0, 1], "sensory": [2]})
-    _, x = m.sample(20, generator=torch.Generator().manual_seed(6))
+    x, _ = m.sample(20, generator=torch.Generator().manual_seed(6))
     f = Filter(m)
     for t in range(20):
         f.step(x[t])
@@ -165,7 +165,7 @@ def test_public_per_step_api_equals_the_checked_calls():
     # what the policy drives per tick: step(validate=False) with a mask, emission_factor, predict_from
     groups = {"motor": [0, 1], "sensory": [2]}
     m = random_model(groups=groups)
-    _, x = m.sample(12, generator=torch.Generator().manual_seed(5))
+    x, _ = m.sample(12, generator=torch.Generator().manual_seed(5))
     checked, fast = Filter(m), Filter(m)
     for t in range(12):
         y = x[t].clone()

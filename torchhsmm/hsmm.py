@@ -291,15 +291,16 @@ class HSMM(nn.Module):
     def sample(self, T: int, generator: Optional[torch.Generator] = None, n: Optional[int] = None):
         """Draw ``T`` steps from the generative process (states and observations).
 
-        Returns (states (T,), x (T, n)), or with ``n`` given a batch (n, T) and (n, T, n_dims).
+        Returns :class:`~torchhsmm.sampling.Sample` ``(x, states)`` (observations first, as
+        hmmlearn): x (T, n_dims) and states (T,), or with ``n`` given a batch (n, T, n_dims), (n, T).
         A state whose transition row is all zero (the last state of a left-to-right model) keeps
         the process until T. With an end event, a segment of ``k`` ends the skill with probability
         ``p_end[k]``: the process then stays in ``k`` until T (the end state is absorbing).
         The draws are :func:`torchhsmm.sampling.sample` of :meth:`params`.
         """
         if n is None:
-            z, x = self.sample(T, generator, n=1)
-            return z[0], x[0]
+            x, z = self.sample(T, generator, n=1)
+            return sampling.Sample(x[0], z[0])
         return sampling.sample(self.params(), self.max_duration, T, generator, n)
 
     # ------------------------------------------------------------------ learning

@@ -7,7 +7,7 @@
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
@@ -15,11 +15,21 @@ from torch import Tensor
 from .duration import gaussian_log_durations
 from .em import Params
 
-__all__ = ["sample"]
+__all__ = ["Sample", "sample"]
+
+
+class Sample(NamedTuple):
+    """Draws of :func:`sample`, observations first (as hmmlearn's ``(X, Z)``).
+
+    x (..., T, n_dims) observations; states (..., T) int64 state of each step.
+    """
+
+    x: Tensor
+    states: Tensor
 
 
 def sample(params: Params, max_duration: int, T: int, generator: Optional[torch.Generator] = None,
-           n: int = 1) -> Tuple[Tensor, Tensor]:
+           n: int = 1) -> Sample:
     """Draw ``n`` sequences of ``T`` steps (states and observations) from single-model ``params``.
 
     Durations are the Gaussian tables on 1..``max_duration``
@@ -29,7 +39,7 @@ def sample(params: Params, max_duration: int, T: int, generator: Optional[torch.
     ``p_end[k]``: the process then stays in ``k`` until T (the end state is absorbing).
 
     Shapes: params without leading dimensions (log_init (K,), means (K, n_dims), ...).
-    Returns states (n, T) int64 and x (n, T, n_dims).
+    Returns :class:`Sample` with x (n, T, n_dims) and states (n, T) int64.
     """
     if isinstance(T, bool) or not isinstance(T, int) or T < 1:
         raise ValueError(f"T must be a positive int; got {T!r}")
@@ -57,4 +67,4 @@ def sample(params: Params, max_duration: int, T: int, generator: Optional[torch.
                 k = int(torch.multinomial(trans_p[k], 1, generator=generator))
     noise = torch.randn(n, T, params.means.shape[-1], generator=generator, dtype=dtype)
     x = params.means[states] + (params.scale_tril[states] @ noise.unsqueeze(-1)).squeeze(-1)
-    return states, x
+    return Sample(x, states)

@@ -32,7 +32,7 @@ def ring_model(generator: torch.Generator, n_states: int = 4, n_dims: int = 3, m
 
 def sample_set(model: HSMM, n: int, T: int, spread: int, generator: torch.Generator):
     """n demos of T + U{0..spread-1} steps."""
-    return [model.sample(T + int(torch.randint(0, spread, (1,), generator=generator)), generator=generator)[1]
+    return [model.sample(T + int(torch.randint(0, spread, (1,), generator=generator)), generator=generator).x
             for _ in range(n)]
 
 

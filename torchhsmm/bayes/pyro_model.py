@@ -125,7 +125,7 @@ class HSMMDistribution(TorchDistribution):
         n_draw = int(torch.Size(sample_shape).numel())
         out = torch.empty(n_draw, n_batch, self.duration, self.n_dims, dtype=p.means.dtype)
         for b in range(n_batch):
-            out[:, b] = sample(flat.index(b), self.max_duration, self.duration, n=n_draw)[1]
+            out[:, b] = sample(flat.index(b), self.max_duration, self.duration, n=n_draw).x
         return out.reshape(*shape, self.duration, self.n_dims)
 
     def expand(self, batch_shape, _instance=None):
