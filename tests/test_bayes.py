@@ -162,7 +162,7 @@ def test_map_objective_never_decreases_with_durations_fixed():
 def test_fit_with_prior_reports_the_map_objective():
     model, demos, packed, _ = small_case(K=3)
     prior = weak_prior(model, demos)
-    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=20, verbose=False)
+    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=20, verbose=False, generator=torch.Generator().manual_seed(0))
     best = res.params.index(res.best)
     total = res.log_likelihood[res.best] + res.log_prior[res.best]
     torch.testing.assert_close(prior.log_prob(model.params()), res.log_prior[res.best])
@@ -200,7 +200,7 @@ def test_structural_zeros_stay_exact_zeros():
     mask[0, 1] = mask[1, 2] = True  # left to right; the last state absorbs
     init_mask = torch.tensor([True, False, False])
     prior = weak_prior(model, demos, init_mask=init_mask, trans_mask=mask)
-    model.fit(demos, n_restarts=2, prior=prior, max_iter=10, verbose=False)
+    model.fit(demos, n_restarts=2, prior=prior, max_iter=10, verbose=False, generator=torch.Generator().manual_seed(0))
     P = model.log_trans.exp()
     assert (P[~mask] == 0).all() and (P[mask] == 1).all()
     assert (model.log_init.exp()[1:] == 0).all()
@@ -228,11 +228,11 @@ def test_float32_map_em_fits():
     model = HSMM(3, 2, 60, dtype=torch.float32)
     prior = weak_prior(model, demos)
     assert prior.dtype == torch.float32
-    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=15, verbose=False)
+    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=15, verbose=False, generator=torch.Generator().manual_seed(0))
     assert model.means.dtype == torch.float32 and torch.isfinite(res.log_likelihood + res.log_prior).all()
     ref = HSMM(3, 2, 60)
     ref.fit([d.double() for d in demos], n_restarts=2, prior=weak_prior(ref, [d.double() for d in demos]), max_iter=15,
-            verbose=False)
+            verbose=False, generator=torch.Generator().manual_seed(0))
     # restarts that reach one optimum under two labellings tie: compare the states up to relabelling
     order = lambda m: m[torch.argsort(m[:, 0])]  # noqa: E731
     torch.testing.assert_close(order(model.means.double()), order(ref.means), atol=1e-3, rtol=0)
@@ -276,14 +276,14 @@ def test_prior_errors_name_the_field():
     model = HSMM(3, 4, 30, groups={"a": [0, 1], "b": [2, 3]})
     prior = weak_prior(model, demos)
     with pytest.raises(ValueError, match=r"give either reg \(eq. 19\) or prior, not both"):
-        model.fit(demos, reg=0.1, prior=prior)
+        model.fit(demos, reg=0.1, prior=prior, generator=torch.Generator().manual_seed(0))
     with pytest.raises(TypeError, match=r"prior must be a torchhsmm.bayes.HSMMPrior; got dict"):
-        model.fit(demos, prior={})
+        model.fit(demos, prior={}, generator=torch.Generator().manual_seed(0))
     other = HSMM(3, 4, 30, groups={"a": [0, 1, 2], "b": [3]})
     with pytest.raises(ValueError, match=r"prior.blocks are .*the model's covariance blocks are"):
-        other.fit(demos, prior=prior)
+        other.fit(demos, prior=prior, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"prior.n_states is 3; the model has n_states = 2"):
-        HSMM(2, 4, 30, groups={"a": [0, 1], "b": [2, 3]}).fit(demos, prior=prior)
+        HSMM(2, 4, 30, groups={"a": [0, 1], "b": [2, 3]}).fit(demos, prior=prior, generator=torch.Generator().manual_seed(0))
     niw = dict(prior.niw)
     niw["a"] = niw["a"]._replace(loc=torch.zeros(3, dtype=F64))
     with pytest.raises(ValueError, match=r"niw\['a'\].loc has shape \(3,\); expected a shape broadcastable to \(3, 2\)"):
@@ -300,7 +300,7 @@ def test_prior_errors_name_the_field():
     with pytest.raises(ValueError, match=r"unknown group 'c'"):
         prior_from_sigmas(model, demos, {"c": 0.1})
     with pytest.raises(ValueError, match=r"prior works with procedure='hsmm' only"):
-        model.fit(demos, prior=prior, procedure="hmm-then-count")
+        model.fit(demos, prior=prior, procedure="hmm-then-count", generator=torch.Generator().manual_seed(0))
 
 
 # ---------------------------------------------------------------------- §3 the Pyro model
@@ -320,7 +320,7 @@ def tiny_fit(K=3, n=2, D=20, n_demos=3, seed=0):
     demos = sample_set(true, n_demos, 30, 10, g)
     model = HSMM(K, n, D)
     prior = weak_prior(model, demos)
-    model.fit(demos, n_restarts=2, prior=prior, verbose=False)
+    model.fit(demos, n_restarts=2, prior=prior, verbose=False, generator=torch.Generator().manual_seed(0))
     return true, demos, model, prior
 
 

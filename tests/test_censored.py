@@ -26,7 +26,7 @@ def test_waiting_state_seen_only_censored_is_not_warned_about():
     model = HSMM(2, 1, 104)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        model.fit(demos, n_restarts=1, init="bins", reg=0.01, verbose=False)
+        model.fit(demos, n_restarts=1, init="bins", reg=0.01, verbose=False, generator=torch.Generator().manual_seed(0))
     wait = int(model.means[:, 0].argmax())
     assert model.censored_only_states == [wait]
     assert float(model.dur_mean[wait] + 4 * model.dur_std[wait]) > 104  # its table reaches Dmax: the old warning would fire
@@ -36,7 +36,7 @@ def test_state_with_complete_long_segments_is_still_warned_about():
     demos = demos_with([(0.0, 10), (3.0, 110), (6.0, 10)])
     model = HSMM(3, 1, 112)
     with pytest.warns(RuntimeWarning, match="Build the model with a larger max_duration"):
-        model.fit(demos, n_restarts=1, init="bins", reg=0.01, verbose=False)
+        model.fit(demos, n_restarts=1, init="bins", reg=0.01, verbose=False, generator=torch.Generator().manual_seed(0))
     assert model.censored_only_states == [int(model.means[:, 0].argmax())]  # the last state, not the long one
 
 

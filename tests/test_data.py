@@ -418,7 +418,7 @@ def test_npz_length_unit_gives_the_metre_demos_and_the_same_model(tmp_path):
     fits = []
     for loaded in (metre, centi):
         model = SensorimotorHSMM(4, 2, 2, 2, 800)
-        model.fit(loaded, reg=model.regularisation(0.01, 0.3), n_restarts=1, max_iter=5, init="bins", verbose=False)
+        model.fit(loaded, reg=model.regularisation(0.01, 0.3), n_restarts=1, max_iter=5, init="bins", verbose=False, generator=torch.Generator().manual_seed(0))
         fits.append(model)
     torch.testing.assert_close(fits[1].means, fits[0].means, rtol=1e-8, atol=1e-10)
     torch.testing.assert_close(fits[1].dur_mean, fits[0].dur_mean, rtol=1e-8, atol=1e-8)

@@ -125,7 +125,7 @@ def test_weight_one_is_plain_em_exactly():
 def test_auto_is_states_per_mean_length():
     demos = _demos()
     mean_length = sum(d.shape[0] for d in demos) / len(demos)
-    res = HSMM(3, 2, 60).fit(demos, n_restarts=1, emission_weight="auto", max_iter=3, verbose=False)
+    res = HSMM(3, 2, 60).fit(demos, n_restarts=1, emission_weight="auto", max_iter=3, verbose=False, generator=torch.Generator().manual_seed(0))
     assert res.emission_weight == [pytest.approx(3 / mean_length, rel=1e-12)]
     sched, per_group, resolved = emission_weight_schedule("auto", {}, False, 200, 50.0)
     assert resolved == 1.0 and sched.tolist() == [[1.0]]  # clipped: never above 1
@@ -153,7 +153,7 @@ def test_annealing_rises_geometrically_and_ends_in_plain_em():
 def test_a_level_that_does_not_converge_moves_on_after_max_iter():
     demos = _demos()
     res = HSMM(3, 2, 60).fit(demos, n_restarts=1, emission_weight=Anneal(0.05, 3), max_iter=2, tol=1e-300,
-                             verbose=False)
+                             verbose=False, generator=torch.Generator().manual_seed(0))
     assert res.history_level == [[0, 0, 1, 1, 2, 2]] and not res.converged.any() and int(res.n_iter[0]) == 6
 
 
@@ -196,14 +196,14 @@ def test_sensorimotor_fit_passes_the_weight_through():
     demos = _demos()
     model = SensorimotorHSMM(3, 1, 1, 1, 60)
     res = model.fit([d.clone() for d in demos], emission_weight={"sensory": 0.1}, n_restarts=1, max_iter=3,
-                    verbose=False)
+                    verbose=False, generator=torch.Generator().manual_seed(0))
     assert res.emission_weight == [{"frame1": 1.0, "sensory": 0.1}] and res.objective == "tempered log-likelihood"
 
 
 def test_float32_tempered_fit_is_finite():
     demos = [d.float() for d in _demos()]
     model = HSMM(3, 2, 60, dtype=torch.float32)
-    res = model.fit(demos, n_restarts=2, emission_weight="auto", verbose=False, max_iter=10)
+    res = model.fit(demos, n_restarts=2, emission_weight="auto", verbose=False, max_iter=10, generator=torch.Generator().manual_seed(0))
     assert model.means.dtype == torch.float32 and torch.isfinite(res.log_likelihood).all()
     assert torch.isfinite(res.objective_value).all()
 
@@ -224,15 +224,15 @@ def test_float32_tempered_fit_is_finite():
 def test_bad_emission_weight_is_refused_naming_the_argument(bad, match, err):
     model = HSMM(3, 2, 60, groups={"a": [0], "b": [1]})
     with pytest.raises(err, match=match):
-        model.fit(_demos(), n_restarts=1, max_iter=2, emission_weight=bad, verbose=False)
+        model.fit(_demos(), n_restarts=1, max_iter=2, emission_weight=bad, verbose=False, generator=torch.Generator().manual_seed(0))
 
 
 def test_per_group_weight_needs_separate_covariance_blocks():
     model = HSMM(3, 2, 60, groups={"a": [0], "b": [1]}, covariance="full")
     with pytest.raises(ValueError, match=r"emission_weight as a dict group -> weight needs block-diagonal covariances"):
-        model.fit(_demos(), n_restarts=1, max_iter=2, emission_weight={"a": 0.1}, verbose=False)
+        model.fit(_demos(), n_restarts=1, max_iter=2, emission_weight={"a": 0.1}, verbose=False, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"emission_weight != 1 works with procedure='hsmm' only"):
-        model.fit(_demos(), n_restarts=1, max_iter=2, emission_weight=0.5, procedure="hmm-then-count", verbose=False)
+        model.fit(_demos(), n_restarts=1, max_iter=2, emission_weight=0.5, procedure="hmm-then-count", verbose=False, generator=torch.Generator().manual_seed(0))
 
 
 def test_run_em_checks_the_schedule_rows():

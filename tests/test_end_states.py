@@ -143,7 +143,7 @@ def test_bad_end_input_names_the_argument():
     with pytest.raises(TypeError, match=r"log_end must be None or a floating-point"):
         filter_messages(log_init, log_trans, log_dur, log_emit, log_end=[0.0, 0.0, 0.0])
     with pytest.raises(TypeError, match=r"end must be a bool"):
-        HSMM(2, 1, 5).fit([torch.zeros(6, 1)], end="yes")
+        HSMM(2, 1, 5).fit([torch.zeros(6, 1)], end="yes", generator=torch.Generator().manual_seed(0))
 
 
 def test_m_step_of_the_end_is_the_count_ratio():
@@ -323,7 +323,7 @@ def test_loop_model_still_loops():
     demos = [true.sample(95 + 7 * i, generator=g).x for i in range(4)]
     for end in (True, False):
         model = HSMM(K, 2, 30)
-        model.fit(demos, n_restarts=3, reg=0.05, verbose=False, end=end)
+        model.fit(demos, n_restarts=3, reg=0.05, verbose=False, end=end, generator=torch.Generator().manual_seed(0))
         assert bool(model.has_end) == end
         if end:
             assert float(model.log_end.exp().max()) < 0.3  # demos leave every state many times
@@ -365,7 +365,7 @@ def test_float32_end_event_agrees_with_float64():
 def test_fitted_end_survives_state_dict_and_end_false_opts_out():
     demos = chain_demos(3)
     model = HSMM(4, 2, 100)
-    model.fit(demos, n_restarts=2, reg=0.05, verbose=False)
+    model.fit(demos, n_restarts=2, reg=0.05, verbose=False, generator=torch.Generator().manual_seed(0))
     assert bool(model.has_end) and "has_end" in model.state_dict() and "log_end" in model.state_dict()
     other = HSMM(4, 2, 100)
     assert not bool(other.has_end) and other.end_log_prob is None
@@ -378,7 +378,7 @@ def test_fitted_end_survives_state_dict_and_end_false_opts_out():
     plain.set_params(model.params()._replace(log_end=None))
     assert not torch.equal(plain.log_prob(x), model.log_prob(x))
     off = HSMM(4, 2, 100)
-    off.fit(demos, n_restarts=2, reg=0.05, verbose=False, end=False)
+    off.fit(demos, n_restarts=2, reg=0.05, verbose=False, end=False, generator=torch.Generator().manual_seed(0))
     assert not bool(off.has_end) and off.params().log_end is None
     # the fold of log(1 − p_end) into the transitions keeps a -inf diagonal and -inf rows for p_end = 1
     folded = fold_end(model.log_trans, torch.tensor([0.0, -1.0, -2.0, -3.0], dtype=F64))

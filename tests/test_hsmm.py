@@ -247,31 +247,31 @@ def test_fit_errors():
     model = HSMM(2, 3, 10, groups={"pos": [0, 1], "sensory": [2]})
     ok = torch.zeros(20, 3, dtype=F64)
     with pytest.raises(ValueError, match=r"demos is empty"):
-        model.fit([])
+        model.fit([], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"demos\[1\] has 4 columns; the model was built for 3"):
-        model.fit([ok, torch.zeros(5, 4, dtype=F64)])
+        model.fit([ok, torch.zeros(5, 4, dtype=F64)], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"demos\[0\] is empty"):
-        model.fit([torch.zeros(0, 3, dtype=F64)])
+        model.fit([torch.zeros(0, 3, dtype=F64)], generator=torch.Generator().manual_seed(0))
     bad = ok.clone()
     bad[3, 1] = float("nan")
     with pytest.raises(ValueError, match=r"demos\[1\] contains NaN or inf"):
-        model.fit([ok, bad])
+        model.fit([ok, bad], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"demos\[0\] has shape \(20,\); expected \(T_n, 3\)"):
-        model.fit([torch.zeros(20, dtype=F64)])
+        model.fit([torch.zeros(20, dtype=F64)], generator=torch.Generator().manual_seed(0))
     with pytest.raises(TypeError, match=r"demos\[0\] must be a torch.Tensor; got list"):
-        model.fit([[0.0, 1.0, 2.0]])
+        model.fit([[0.0, 1.0, 2.0]], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"init must be one of"):
-        model.fit([ok], init="magic")
+        model.fit([ok], init="magic", generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"reg must be a finite standard deviation >= 0; got -0.1"):
-        model.fit([ok], reg=-0.1)
+        model.fit([ok], reg=-0.1, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"reg\['sensory'\] must be a finite standard deviation >= 0"):
-        model.fit([ok], reg={"pos": 0.1, "sensory": -1.0})
+        model.fit([ok], reg={"pos": 0.1, "sensory": -1.0}, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"unknown group 'vel'"):
-        model.fit([ok], reg={"vel": 0.1})
+        model.fit([ok], reg={"vel": 0.1}, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"n_restarts must be an int >= 1; got 0"):
-        model.fit([ok], n_restarts=0)
+        model.fit([ok], n_restarts=0, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"procedure must be one of"):
-        model.fit([ok], procedure="em")
+        model.fit([ok], procedure="em", generator=torch.Generator().manual_seed(0))
 
 
 def test_inference_errors():
@@ -294,3 +294,28 @@ def test_sample_is_observations_first_as_named_fields():
     batch = model.sample(30, generator=torch.Generator().manual_seed(2), n=2)
     # the first sequence's states come first from the generator (the noise is drawn after all states)
     assert batch.x.shape == (2, 30, model.n_dims) and torch.equal(batch.states[0], draw.states)
+
+
+def test_fit_config_overrides_and_a_fresh_recorded_seed():
+    from torchhsmm import EMConfig
+
+    model = left_to_right_model()
+    demos = sample_demos(model, 3, 60, seed=3)
+    a = HSMM(3, 2, 60)
+    res = a.fit(demos, n_restarts=2, max_iter=4, init="bins")
+    assert isinstance(res.seed, int) and 0 <= res.seed < 2 ** 63 and f"seed={res.seed}" in repr(res)
+    # the recorded seed repeats the fit; a config with the same settings is the same fit
+    b = HSMM(3, 2, 60)
+    again = b.fit(demos, EMConfig(n_restarts=2, max_iter=4, init="bins"), generator=torch.Generator().manual_seed(res.seed))
+    assert again.seed is None and torch.equal(a.means, b.means) and torch.equal(a.dur_mean, b.dur_mean)
+    # overrides replace config fields
+    c = HSMM(3, 2, 60)
+    c.fit(demos, EMConfig(n_restarts=2, max_iter=1, init="random"), max_iter=4, init="bins",
+          generator=torch.Generator().manual_seed(res.seed))
+    assert torch.equal(c.means, b.means)
+    # two fits without a generator draw two seeds (2⁻⁶³ chance of a tie)
+    assert HSMM(3, 2, 60).fit(demos, n_restarts=1, max_iter=1).seed != res.seed
+    with pytest.raises(TypeError, match=r"fit got unknown setting\(s\) \['n_restart'\]; expected EMConfig fields"):
+        a.fit(demos, n_restart=2)
+    with pytest.raises(TypeError, match="config must be a torchhsmm.em.EMConfig or None; got dict"):
+        a.fit(demos, {"n_restarts": 2})

@@ -149,9 +149,9 @@ def test_batch_nan_is_an_error_by_default_and_fit_takes_complete_data_only():
     with pytest.raises(ValueError, match=r"x contains inf; with missing='marginalise' a missing entry is NaN"):
         m.log_prob(x, missing="marginalise")
     with pytest.raises(ValueError, match=r"fit takes missing='error' only; got missing='marginalise'"):
-        m.fit([torch.zeros(5, 3, dtype=F64)], missing="marginalise")
+        m.fit([torch.zeros(5, 3, dtype=F64)], missing="marginalise", generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"demos\[0\] contains NaN or inf; fit needs complete demonstrations"):
-        m.fit([x])
+        m.fit([x], generator=torch.Generator().manual_seed(0))
 
 
 # ------------------------------------------------------------------------------ the online filter

@@ -55,9 +55,9 @@ def test_demos_shorter_than_the_number_of_states_are_warned_about():
     with pytest.warns(UserWarning, match=r"demos \[1, 2\] have \[2, 3\] time step\(s\), fewer than n_states = 4: "
                                          r"such a demo cannot pass through every state; expected \(T_n, 2\) "
                                          r"sequences, time first") as record:
-        model.fit([long_ones[0], *short, long_ones[1]], n_restarts=1, max_iter=3, verbose=False)
+        model.fit([long_ones[0], *short, long_ones[1]], n_restarts=1, max_iter=3, verbose=False, generator=torch.Generator().manual_seed(0))
     assert [w.filename for w in record if issubclass(w.category, UserWarning)] == [__file__]
-    HSMM(4, 2, 20).fit(long_ones, n_restarts=1, max_iter=3, verbose=False)  # no warning (warnings are errors here)
+    HSMM(4, 2, 20).fit(long_ones, n_restarts=1, max_iter=3, verbose=False, generator=torch.Generator().manual_seed(0))  # no warning (warnings are errors here)
 
 
 def test_a_list_for_point_mass_or_a_reading_is_named(fitted):

@@ -71,8 +71,8 @@ def test_folds_and_select_errors():
     demos, _ = branching_case()
     model = HSMM(3, 1, 80)
     with pytest.raises(ValueError, match="select must be one of"):
-        model.fit(demos, select="bic", verbose=False)
+        model.fit(demos, select="bic", verbose=False, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match="folds must be None"):
-        model.fit(demos, select="heldout", folds=7, verbose=False)
+        model.fit(demos, select="heldout", folds=7, verbose=False, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match="at least 2 demos"):
-        model.fit(demos[:1], select="heldout", verbose=False)
+        model.fit(demos[:1], select="heldout", verbose=False, generator=torch.Generator().manual_seed(0))

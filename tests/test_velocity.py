@@ -71,7 +71,7 @@ def test_sigma_p_and_sigma_v_land_on_their_diagonal_entries(gen):
     y = model.observations(x, s, A, b, dt=0.01)
     reg = model.regularisation(0.01, 0.3, velocity=0.05)
     torch.testing.assert_close(reg, torch.tensor([0.01, 0.01, 0.05, 0.05, 0.3], dtype=F64))
-    model.fit([y], reg=reg, n_restarts=1, max_iter=2, verbose=False)
+    model.fit([y], reg=reg, n_restarts=1, max_iter=2, verbose=False, generator=torch.Generator().manual_seed(0))
     cov = model.covariances[0]
     empirical = torch.cov(y.mT, correction=0)
     block = torch.zeros(5, 5, dtype=torch.bool)
@@ -153,4 +153,4 @@ def test_velocity_bad_input():
     with pytest.raises(TypeError, match="velocity must be a bool"):
         SensorimotorHSMM(2, 1, 2, 0, 20, velocity="yes")
     with pytest.raises(ValueError, match=r"reg as a tensor must hold one σ per dimension"):
-        model.fit([torch.zeros(10, 4, dtype=F64)], reg=torch.ones(3, dtype=F64), verbose=False)
+        model.fit([torch.zeros(10, 4, dtype=F64)], reg=torch.ones(3, dtype=F64), verbose=False, generator=torch.Generator().manual_seed(0))

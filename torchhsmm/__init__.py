@@ -2,9 +2,9 @@
 
 __version__ = "0.1.0"
 
-from .em import Anneal  # noqa: E402
+from .em import Anneal, EMConfig  # noqa: E402
 from .hsmm import HSMM  # noqa: E402
 from .online import Filter  # noqa: E402
 from .skill import Skill  # noqa: E402
 
-__all__ = ["HSMM", "Filter", "Skill", "Anneal", "__version__"]
+__all__ = ["HSMM", "EMConfig", "Filter", "Skill", "Anneal", "__version__"]

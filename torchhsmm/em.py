@@ -29,7 +29,9 @@ data never showed. ``log_end=None`` is the model without an end event.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import secrets
 import warnings
 from typing import Dict, List, Mapping, NamedTuple, Optional, Sequence, Union
 
@@ -40,7 +42,7 @@ from .duration import duration_moments, gaussian_log_durations
 from .gaussian import emission_log_prob
 from .messages import filter_messages, forward_backward, hmm_forward_backward, hmm_viterbi, last_marginals
 
-__all__ = ["Params", "FitResult", "Anneal", "EmissionWeights", "emission_weight_schedule", "PackedDemos", "Stats",
+__all__ = ["EMConfig", "fresh_seed", "Params", "FitResult", "Anneal", "EmissionWeights", "emission_weight_schedule", "PackedDemos", "Stats",
            "pack_demos", "gaussian_stats", "tikhonov_covariance",
            "gaussian_m_step", "e_step", "summarise", "m_step", "end_m_step", "run_em", "params_from_labels",
            "demo_log_likelihoods"]
@@ -65,6 +67,45 @@ class Params(NamedTuple):
 
     def index(self, idx) -> "Params":
         return Params(*(None if p is None else p[idx] for p in self))
+
+
+@dataclasses.dataclass(frozen=True)
+class EMConfig:
+    """How :meth:`HSMM.fit <torchhsmm.hsmm.HSMM.fit>` learns; each field as documented there.
+
+    ``fit(demos, config, **overrides)`` takes a config (default ``EMConfig()``) and keyword
+    overrides of its fields (``fit(demos, n_restarts=5)`` is ``fit(demos, EMConfig(n_restarts=5))``).
+    The generator and ``verbose`` are run options of ``fit``, not part of the config.
+    """
+
+    n_restarts: int = 20
+    init: str = "kmeans"
+    reg: Union[float, Mapping, Tensor, None] = None
+    prior: Optional[object] = None
+    max_iter: int = 100
+    tol: float = 1e-4
+    procedure: str = "hsmm"
+    min_duration_std: float = 1.0
+    censored: bool = True
+    select: str = "likelihood"
+    folds: Optional[int] = None
+    missing: str = "error"
+    end: bool = True
+    emission_weight: object = 1.0
+
+    def updated(self, **overrides) -> "EMConfig":
+        """This config with ``overrides`` (field names) replaced; a TypeError names an unknown one."""
+        names = [f.name for f in dataclasses.fields(self)]
+        unknown = sorted(set(overrides) - set(names))
+        if unknown:
+            raise TypeError(f"fit got unknown setting(s) {unknown}; expected EMConfig fields {names}, "
+                            "or generator= / verbose=")
+        return dataclasses.replace(self, **overrides) if overrides else self
+
+
+def fresh_seed() -> int:
+    """A new random seed in 0..2⁶³ − 1 (from the OS), for a fit given no generator."""
+    return secrets.randbits(63)
 
 
 class FitResult(NamedTuple):
@@ -96,6 +137,9 @@ class FitResult(NamedTuple):
     history_level: under annealing, per restart, the annealing level of each ``history`` entry
         (the objective changes between levels, so only entries of one level are comparable);
         None otherwise.
+    seed: the seed :meth:`HSMM.fit` drew for its generator when none was given (so the fit can be
+        repeated with ``generator=torch.Generator().manual_seed(seed)``); None when a generator
+        was passed.
     """
 
     best: int
@@ -112,6 +156,7 @@ class FitResult(NamedTuple):
     objective_value: Optional[Tensor] = None
     emission_weight: Optional[list] = None
     history_level: Optional[List[List[int]]] = None
+    seed: Optional[int] = None
 
     def __repr__(self) -> str:
         """A summary (restarts, the kept one, its objective and iterations), not the tensors."""
@@ -128,6 +173,8 @@ class FitResult(NamedTuple):
             parts.append("select='heldout'")
         K, n = self.params.means.shape[-2:]
         parts.append(f"K={K}, n_dims={n}")
+        if self.seed is not None:
+            parts.append(f"seed={self.seed}")
         return f"FitResult({', '.join(parts)})"
 
 

@@ -7,15 +7,16 @@ model.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Dict, List, Mapping, Optional, Sequence, Union
+from typing import Dict, List, Mapping, Optional, Sequence
 
 import torch
 from torch import Tensor, nn
 
 from . import messages, sampling
 from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
-from .em import Anneal, EmissionWeights, FitResult, Params, emission_weight_schedule, pack_demos, params_from_labels, run_em
+from .em import Anneal, EMConfig, EmissionWeights, FitResult, Params, fresh_seed, emission_weight_schedule, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob, marginal, masked_emission_log_prob
 from .init import INIT_METHODS, initial_labels
 from .kernels import _warn_at_caller
@@ -379,16 +380,21 @@ class HSMM(nn.Module):
         return EmissionWeights(schedule, dict(self.groups) if per_group else None,
                                [r for _, _, r in resolved for _ in range(n_restarts)])
 
-    def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
-            max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
-            procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = False, prior=None, select: str = "likelihood", folds: Optional[int] = None,
-            missing: str = "error", end: bool = True, emission_weight=1.0) -> FitResult:
+    def fit(self, demos: Sequence[Tensor], config: Optional[EMConfig] = None, *,
+            generator: Optional[torch.Generator] = None, verbose: bool = False, **overrides) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
+
+        ``config``: an :class:`~torchhsmm.em.EMConfig` (default ``EMConfig()``); ``overrides``:
+        any of its fields by name, e.g. ``fit(demos, n_restarts=5, reg=0.01)``.
 
         Args:
             demos: list of (T_n, n_dims) tensors (ragged; padded internally, never concatenated
                 for message passing).
+            generator: the random generator of the initialisation and re-seeding; None draws a
+                fresh seed (:func:`~torchhsmm.em.fresh_seed`), recorded in ``FitResult.seed``.
+            verbose: progress bar over EM iterations (off by default).
+
+        Fields of the config:
             n_restarts: initialisations run together as one batch.
             init: "kmeans", "bins" (left-to-right, equal time bins) or "random".
             reg: σ of the Tikhonov term Σ += σ² I (eq. 19), a standard deviation in data units:
@@ -400,7 +406,6 @@ class HSMM(nn.Module):
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
             min_duration_std: floor of the duration standard deviation, in steps.
             censored: the last segment of each demo is right-censored (cut by the recording).
-            verbose: progress bar over EM iterations (off by default).
             prior: a :class:`torchhsmm.bayes.HSMMPrior` in place of ``reg``: MAP-EM with conjugate
                 priors (the objective in ``history`` is log-likelihood + log-prior per point; no
                 state is re-seeded and ``min_duration_std`` is replaced by the duration prior).
@@ -442,6 +447,11 @@ class HSMM(nn.Module):
         A duration reaching beyond Dmax is warned about only when a recording is longer than Dmax
         (otherwise every segment the data can show fits in 1..Dmax).
         """
+        if config is not None and not isinstance(config, EMConfig):
+            raise TypeError(f"config must be a torchhsmm.em.EMConfig or None; got {type(config).__name__}")
+        cfg = (EMConfig() if config is None else config).updated(**overrides)
+        (n_restarts, init, reg, prior, max_iter, tol, procedure, min_duration_std, censored, select, folds, missing,
+         end, emission_weight) = (getattr(cfg, f.name) for f in dataclasses.fields(cfg))
         if missing != "error":
             raise ValueError(f"fit takes missing='error' only; got missing={missing!r}: training on data with gaps "
                              "would need EM for Gaussians with missing values (not implemented); "
@@ -476,8 +486,10 @@ class HSMM(nn.Module):
             reg_var = None
         else:
             reg_var = self._reg_variance(1e-3 if reg is None else reg)
-        if generator is None:
-            generator = torch.Generator().manual_seed(0)
+        seed = None
+        if generator is None:  # a fresh seed, recorded in the result so that the fit can be repeated
+            seed = fresh_seed()
+            generator = torch.Generator().manual_seed(seed)
         short = [i for i, d in enumerate(demos) if d.shape[0] < self.n_states]
         if short:  # e.g. (n_dims, T) demos read as n_dims steps, or single points given as demos
             _warn_at_caller(f"demos {short} have {[demos[i].shape[0] for i in short]} time step(s), fewer than "
@@ -515,4 +527,4 @@ class HSMM(nn.Module):
             self.censored_only_states = seen_cut.nonzero().flatten().tolist()
         warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration, censored=seen_cut,
                                 longest=int(packed.lengths.max()))
-        return result
+        return result._replace(seed=seed)

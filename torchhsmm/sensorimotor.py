@@ -13,12 +13,12 @@ eq. 19 gives each its own σ (σ_P, σ_v) through a per-dimension regularisation
 
 from __future__ import annotations
 
-from typing import Dict, List, Mapping, Optional, Union
+from typing import List, Mapping, Optional
 
 import torch
 from torch import Tensor
 
-from .em import FitResult
+from .em import EMConfig, FitResult
 from .frames import project, validate_frames
 from .hsmm import HSMM, _dtype
 
@@ -202,18 +202,19 @@ class SensorimotorHSMM(HSMM):
         sigma = block * self.n_frames + [float(sensory)] * self.sensory_dim
         return torch.tensor(sigma, dtype=self.means.dtype)
 
-    def fit(self, demos, reg: Union[float, Mapping[str, float], None] = None, **kwargs) -> FitResult:
+    def fit(self, demos, config: Optional[EMConfig] = None, **kwargs) -> FitResult:
         """Fit the HSMM by EM on the observations of ``demos`` (a ``Demos`` or a list of y tensors).
 
-        ``reg`` as in :meth:`HSMM.fit` (σ per group; see :meth:`regularisation`), 0.01 when neither
-        ``reg`` nor a ``prior`` is given. Other keyword arguments go to :meth:`HSMM.fit`.
+        ``config`` and keyword arguments as in :meth:`HSMM.fit`; ``reg`` (σ per group, see
+        :meth:`regularisation`) is 0.01 when neither ``reg`` nor a ``prior`` is given.
         Returns the :class:`~torchhsmm.em.FitResult`; the model takes the selected restart.
         """
         # a Demos is itself a (named) tuple: recognise it first
         ys = self.demo_observations(demos) if hasattr(demos, "demo") else demos
-        if reg is None and kwargs.get("prior") is None:
-            reg = 0.01
-        return super().fit(ys, reg=reg, **kwargs)
+        base = EMConfig() if config is None else config
+        if kwargs.get("reg", base.reg) is None and kwargs.get("prior", base.prior) is None:
+            kwargs["reg"] = 0.01
+        return super().fit(ys, config, **kwargs)
 
     def sensory_log_emissions(self, s: Tensor) -> Tensor:
         """Sensory-only emission log-densities (eq. 13). Shapes: s (..., T, ds) → (..., T, K)."""
