@@ -61,7 +61,7 @@ def workload(seed=0):
     init = torch.full((K,), float("-inf"), dtype=torch.float64)
     init[0] = 0.0
     true.log_init.copy_(init)
-    return [true.sample(T, generator=g)[1] for T in LENGTHS]
+    return [true.sample(T, generator=g).x for T in LENGTHS]
 
 
 def timed(fn, repeats):
@@ -113,7 +113,7 @@ def policy_filter():
 
     data, model, _ = fitted_model()
     dims = model.sensory_dims
-    filt = Filter(model.hsmm, dims=dims, predict_dims=dims)
+    filt = Filter(model, dims=dims, predict_dims=dims)
     stream = torch.cat([y[:, dims] for y in model.demo_observations(data.demos)])
     return filt, stream
 

@@ -162,7 +162,7 @@ def test_map_objective_never_decreases_with_durations_fixed():
 def test_fit_with_prior_reports_the_map_objective():
     model, demos, packed, _ = small_case(K=3)
     prior = weak_prior(model, demos)
-    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=20, verbose=False)
+    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=20, verbose=False, generator=torch.Generator().manual_seed(0))
     best = res.params.index(res.best)
     total = res.log_likelihood[res.best] + res.log_prior[res.best]
     torch.testing.assert_close(prior.log_prob(model.params()), res.log_prior[res.best])
@@ -200,7 +200,7 @@ def test_structural_zeros_stay_exact_zeros():
     mask[0, 1] = mask[1, 2] = True  # left to right; the last state absorbs
     init_mask = torch.tensor([True, False, False])
     prior = weak_prior(model, demos, init_mask=init_mask, trans_mask=mask)
-    model.fit(demos, n_restarts=2, prior=prior, max_iter=10, verbose=False)
+    model.fit(demos, n_restarts=2, prior=prior, max_iter=10, verbose=False, generator=torch.Generator().manual_seed(0))
     P = model.log_trans.exp()
     assert (P[~mask] == 0).all() and (P[mask] == 1).all()
     assert (model.log_init.exp()[1:] == 0).all()
@@ -228,11 +228,11 @@ def test_float32_map_em_fits():
     model = HSMM(3, 2, 60, dtype=torch.float32)
     prior = weak_prior(model, demos)
     assert prior.dtype == torch.float32
-    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=15, verbose=False)
+    res = model.fit(demos, n_restarts=2, prior=prior, max_iter=15, verbose=False, generator=torch.Generator().manual_seed(0))
     assert model.means.dtype == torch.float32 and torch.isfinite(res.log_likelihood + res.log_prior).all()
     ref = HSMM(3, 2, 60)
     ref.fit([d.double() for d in demos], n_restarts=2, prior=weak_prior(ref, [d.double() for d in demos]), max_iter=15,
-            verbose=False)
+            verbose=False, generator=torch.Generator().manual_seed(0))
     # restarts that reach one optimum under two labellings tie: compare the states up to relabelling
     order = lambda m: m[torch.argsort(m[:, 0])]  # noqa: E731
     torch.testing.assert_close(order(model.means.double()), order(ref.means), atol=1e-3, rtol=0)
@@ -268,7 +268,7 @@ def test_priors_of_a_sensorimotor_model_from_its_demos():
     n_bar = sum(y.shape[0] for y in ys) / 3
     torch.testing.assert_close(p.niw["sensory"].scale, 0.09 * (n_bar + 8) * torch.eye(2, dtype=F64))
     with pytest.raises(TypeError, match=r"demos is a Demos; pass a SensorimotorHSMM"):
-        weak_prior(sm.hsmm, data.demos)
+        weak_prior(HSMM(sm.n_states, sm.n_dims, sm.max_duration, groups=sm.groups), data.demos)
 
 
 def test_prior_errors_name_the_field():
@@ -276,14 +276,14 @@ def test_prior_errors_name_the_field():
     model = HSMM(3, 4, 30, groups={"a": [0, 1], "b": [2, 3]})
     prior = weak_prior(model, demos)
     with pytest.raises(ValueError, match=r"give either reg \(eq. 19\) or prior, not both"):
-        model.fit(demos, reg=0.1, prior=prior)
+        model.fit(demos, reg=0.1, prior=prior, generator=torch.Generator().manual_seed(0))
     with pytest.raises(TypeError, match=r"prior must be a torchhsmm.bayes.HSMMPrior; got dict"):
-        model.fit(demos, prior={})
+        model.fit(demos, prior={}, generator=torch.Generator().manual_seed(0))
     other = HSMM(3, 4, 30, groups={"a": [0, 1, 2], "b": [3]})
     with pytest.raises(ValueError, match=r"prior.blocks are .*the model's covariance blocks are"):
-        other.fit(demos, prior=prior)
+        other.fit(demos, prior=prior, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"prior.n_states is 3; the model has n_states = 2"):
-        HSMM(2, 4, 30, groups={"a": [0, 1], "b": [2, 3]}).fit(demos, prior=prior)
+        HSMM(2, 4, 30, groups={"a": [0, 1], "b": [2, 3]}).fit(demos, prior=prior, generator=torch.Generator().manual_seed(0))
     niw = dict(prior.niw)
     niw["a"] = niw["a"]._replace(loc=torch.zeros(3, dtype=F64))
     with pytest.raises(ValueError, match=r"niw\['a'\].loc has shape \(3,\); expected a shape broadcastable to \(3, 2\)"):
@@ -300,7 +300,7 @@ def test_prior_errors_name_the_field():
     with pytest.raises(ValueError, match=r"unknown group 'c'"):
         prior_from_sigmas(model, demos, {"c": 0.1})
     with pytest.raises(ValueError, match=r"prior works with procedure='hsmm' only"):
-        model.fit(demos, prior=prior, procedure="hmm-then-count")
+        model.fit(demos, prior=prior, procedure="hmm-then-count", generator=torch.Generator().manual_seed(0))
 
 
 # ---------------------------------------------------------------------- §3 the Pyro model
@@ -320,7 +320,7 @@ def tiny_fit(K=3, n=2, D=20, n_demos=3, seed=0):
     demos = sample_set(true, n_demos, 30, 10, g)
     model = HSMM(K, n, D)
     prior = weak_prior(model, demos)
-    model.fit(demos, n_restarts=2, prior=prior, verbose=False)
+    model.fit(demos, n_restarts=2, prior=prior, verbose=False, generator=torch.Generator().manual_seed(0))
     return true, demos, model, prior
 
 
@@ -374,7 +374,7 @@ def test_distribution_equals_an_expanded_state_discrete_hmm():
     loc = torch.cat([torch.zeros(1, 1, dtype=F64), model.means.repeat_interleave(D, 0)])
     scale = torch.cat([torch.ones(1, 1, 1, dtype=F64), model.scale_tril.repeat_interleave(D, 0)])
     hmm = pdist.DiscreteHMM(init, A, pdist.MultivariateNormal(loc, scale_tril=scale))
-    x = model.sample(T, generator=g)[1]
+    x = model.sample(T, generator=g).x
     torch.testing.assert_close(HSMMDistribution(model).log_prob(x), hmm.log_prob(x), atol=1e-10, rtol=0)
 
 
@@ -444,7 +444,7 @@ def test_nuts_matches_an_exact_grid_posterior():
     true.scale_tril.copy_(torch.full((2, 1, 1), 0.6, dtype=F64))
     true.dur_mean.copy_(torch.tensor([4.0, 6.0], dtype=F64))
     true.dur_std.copy_(torch.tensor([1.0, 1.5], dtype=F64))
-    demos = [true.sample(20, generator=g)[1] for _ in range(2)]
+    demos = [true.sample(20, generator=g).x for _ in range(2)]
     model = HSMM(K, 1, D)
     model.load_state_dict(true.state_dict())
     prior = weak_prior(model, demos)
@@ -470,3 +470,41 @@ def test_nuts_matches_an_exact_grid_posterior():
     ess = pyro.ops.stats.effective_sample_size(mu.unsqueeze(0))
     mcse = mu.std(0) / ess.sqrt()
     assert ((mu.mean(0) - exact).abs() < 3 * mcse).all(), (mu.mean(0), exact, mcse)
+
+
+def test_bayes_imports_no_model_class():
+    # the one arrow back up is gone: bayes depends on Params and sampling.sample, never on hsmm
+    import ast
+    import inspect
+
+    import torchhsmm.bayes.prior as prior_module
+    import torchhsmm.bayes.pyro_model as pyro_module
+
+    for module in (prior_module, pyro_module):
+        tree = ast.parse(inspect.getsource(module))
+        imported = [node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)]
+        assert not [m for m in imported if m and m.split(".")[-1] in ("hsmm", "sensorimotor", "skill")], module
+
+
+def test_sampling_function_is_what_the_model_and_the_distribution_draw():
+    from torchhsmm.sampling import sample
+
+    model = HSMM(3, 2, 15)
+    model.dur_mean.copy_(torch.tensor([3.0, 5.0, 7.0], dtype=F64))
+    model.means.copy_(torch.tensor([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]], dtype=F64))
+    model.has_end.fill_(True)
+    model.log_end.copy_(torch.tensor([0.2, 0.5, 1.0], dtype=F64).log())
+    x, z = model.sample(50, generator=torch.Generator().manual_seed(1), n=3)
+    x2, z2 = sample(model.params(), 15, 50, generator=torch.Generator().manual_seed(1), n=3)
+    assert torch.equal(z, z2) and torch.equal(x, x2) and z.shape == (3, 50) and x.shape == (3, 50, 2)
+    # state 2 has p_end = 1: once entered, it absorbs until T
+    for row in z:
+        entered = (row == 2).nonzero()
+        if entered.numel():
+            assert bool((row[int(entered[0]):] == 2).all())
+    torch.manual_seed(4)
+    draws = HSMMDistribution(model, duration=20).sample((2,))
+    torch.manual_seed(4)
+    assert torch.equal(draws, sample(model.params(), 15, 20, n=2).x)
+    with pytest.raises(ValueError, match="T must be a positive int; got 0"):
+        sample(model.params(), 15, 0)

@@ -143,12 +143,12 @@ def test_bad_end_input_names_the_argument():
     with pytest.raises(TypeError, match=r"log_end must be None or a floating-point"):
         filter_messages(log_init, log_trans, log_dur, log_emit, log_end=[0.0, 0.0, 0.0])
     with pytest.raises(TypeError, match=r"end must be a bool"):
-        HSMM(2, 1, 5).fit([torch.zeros(6, 1)], end="yes")
+        HSMM(2, 1, 5).fit([torch.zeros(6, 1)], end="yes", generator=torch.Generator().manual_seed(0))
 
 
 def test_m_step_of_the_end_is_the_count_ratio():
     model = _chain_model()
-    demos = [model.sample(50, generator=torch.Generator().manual_seed(i))[1] for i in range(3)]
+    demos = [model.sample(50, generator=torch.Generator().manual_seed(i)).x for i in range(3)]
     packed = pack_demos(demos)
     labels = torch.cat([torch.arange(len(d)) * 4 // len(d) for d in demos])  # time bins
     start = params_from_labels(packed, labels[None], 4, torch.full((2,), 0.1, dtype=F64), None, 1.0, end=True)
@@ -265,7 +265,7 @@ def _chain_model(K=4, D=40):
 def chain_demos(n=6):
     g = torch.Generator().manual_seed(0)
     true = _chain_model()
-    return [true.sample(75 + 4 * i, generator=g)[1] for i in range(n)]
+    return [true.sample(75 + 4 * i, generator=g).x for i in range(n)]
 
 
 def heldout_chain_keeps_end(end: bool, n=6):
@@ -296,10 +296,10 @@ def test_sampling_stays_in_the_end_state():
                                         [float("-inf"), float("-inf"), 0.0, float("-inf")],
                                         [float("-inf"), float("-inf"), float("-inf"), 0.0],
                                         [0.0, float("-inf"), float("-inf"), float("-inf")]], dtype=F64))
-    looping, _ = model.sample(200, generator=torch.Generator().manual_seed(0))
+    _, looping = model.sample(200, generator=torch.Generator().manual_seed(0))
     assert (looping[100:] == 0).any()  # without an end the chain loops back to 0
     model.set_params(model.params()._replace(log_end=torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64).log()))
-    z, _ = model.sample(200, generator=torch.Generator().manual_seed(0))
+    _, z = model.sample(200, generator=torch.Generator().manual_seed(0))
     first = int((z == 3).nonzero()[0])
     assert (z[first:] == 3).all() and first < 80
 
@@ -320,10 +320,10 @@ def test_loop_model_still_loops():
     true.log_trans.copy_(torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], dtype=F64).log())
     true.log_init.copy_(torch.tensor([1.0, 0.0, 0.0], dtype=F64).log())
     g = torch.Generator().manual_seed(1)
-    demos = [true.sample(95 + 7 * i, generator=g)[1] for i in range(4)]
+    demos = [true.sample(95 + 7 * i, generator=g).x for i in range(4)]
     for end in (True, False):
         model = HSMM(K, 2, 30)
-        model.fit(demos, n_restarts=3, reg=0.05, verbose=False, end=end)
+        model.fit(demos, n_restarts=3, reg=0.05, verbose=False, end=end, generator=torch.Generator().manual_seed(0))
         assert bool(model.has_end) == end
         if end:
             assert float(model.log_end.exp().max()) < 0.3  # demos leave every state many times
@@ -365,7 +365,7 @@ def test_float32_end_event_agrees_with_float64():
 def test_fitted_end_survives_state_dict_and_end_false_opts_out():
     demos = chain_demos(3)
     model = HSMM(4, 2, 100)
-    model.fit(demos, n_restarts=2, reg=0.05, verbose=False)
+    model.fit(demos, n_restarts=2, reg=0.05, verbose=False, generator=torch.Generator().manual_seed(0))
     assert bool(model.has_end) and "has_end" in model.state_dict() and "log_end" in model.state_dict()
     other = HSMM(4, 2, 100)
     assert not bool(other.has_end) and other.end_log_prob is None
@@ -378,7 +378,7 @@ def test_fitted_end_survives_state_dict_and_end_false_opts_out():
     plain.set_params(model.params()._replace(log_end=None))
     assert not torch.equal(plain.log_prob(x), model.log_prob(x))
     off = HSMM(4, 2, 100)
-    off.fit(demos, n_restarts=2, reg=0.05, verbose=False, end=False)
+    off.fit(demos, n_restarts=2, reg=0.05, verbose=False, end=False, generator=torch.Generator().manual_seed(0))
     assert not bool(off.has_end) and off.params().log_end is None
     # the fold of log(1 − p_end) into the transitions keeps a -inf diagonal and -inf rows for p_end = 1
     folded = fold_end(model.log_trans, torch.tensor([0.0, -1.0, -2.0, -3.0], dtype=F64))

@@ -34,7 +34,7 @@ def left_to_right_model(K=3, n=2, D=60, seed=0):
 
 def sample_demos(model, n=6, T=120, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return [model.sample(T + 7 * i, generator=g)[1] for i in range(n)]
+    return [model.sample(T + 7 * i, generator=g).x for i in range(n)]
 
 
 def match_states(true_means, means):
@@ -158,8 +158,8 @@ def test_inference_does_not_write_the_model():
 
 def test_sample_is_reproducible():
     model = left_to_right_model()
-    z1, x1 = model.sample(50, generator=torch.Generator().manual_seed(5))
-    z2, x2 = model.sample(50, generator=torch.Generator().manual_seed(5))
+    x1, z1 = model.sample(50, generator=torch.Generator().manual_seed(5))
+    x2, z2 = model.sample(50, generator=torch.Generator().manual_seed(5))
     assert torch.equal(z1, z2) and torch.equal(x1, x2)
     assert z1.shape == (50,) and x1.shape == (50, 2)
     assert z1[0] == 0  # the known model starts in state 0
@@ -167,7 +167,7 @@ def test_sample_is_reproducible():
 
 def test_viterbi_recovers_sampled_segmentation():
     model = left_to_right_model()
-    z, x = model.sample(150, generator=torch.Generator().manual_seed(6))
+    x, z = model.sample(150, generator=torch.Generator().manual_seed(6))
     path = model.viterbi(x).path
     assert (path == z).double().mean() > 0.95
 
@@ -247,31 +247,31 @@ def test_fit_errors():
     model = HSMM(2, 3, 10, groups={"pos": [0, 1], "sensory": [2]})
     ok = torch.zeros(20, 3, dtype=F64)
     with pytest.raises(ValueError, match=r"demos is empty"):
-        model.fit([])
+        model.fit([], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"demos\[1\] has 4 columns; the model was built for 3"):
-        model.fit([ok, torch.zeros(5, 4, dtype=F64)])
+        model.fit([ok, torch.zeros(5, 4, dtype=F64)], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"demos\[0\] is empty"):
-        model.fit([torch.zeros(0, 3, dtype=F64)])
+        model.fit([torch.zeros(0, 3, dtype=F64)], generator=torch.Generator().manual_seed(0))
     bad = ok.clone()
     bad[3, 1] = float("nan")
     with pytest.raises(ValueError, match=r"demos\[1\] contains NaN or inf"):
-        model.fit([ok, bad])
+        model.fit([ok, bad], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"demos\[0\] has shape \(20,\); expected \(T_n, 3\)"):
-        model.fit([torch.zeros(20, dtype=F64)])
+        model.fit([torch.zeros(20, dtype=F64)], generator=torch.Generator().manual_seed(0))
     with pytest.raises(TypeError, match=r"demos\[0\] must be a torch.Tensor; got list"):
-        model.fit([[0.0, 1.0, 2.0]])
+        model.fit([[0.0, 1.0, 2.0]], generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"init must be one of"):
-        model.fit([ok], init="magic")
+        model.fit([ok], init="magic", generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"reg must be a finite standard deviation >= 0; got -0.1"):
-        model.fit([ok], reg=-0.1)
+        model.fit([ok], reg=-0.1, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"reg\['sensory'\] must be a finite standard deviation >= 0"):
-        model.fit([ok], reg={"pos": 0.1, "sensory": -1.0})
+        model.fit([ok], reg={"pos": 0.1, "sensory": -1.0}, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"unknown group 'vel'"):
-        model.fit([ok], reg={"vel": 0.1})
+        model.fit([ok], reg={"vel": 0.1}, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"n_restarts must be an int >= 1; got 0"):
-        model.fit([ok], n_restarts=0)
+        model.fit([ok], n_restarts=0, generator=torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match=r"procedure must be one of"):
-        model.fit([ok], procedure="em")
+        model.fit([ok], procedure="em", generator=torch.Generator().manual_seed(0))
 
 
 def test_inference_errors():
@@ -284,3 +284,38 @@ def test_inference_errors():
         model.posterior(torch.zeros(2, 10, 2, dtype=F64), lengths=torch.tensor([3]))
     with pytest.raises(ValueError, match=r"T must be a positive int"):
         model.sample(0)
+
+
+def test_sample_is_observations_first_as_named_fields():
+    model = left_to_right_model()
+    draw = model.sample(30, generator=torch.Generator().manual_seed(2))
+    assert draw._fields == ("x", "states")
+    assert draw.x.shape == (30, model.n_dims) and draw.states.shape == (30,) and draw.states.dtype == torch.int64
+    batch = model.sample(30, generator=torch.Generator().manual_seed(2), n=2)
+    # the first sequence's states come first from the generator (the noise is drawn after all states)
+    assert batch.x.shape == (2, 30, model.n_dims) and torch.equal(batch.states[0], draw.states)
+
+
+def test_fit_config_overrides_and_a_fresh_recorded_seed():
+    from torchhsmm import EMConfig
+
+    model = left_to_right_model()
+    demos = sample_demos(model, 3, 60, seed=3)
+    a = HSMM(3, 2, 60)
+    res = a.fit(demos, n_restarts=2, max_iter=4, init="bins")
+    assert isinstance(res.seed, int) and 0 <= res.seed < 2 ** 63 and f"seed={res.seed}" in repr(res)
+    # the recorded seed repeats the fit; a config with the same settings is the same fit
+    b = HSMM(3, 2, 60)
+    again = b.fit(demos, EMConfig(n_restarts=2, max_iter=4, init="bins"), generator=torch.Generator().manual_seed(res.seed))
+    assert again.seed is None and torch.equal(a.means, b.means) and torch.equal(a.dur_mean, b.dur_mean)
+    # overrides replace config fields
+    c = HSMM(3, 2, 60)
+    c.fit(demos, EMConfig(n_restarts=2, max_iter=1, init="random"), max_iter=4, init="bins",
+          generator=torch.Generator().manual_seed(res.seed))
+    assert torch.equal(c.means, b.means)
+    # two fits without a generator draw two seeds (2⁻⁶³ chance of a tie)
+    assert HSMM(3, 2, 60).fit(demos, n_restarts=1, max_iter=1).seed != res.seed
+    with pytest.raises(TypeError, match=r"fit got unknown setting\(s\) \['n_restart'\]; expected EMConfig fields"):
+        a.fit(demos, n_restart=2)
+    with pytest.raises(TypeError, match="config must be a torchhsmm.em.EMConfig or None; got dict"):
+        a.fit(demos, {"n_restarts": 2})

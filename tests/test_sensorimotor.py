@@ -43,10 +43,10 @@ def test_one_identity_frame_is_the_plain_model():
     ref = plain.fit(raw, reg={"motor": 0.01, "sensory": 0.02}, generator=torch.Generator().manual_seed(0), **settings)
     torch.testing.assert_close(fit.log_likelihood, ref.log_likelihood, rtol=1e-12, atol=1e-9)
     for name in ("log_init", "log_trans", "dur_mean", "dur_std", "means", "scale_tril"):
-        torch.testing.assert_close(getattr(model.hsmm, name), getattr(plain, name), rtol=1e-9, atol=1e-10)
+        torch.testing.assert_close(getattr(model, name), getattr(plain, name), rtol=1e-9, atol=1e-10)
     for y, r in zip(ys, raw):
-        torch.testing.assert_close(model.hsmm.log_prob(y), plain.log_prob(r), rtol=1e-12, atol=1e-9)
-    assert model.hsmm.dur_mean.min() > 1.0  # a real fit: segments of several steps
+        torch.testing.assert_close(model.log_prob(y), plain.log_prob(r), rtol=1e-12, atol=1e-9)
+    assert model.dur_mean.min() > 1.0  # a real fit: segments of several steps
 
 
 def test_observations_are_the_data_seen_from_every_frame(gen):
@@ -75,7 +75,7 @@ def test_observations_are_the_data_seen_from_every_frame(gen):
 def test_motor_only_model_and_groups():
     model = SensorimotorHSMM(3, 2, 3, 0, 20)
     assert model.sensory_dims == [] and model.motor_dims == list(range(6))
-    assert set(model.hsmm.groups) == {"frame1", "frame2"}
+    assert set(model.groups) == {"frame1", "frame2"}
     assert model.regularisation(0.01, 0.5) == {"frame1": 0.01, "frame2": 0.01}
     x = torch.zeros(5, 3, dtype=F64)
     y = model.observations(x, None, torch.eye(3, dtype=F64).expand(2, 3, 3), torch.ones(2, 3, dtype=F64))
@@ -87,20 +87,20 @@ def test_motor_only_model_and_groups():
 
 def test_frame_gaussians_are_the_blocks_of_the_emissions(gen):
     model = SensorimotorHSMM(2, 2, 2, 1, 10)
-    L = torch.randn(2, 5, 5, generator=gen, dtype=F64).tril() * model.hsmm.block_mask()
+    L = torch.randn(2, 5, 5, generator=gen, dtype=F64).tril() * model.block_mask()
     L.diagonal(dim1=-2, dim2=-1).copy_(1.0 + torch.rand(2, 5, generator=gen, dtype=F64))
-    model.hsmm.scale_tril.copy_(L)
-    model.hsmm.means.copy_(torch.randn(2, 5, generator=gen, dtype=F64))
+    model.scale_tril.copy_(L)
+    model.means.copy_(torch.randn(2, 5, generator=gen, dtype=F64))
     means, covs = model.frame_gaussians()
     assert means.shape == (2, 2, 2) and covs.shape == (2, 2, 2, 2)
     full = L @ L.mT
     for j in range(2):
-        torch.testing.assert_close(means[:, j], model.hsmm.means[:, 2 * j:2 * j + 2], rtol=0, atol=0)
+        torch.testing.assert_close(means[:, j], model.means[:, 2 * j:2 * j + 2], rtol=0, atol=0)
         torch.testing.assert_close(covs[:, j], full[:, 2 * j:2 * j + 2, 2 * j:2 * j + 2], rtol=0, atol=1e-15)
     # eq. 13: the sensory log-density alone
     s = torch.randn(4, 1, generator=gen, dtype=F64)
     var = full[:, 4, 4]
-    ref = -0.5 * ((s - model.hsmm.means[:, 4]) ** 2 / var + var.log() + math.log(2 * math.pi))
+    ref = -0.5 * ((s - model.means[:, 4]) ** 2 / var + var.log() + math.log(2 * math.pi))
     torch.testing.assert_close(model.sensory_log_emissions(s), ref, rtol=0, atol=1e-13)
 
 
@@ -139,3 +139,46 @@ def test_bad_input_errors_name_the_argument():
         args.update(kwargs)
         with pytest.raises(ValueError, match=pattern):
             SensorimotorHSMM(**args)
+
+
+@pytest.mark.parametrize("velocity", [False, True])
+def test_motor_observations_is_the_projection_of_observations(gen, velocity):
+    # the one copy of eq. 1's projection: observations (checked) and the policy's tick call it
+    model = SensorimotorHSMM(3, 2, 2, 1, 20, velocity=velocity)
+    T = 5
+    x = torch.randn(T, 2, generator=gen, dtype=F64)
+    v = torch.randn(T, 2, generator=gen, dtype=F64)
+    s = torch.randn(T, 1, generator=gen, dtype=F64)
+    A = torch.stack([rotation(0.7) * 0.9, torch.tensor([[1.0, 0.4], [0.0, 0.8]], dtype=F64)])
+    b = torch.randn(2, 2, generator=gen, dtype=F64)
+    y = model.observations(x, s, A, b, v=v if velocity else None)
+    xi = model.motor_observations(x, A, b, v if velocity else None)
+    assert torch.equal(y[:, :-1], xi)
+    for j in range(2):  # frame j's block: A_j⁻¹ (x − b_j), then A_j⁻¹ v (rotated, not translated)
+        D = model.frame_dim
+        torch.testing.assert_close(xi[:, D * j:D * j + 2], torch.linalg.solve(A[j], (x - b[j]).T).T, rtol=0, atol=1e-14)
+        if velocity:
+            torch.testing.assert_close(xi[:, D * j + 2:D * j + 4], torch.linalg.solve(A[j], v.T).T, rtol=0, atol=1e-14)
+    # one tick, as the policy calls it: (1, d) data, (P, d, d) frames
+    one = model.motor_observations(x[2:3], A, b, v[2:3] if velocity else None)[0]
+    assert torch.equal(one, xi[2])
+
+
+def test_the_model_is_an_hsmm_with_its_buffers():
+    model = SensorimotorHSMM(3, 2, 2, 1, 20)
+    plain = HSMM(3, 5, 20, groups=model.groups, covariance="block")
+    assert isinstance(model, HSMM) and not hasattr(model, "hsmm")
+    assert list(model.state_dict()) == list(plain.state_dict())  # no "hsmm." prefix: the same buffers
+    assert model.n_dims == 5 and model.max_duration == 20 and model.covariance == "block"
+
+
+def test_readable_reprs_of_the_model_and_the_fit():
+    model = SensorimotorHSMM(3, 2, 2, 0, 300)
+    demos = synthetic_dressing(2, 1, generator=torch.Generator().manual_seed(3)).demos
+    assert repr(model) == "SensorimotorHSMM(K=3, frames=2, d=2, sensory=0, velocity=False, Dmax=300, end=False)"
+    assert repr(HSMM(2, 3, 9)) == "HSMM(K=2, n_dims=3, Dmax=9, covariance='full', end=False)"
+    res = model.fit(demos, n_restarts=2, max_iter=3, init="bins", generator=torch.Generator().manual_seed(0))
+    text = repr(res)
+    assert text.startswith(f"FitResult(restarts=2, best={res.best}, log_likelihood=") and "K=3, n_dims=4" in text
+    assert len(text) < 300 and "tensor" not in text  # a summary, not the tensors
+    assert repr(model).endswith("end=True)")  # fit learns an end event by default

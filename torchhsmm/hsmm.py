@@ -7,15 +7,16 @@ model.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Dict, List, Mapping, Optional, Sequence, Union
+from typing import Dict, List, Mapping, Optional, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from . import messages
+from . import messages, sampling
 from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
-from .em import Anneal, EmissionWeights, FitResult, Params, emission_weight_schedule, pack_demos, params_from_labels, run_em
+from .em import Anneal, EMConfig, EmissionWeights, FitResult, Params, fresh_seed, emission_weight_schedule, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob, marginal, masked_emission_log_prob
 from .init import INIT_METHODS, initial_labels
 from .kernels import _warn_at_caller
@@ -111,6 +112,11 @@ class HSMM(nn.Module):
         self.register_buffer("scale_tril", torch.eye(n, dtype=dtype).expand(K, n, n).clone())
         self.register_buffer("has_end", torch.tensor(False))
         self.register_buffer("log_end", torch.full((K,), float("-inf"), dtype=dtype))
+
+    def extra_repr(self) -> str:
+        """What ``print(model)`` shows: the structure and whether it has an end event."""
+        return (f"K={self.n_states}, n_dims={self.n_dims}, Dmax={self.max_duration}, covariance={self.covariance!r}, "
+                f"end={bool(self.has_end)}")
 
     # ------------------------------------------------------------------ configuration
 
@@ -286,38 +292,17 @@ class HSMM(nn.Module):
     def sample(self, T: int, generator: Optional[torch.Generator] = None, n: Optional[int] = None):
         """Draw ``T`` steps from the generative process (states and observations).
 
-        Returns (states (T,), x (T, n)), or with ``n`` given a batch (n, T) and (n, T, n_dims).
+        Returns :class:`~torchhsmm.sampling.Sample` ``(x, states)`` (observations first, as
+        hmmlearn): x (T, n_dims) and states (T,), or with ``n`` given a batch (n, T, n_dims), (n, T).
         A state whose transition row is all zero (the last state of a left-to-right model) keeps
         the process until T. With an end event, a segment of ``k`` ends the skill with probability
         ``p_end[k]``: the process then stays in ``k`` until T (the end state is absorbing).
+        The draws are :func:`torchhsmm.sampling.sample` of :meth:`params`.
         """
-        if isinstance(T, bool) or not isinstance(T, int) or T < 1:
-            raise ValueError(f"T must be a positive int; got {T!r}")
         if n is None:
-            z, x = self.sample(T, generator, n=1)
-            return z[0], x[0]
-        dtype = self.means.dtype
-        dur_p = self.log_duration().exp()
-        trans_p = self.log_trans.exp()
-        end_p = self.log_end.exp() if bool(self.has_end) else None
-        states = torch.empty(n, T, dtype=torch.long)
-        for i in range(n):
-            t = 0
-            k = int(torch.multinomial(self.log_init.exp(), 1, generator=generator))
-            while t < T:
-                d = int(torch.multinomial(dur_p[k], 1, generator=generator)) + 1
-                if trans_p[k].sum() == 0:
-                    d = T - t  # a state without outgoing transitions (end of a left-to-right model) absorbs
-                elif end_p is not None and t + d < T and float(end_p[k]) > 0 and (
-                        float(end_p[k]) >= 1 or float(torch.rand((), generator=generator, dtype=dtype)) < float(end_p[k])):
-                    d = T - t  # the skill ends after this segment: its state absorbs
-                states[i, t:t + d] = k
-                t += d
-                if t < T:
-                    k = int(torch.multinomial(trans_p[k], 1, generator=generator))
-        noise = torch.randn(n, T, self.n_dims, generator=generator, dtype=dtype)
-        x = self.means[states] + (self.scale_tril[states] @ noise.unsqueeze(-1)).squeeze(-1)
-        return states, x
+            x, z = self.sample(T, generator, n=1)
+            return sampling.Sample(x[0], z[0])
+        return sampling.sample(self.params(), self.max_duration, T, generator, n)
 
     # ------------------------------------------------------------------ learning
 
@@ -395,16 +380,21 @@ class HSMM(nn.Module):
         return EmissionWeights(schedule, dict(self.groups) if per_group else None,
                                [r for _, _, r in resolved for _ in range(n_restarts)])
 
-    def fit(self, demos: Sequence[Tensor], n_restarts: int = 20, init: str = "kmeans", reg: Union[float, Mapping, None] = None,
-            max_iter: int = 100, tol: float = 1e-4, generator: Optional[torch.Generator] = None,
-            procedure: str = "hsmm", min_duration_std: float = 1.0, censored: bool = True,
-            verbose: bool = True, prior=None, select: str = "likelihood", folds: Optional[int] = None,
-            missing: str = "error", end: bool = True, emission_weight=1.0) -> FitResult:
+    def fit(self, demos: Sequence[Tensor], config: Optional[EMConfig] = None, *,
+            generator: Optional[torch.Generator] = None, verbose: bool = False, **overrides) -> FitResult:
         """Learn the parameters from unsegmented demonstrations by EM; keeps the best restart.
+
+        ``config``: an :class:`~torchhsmm.em.EMConfig` (default ``EMConfig()``); ``overrides``:
+        any of its fields by name, e.g. ``fit(demos, n_restarts=5, reg=0.01)``.
 
         Args:
             demos: list of (T_n, n_dims) tensors (ragged; padded internally, never concatenated
                 for message passing).
+            generator: the random generator of the initialisation and re-seeding; None draws a
+                fresh seed (:func:`~torchhsmm.em.fresh_seed`), recorded in ``FitResult.seed``.
+            verbose: progress bar over EM iterations (off by default).
+
+        Fields of the config:
             n_restarts: initialisations run together as one batch.
             init: "kmeans", "bins" (left-to-right, equal time bins) or "random".
             reg: σ of the Tikhonov term Σ += σ² I (eq. 19), a standard deviation in data units:
@@ -416,7 +406,6 @@ class HSMM(nn.Module):
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
             min_duration_std: floor of the duration standard deviation, in steps.
             censored: the last segment of each demo is right-censored (cut by the recording).
-            verbose: progress bar over EM iterations.
             prior: a :class:`torchhsmm.bayes.HSMMPrior` in place of ``reg``: MAP-EM with conjugate
                 priors (the objective in ``history`` is log-likelihood + log-prior per point; no
                 state is re-seeded and ``min_duration_std`` is replaced by the duration prior).
@@ -458,6 +447,11 @@ class HSMM(nn.Module):
         A duration reaching beyond Dmax is warned about only when a recording is longer than Dmax
         (otherwise every segment the data can show fits in 1..Dmax).
         """
+        if config is not None and not isinstance(config, EMConfig):
+            raise TypeError(f"config must be a torchhsmm.em.EMConfig or None; got {type(config).__name__}")
+        cfg = (EMConfig() if config is None else config).updated(**overrides)
+        (n_restarts, init, reg, prior, max_iter, tol, procedure, min_duration_std, censored, select, folds, missing,
+         end, emission_weight) = (getattr(cfg, f.name) for f in dataclasses.fields(cfg))
         if missing != "error":
             raise ValueError(f"fit takes missing='error' only; got missing={missing!r}: training on data with gaps "
                              "would need EM for Gaussians with missing values (not implemented); "
@@ -492,8 +486,10 @@ class HSMM(nn.Module):
             reg_var = None
         else:
             reg_var = self._reg_variance(1e-3 if reg is None else reg)
-        if generator is None:
-            generator = torch.Generator().manual_seed(0)
+        seed = None
+        if generator is None:  # a fresh seed, recorded in the result so that the fit can be repeated
+            seed = fresh_seed()
+            generator = torch.Generator().manual_seed(seed)
         short = [i for i, d in enumerate(demos) if d.shape[0] < self.n_states]
         if short:  # e.g. (n_dims, T) demos read as n_dims steps, or single points given as demos
             _warn_at_caller(f"demos {short} have {[demos[i].shape[0] for i in short]} time step(s), fewer than "
@@ -531,4 +527,4 @@ class HSMM(nn.Module):
             self.censored_only_states = seen_cut.nonzero().flatten().tolist()
         warn_if_outside_support(self.dur_mean, self.dur_std, self.max_duration, censored=seen_cut,
                                 longest=int(packed.lengths.max()))
-        return result
+        return result._replace(seed=seed)

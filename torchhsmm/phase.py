@@ -19,7 +19,8 @@ from torch import Tensor
 
 from .gaussian import condition
 
-__all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "path_phase", "gmr", "static_targets", "phase_schedule"]
+__all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "path_phase", "gmr", "static_targets", "phase_schedule",
+           "phase_schedule_numpy"]
 
 
 class PhaseModel(NamedTuple):
@@ -83,13 +84,13 @@ def fit_phase(model, ys: Sequence[Tensor], reg: float = 0.01, reg_phase: float =
     if not ys:
         raise ValueError("ys is empty; expected the observation sequences of the demonstrations")
     K, P, d = model.n_states, model.n_frames, getattr(model, "frame_dim", model.motor_dim)
-    dtype = model.hsmm.means.dtype
+    dtype = model.means.dtype
     motor, states = [], []
-    paths = [model.hsmm.viterbi(y).path for y in ys]
+    paths = [model.viterbi(y).path for y in ys]
     # the motion part of each demo's last run: a final hold (the robot at rest until the
     # recording stops) says nothing about how long the state's motion lasts
     moving = [_motion_length(y[:, :model.motor_dim].to(dtype), path) for y, path in zip(ys, paths)]
-    durations = run_durations(paths, model.hsmm.dur_mean.detach().to(dtype), moving)
+    durations = run_durations(paths, model.dur_mean.detach().to(dtype), moving)
     phis = [path_phase(path, durations).to(dtype) for path in paths]
     for y, path in zip(ys, paths):
         motor.append(y[:, : P * d].to(dtype))
@@ -228,7 +229,7 @@ def phase_schedule(states: Tensor, expected: Tensor, elapsed: Optional[int] = No
                          f"durations); got values in {int(states.min())}..{int(states.max())}")
     if elapsed is not None and (isinstance(elapsed, bool) or not isinstance(elapsed, numbers.Integral) or elapsed < 0):
         raise ValueError(f"elapsed must be None or an int >= 0; got {elapsed!r}")
-    return torch.from_numpy(_schedule(states.cpu().numpy(), expected.detach().cpu().numpy(),
+    return torch.from_numpy(phase_schedule_numpy(states.cpu().numpy(), expected.detach().cpu().numpy(),
                                       None if elapsed is None else int(elapsed)))
 
 
@@ -238,8 +239,9 @@ def _describe(value) -> str:
     return type(value).__name__
 
 
-def _schedule(states: np.ndarray, expected: np.ndarray, elapsed: Optional[int]) -> np.ndarray:
-    """:func:`phase_schedule` on numpy arrays (a dozen small array operations per replanning tick)."""
+def phase_schedule_numpy(states: np.ndarray, expected: np.ndarray, elapsed: Optional[int]) -> np.ndarray:
+    """:func:`phase_schedule` on numpy arrays, unchecked (a dozen small array operations per
+    replanning tick; the policy calls it). states (H,) int, expected (K,) float → φ (H,) of expected's dtype."""
     H = states.shape[0]
     change = np.empty(H, dtype=bool)
     change[0] = True

@@ -41,6 +41,7 @@ from .. import messages
 from ..duration import gaussian_log_durations
 from ..em import Params
 from ..gaussian import mvn_log_prob
+from ..sampling import sample
 from .prior import HSMMPrior
 
 __all__ = ["HSMMDistribution", "BayesianHSMM", "relabel", "LATENT", "as_models", "posterior_state_marginals",
@@ -73,9 +74,8 @@ class HSMMDistribution(TorchDistribution):
             self.params = model_or_params
             self.max_duration = int(max_duration)
         elif hasattr(model_or_params, "params") and hasattr(model_or_params, "max_duration"):
-            hsmm = getattr(model_or_params, "hsmm", model_or_params)
-            self.params = hsmm.params()
-            self.max_duration = hsmm.max_duration if max_duration is None else int(max_duration)
+            self.params = model_or_params.params()
+            self.max_duration = model_or_params.max_duration if max_duration is None else int(max_duration)
         else:
             raise TypeError(f"HSMMDistribution takes an HSMM or Params; got {type(model_or_params).__name__}")
         p = self.params
@@ -116,8 +116,6 @@ class HSMMDistribution(TorchDistribution):
 
     @torch.no_grad()
     def sample(self, sample_shape=torch.Size()) -> Tensor:
-        from ..hsmm import HSMM
-
         if self.duration is None:
             raise ValueError("sample needs duration (the number of steps T); build with duration=T")
         shape = torch.Size(sample_shape) + self.batch_shape
@@ -126,10 +124,8 @@ class HSMMDistribution(TorchDistribution):
         n_batch = flat.log_init.shape[0]
         n_draw = int(torch.Size(sample_shape).numel())
         out = torch.empty(n_draw, n_batch, self.duration, self.n_dims, dtype=p.means.dtype)
-        m = HSMM(self.n_states, self.n_dims, self.max_duration, dtype=p.means.dtype)
         for b in range(n_batch):
-            m.set_params(flat.index(b))
-            out[:, b] = m.sample(self.duration, n=n_draw)[1]
+            out[:, b] = sample(flat.index(b), self.max_duration, self.duration, n=n_draw).x
         return out.reshape(*shape, self.duration, self.n_dims)
 
     def expand(self, batch_shape, _instance=None):
@@ -167,7 +163,7 @@ class BayesianHSMM:
     """
 
     def __init__(self, model, prior: HSMMPrior, latent: Iterable[str] = LATENT, censored: bool = True):
-        self.hsmm = getattr(model, "hsmm", model)
+        self.hsmm = model
         if not isinstance(prior, HSMMPrior):
             raise TypeError(f"prior must be an HSMMPrior; got {type(prior).__name__}")
         prior.check(self.hsmm)
@@ -392,7 +388,7 @@ def as_models(model, samples: Params) -> list:
     out = []
     for s in range(samples.means.shape[0]):
         m = copy.deepcopy(model)
-        getattr(m, "hsmm", m).set_params(samples.index(s))
+        m.set_params(samples.index(s))
         out.append(m)
     return out
 
