@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from torchhsmm import kernels
 from torchhsmm.lqt import (
     LQTGains,
     LQTSolver,
@@ -77,7 +78,7 @@ def tracking_problem(gen, T=23, d=2, dt=0.1, position_only=True, batch=()):
 
 @pytest.mark.parametrize("position_only", [True, False])
 @pytest.mark.parametrize("block_size", [1, 2, 5, 23, None])
-def test_riccati_rollout_equals_batch_least_squares(gen, position_only, block_size):
+def test_riccati_rollout_equals_batch_least_squares(gen, position_only, block_size, kernel_backend):
     A, B, x0, targets, Q, R = tracking_problem(gen, T=23, position_only=position_only)
     gains = lqt_riccati(A, B, targets, Q, R, block_size=block_size)
     assert gains.K.shape == (23, 2, 4) and gains.k.shape == (23, 2)
@@ -88,7 +89,7 @@ def test_riccati_rollout_equals_batch_least_squares(gen, position_only, block_si
     torch.testing.assert_close(lqt_cost(closed.x, closed.u, targets, Q, R), lqt_cost(oracle.x, oracle.u, targets, Q, R))
 
 
-def test_riccati_on_a_general_system_equals_batch(gen):
+def test_riccati_on_a_general_system_equals_batch(gen, kernel_backend):
     n, m, T = 4, 2, 17
     A = torch.randn(n, n, generator=gen, dtype=DTYPE) * 0.3 + torch.eye(n, dtype=DTYPE)
     B = torch.randn(n, m, generator=gen, dtype=DTYPE)
@@ -101,7 +102,7 @@ def test_riccati_on_a_general_system_equals_batch(gen):
         torch.testing.assert_close(closed.u, oracle.u, rtol=1e-9, atol=1e-9)
 
 
-def test_riccati_with_semidefinite_and_zero_weights_equals_batch(gen):
+def test_riccati_with_semidefinite_and_zero_weights_equals_batch(gen, kernel_backend):
     # via-point style weights: most steps unweighted, one step weighted in a single direction
     A, B, x0, targets, Q, R = tracking_problem(gen, T=15)
     Q = torch.zeros_like(Q)
@@ -112,14 +113,14 @@ def test_riccati_with_semidefinite_and_zero_weights_equals_batch(gen):
     torch.testing.assert_close(closed.u, oracle.u, rtol=1e-9, atol=1e-9)
 
 
-def test_single_step_horizon(gen):
+def test_single_step_horizon(gen, kernel_backend):
     A, B, x0, targets, Q, R = tracking_problem(gen, T=1)
     closed = lqt_rollout(A, B, lqt_riccati(A, B, targets, Q, R), x0)
     oracle = lqt_batch(A, B, x0, targets, Q, R)
     torch.testing.assert_close(closed.u, oracle.u, rtol=1e-10, atol=1e-10)
 
 
-def test_batched_plans_equal_a_loop_and_broadcast(gen):
+def test_batched_plans_equal_a_loop_and_broadcast(gen, kernel_backend):
     A, B, x0, targets, Q, R = tracking_problem(gen, T=12, batch=(3,))
     gains = lqt_riccati(A, B, targets, Q, R)
     for i in range(3):
@@ -135,7 +136,7 @@ def test_batched_plans_equal_a_loop_and_broadcast(gen):
     torch.testing.assert_close(closed.u, oracle.u, rtol=1e-9, atol=1e-9)
 
 
-def test_solver_reuse_equals_functional_form(gen):
+def test_solver_reuse_equals_functional_form(gen, kernel_backend):
     A, B, x0, targets, Q, R = tracking_problem(gen, T=20)
     solver = LQTSolver(A, B, R)
     first = solver.solve(targets, Q)
@@ -144,6 +145,80 @@ def test_solver_reuse_equals_functional_form(gen):
     torch.testing.assert_close(again.K, reference.K, rtol=1e-13, atol=1e-13)
     torch.testing.assert_close(again.k, reference.k, rtol=1e-13, atol=1e-13)
     torch.testing.assert_close(first.K, again.K, rtol=1e-13, atol=1e-13)  # K does not depend on the targets
+
+
+@pytest.mark.parametrize("kernel", ["torch", "cpp"])
+def test_long_horizon_gains_converge_to_the_scipy_dare(gen, kernel):
+    """Far from the end of a long horizon with constant weights, the gains are the infinite-horizon
+    LQR gain K = (R + BᵀPB)⁻¹ BᵀPA of SciPy's discrete algebraic Riccati equation (position-only Q:
+    the velocity block weighted 0, detectable through the position)."""
+    linalg = pytest.importorskip("scipy.linalg")
+    if kernel == "cpp" and kernels.get_backend() != "cpp":
+        pytest.skip("the compiled kernels could not be built on this machine")
+    A, B = double_integrator(2, 0.1, dtype=DTYPE)
+    Qp = random_spd(gen, 2, 2, scale=50.0)
+    R = random_spd(gen, 2, 2, scale=0.1)
+    T = 400
+    with kernels.use_backend(kernel):
+        gains = lqt_riccati(A, B, torch.zeros(T, 2, dtype=DTYPE), Qp.expand(T, 2, 2), R)
+    Q_full = torch.zeros(4, 4, dtype=DTYPE)
+    Q_full[:2, :2] = Qp
+    P = torch.from_numpy(linalg.solve_discrete_are(A.numpy(), B.numpy(), Q_full.numpy(), R.numpy()))
+    K_dare = torch.linalg.solve(R + B.mT @ P @ B, B.mT @ P @ A)
+    torch.testing.assert_close(gains.K[:50], K_dare.expand(50, 2, 4), rtol=1e-9, atol=1e-9 * float(K_dare.abs().max()))
+    torch.testing.assert_close(gains.k, torch.zeros(T, 2, dtype=DTYPE), rtol=0, atol=1e-9)  # zero targets
+
+
+def _compiled_or_skip():
+    if kernels.get_backend() != "cpp":
+        pytest.skip("the compiled kernels could not be built on this machine")
+
+
+@pytest.mark.parametrize("case", ["position", "full", "singular", "batch", "general"])
+def test_compiled_riccati_equals_the_torch_recursion(gen, case):
+    """kernels.riccati_sweep (the compiled one-step recursion) against LQTSolver's torch recursion,
+    one-step and blocked, to 1e-12 of the largest gain in float64 (same weights, shift and order)."""
+    _compiled_or_skip()
+    if case == "general":
+        n, m, T = 4, 2, 17
+        A = torch.randn(n, n, generator=gen, dtype=DTYPE) * 0.3 + torch.eye(n, dtype=DTYPE)
+        B = torch.randn(n, m, generator=gen, dtype=DTYPE)
+        targets, Q, R = torch.randn(T, n, generator=gen, dtype=DTYPE), random_spd(gen, T, n, n), 0.5
+    else:
+        A, B, _, targets, Q, R = tracking_problem(gen, T=37, d=3, position_only=case != "full",
+                                                  batch=(2, 3) if case == "batch" else ())
+        if case == "singular":  # steps weighted in one direction only and unweighted ones: the eigh factor
+            Q = Q.clone()
+            Q[5] = torch.diag(torch.tensor([100.0, 0.0, 0.0], dtype=DTYPE))
+            Q[10:20] = 0.0
+    with kernels.use_backend("cpp"):
+        compiled = LQTSolver(A, B, R).solve(targets, Q)
+    with kernels.use_backend("torch"):
+        for block_size in (1, None):
+            reference = LQTSolver(A, B, R, block_size=block_size).solve(targets, Q)
+            for got, want in ((compiled.K, reference.K), (compiled.k, reference.k)):
+                torch.testing.assert_close(got, want, rtol=0, atol=1e-12 * float(want.abs().max()))
+
+
+def test_compiled_riccati_float32_equals_the_torch_recursion(gen):
+    _compiled_or_skip()
+    A, B, _, targets, Q, R = tracking_problem(gen, T=30, d=3)
+    A, B, targets, Q, R = (x.float() for x in (A, B, targets, Q, R))
+    with kernels.use_backend("cpp"):
+        compiled = LQTSolver(A, B, R).solve(targets, Q)
+    with kernels.use_backend("torch"):
+        reference = LQTSolver(A, B, R, block_size=1).solve(targets, Q)
+    assert compiled.K.dtype == torch.float32
+    tol = 100 * torch.finfo(torch.float32).eps
+    for got, want in ((compiled.K, reference.K), (compiled.k, reference.k)):
+        torch.testing.assert_close(got, want, rtol=0, atol=tol * float(want.abs().max()))
+
+
+def test_lost_positive_definiteness_is_reported_on_both_backends(gen, kernel_backend):
+    A, B, _, targets, Q, R = tracking_problem(gen, T=8)
+    solver = LQTSolver(A, B, -R, validate=False)  # a negative control weight: no Hessian is positive definite
+    with pytest.raises(ValueError, match=r"lost positive definiteness"):
+        solver.solve(targets, Q)
 
 
 def _scalar_lqr_by_hand(a, b, r, q, x_hat):
@@ -165,7 +240,7 @@ def _scalar_lqr_by_hand(a, b, r, q, x_hat):
 
 
 @pytest.mark.parametrize("r", [0.05, 1.0, 20.0])
-def test_scalar_R_gains_match_a_hand_written_1d_riccati(r):
+def test_scalar_R_gains_match_a_hand_written_1d_riccati(r, kernel_backend):
     """Independent of lqt._control_weight: a 1-D LQR in plain floats, and the cost computed by hand."""
     a, b, T = 1.1, 0.4, 7
     q = [0.5, 2.0, 0.0, 1.0, 3.0, 0.7, 4.0]
@@ -210,7 +285,7 @@ def test_scalar_R_gains_match_a_hand_written_1d_riccati(r):
 # ------------------------------------------------------------------------------ weights and eq. 16
 
 
-def test_velocity_block_is_weighted_zero_not_omitted(gen):
+def test_velocity_block_is_weighted_zero_not_omitted(gen, kernel_backend):
     A, B, x0, targets, Q, R = tracking_problem(gen, T=18)
     position_only = lqt_riccati(A, B, targets, Q, R)
     Q_full = torch.zeros(18, 4, 4, dtype=DTYPE)
@@ -251,7 +326,7 @@ def test_static_target_is_reached_and_held():
     assert (run.x[0, :d] - goal).abs().max() > 0.5  # it did have to move
 
 
-def test_eq16_reference_reproduces_the_affine_law(gen):
+def test_eq16_reference_reproduces_the_affine_law(gen, kernel_backend):
     A, B, x0, targets, Q, R = tracking_problem(gen, T=10)
     gains = lqt_riccati(A, B, targets, Q, R)
     reference = tracking_reference(gains, targets)

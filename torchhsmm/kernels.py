@@ -67,6 +67,7 @@ __all__ = [
     "filter_step",
     "prediction_tables",
     "predict_steps",
+    "riccati_sweep",
     "counters",
 ]
 
@@ -365,6 +366,8 @@ def _declare(lib) -> None:
         getattr(lib, f"filter_step_{suffix}").restype = dbl
         getattr(lib, f"predict_{suffix}").argtypes = [ptr] * 4 + [i64, i64, i64, dbl, ptr]
         getattr(lib, f"predict_{suffix}").restype = None
+        getattr(lib, f"riccati_{suffix}").argtypes = [i64] * 5 + [ptr] * 6 + [dbl, ptr]
+        getattr(lib, f"riccati_{suffix}").restype = i32
 
 
 _SUFFIX = {torch.float64: "f64", torch.float32: "f32"}
@@ -753,3 +756,29 @@ def predict_steps(table: Tensor, trans: Tensor, dur: Tensor, log_factor: Tensor,
         table, mass, _ = emit_step(pred, log_factor)
         out.append(mass)
     return torch.stack(out)
+
+
+# ------------------------------------------------------------------------------------ LQT
+
+
+def riccati_sweep(targets: Tensor, Q: Tensor, Ft: Tensor, step_R: Tensor, step_shift: Tensor, m: int,
+                  q_factor: Optional[Tensor] = None) -> tuple[Tensor, int]:
+    """The compiled one-step Riccati recursion of :class:`torchhsmm.lqt.LQTSolver` (eq. 15-17).
+
+    Only the "cpp" path: the torch reference is ``LQTSolver._solve_flat`` (``block_size=1``
+    performs the same operations in the same order; any block size agrees to rounding), which
+    calls this when :func:`uses_cpp` accepts the tensors. Shapes: targets (Bt, T, n); Q (Bt, T, r, r),
+    r ∈ {n, n/2}; Ft (N, n1), step_R, step_shift (N, N) from ``LQTSolver._structure(1)``
+    (n1 = n + 1, N = m + n1); q_factor: None (Q is factored here) or lower Cholesky-like factors
+    (Bt, T, r, r) of Q. Returns gains K̃ (Bt, T, m, n1) with u = −K̃ [x; 1] and a status: 0, 1 when
+    some Q is not positive definite and q_factor is None (nothing computed: pass a factor), 2 when
+    the recursion lost positive definiteness (the gains then hold NaN).
+    """
+    Bt, T, n = targets.shape
+    r = Q.shape[-1]
+    gains = targets.new_empty(Bt, T, m, n + 1)
+    keep = [targets.contiguous(), Q.contiguous(), None if q_factor is None else q_factor.contiguous(),
+            Ft.contiguous(), step_R.contiguous(), step_shift.contiguous()]
+    status = _fn("riccati", targets.dtype)(Bt, T, n, m, r, *map(_ptr, keep), torch.finfo(targets.dtype).eps ** 0.25,
+                                           _ptr(gains))
+    return gains, status

@@ -48,6 +48,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from . import kernels
 from ._checks import check_batch_broadcast
 
 __all__ = [
@@ -322,6 +323,8 @@ class LQTSolver:
     def _solve_flat(self, targets: torch.Tensor, Q: torch.Tensor, validate: bool) -> torch.Tensor:
         """targets (Bt, T, n), Q (Bt, T, r, r), r ∈ {n, n/2} → gains K̃ (Bt, T, m, n+1) with u = −K̃ [x; 1]."""
         n, m, n1 = self.n, self.m, self.n + 1
+        if kernels.uses_cpp(targets, Q, self.A):
+            return self._solve_compiled(targets, Q, validate)
         N = m + n1
         Bt, T, r = targets.shape[0], targets.shape[1], Q.shape[-1]
         k = min(self.block_size or _default_block_size(T), T)
@@ -391,6 +394,19 @@ class LQTSolver:
         L = torch.stack(factors, 1).reshape(Bt, Tp, N, N)[:, pad:]
         # u minimises the [u; z] quadratic: K̃ = G_uu⁻¹ G_uz = L_uu⁻ᵀ L_zuᵀ.
         return _solve_upper(L[..., :m, :m].mT, L[..., m:, :m].mT)
+
+    def _solve_compiled(self, targets: torch.Tensor, Q: torch.Tensor, validate: bool) -> torch.Tensor:
+        """:meth:`_solve_flat` by the compiled one-step recursion (:func:`torchhsmm.kernels.riccati_sweep`:
+        the k = 1 recursion above, fused; the same weights, shift λ and factor fallback)."""
+        blk = self._structure(1)
+        gains, status = kernels.riccati_sweep(targets, Q, blk.Ft, blk.step_R, blk.step_shift, self.m)
+        if status == 1:  # a singular weight: the square root from eigh, for every step as above
+            eigenvalues, vectors = torch.linalg.eigh(Q)
+            factor_q = vectors * eigenvalues.clamp(min=0).sqrt().unsqueeze(-2)
+            gains, status = kernels.riccati_sweep(targets, Q, blk.Ft, blk.step_R, blk.step_shift, self.m, factor_q)
+        if validate and status != 0:
+            raise ValueError("the Riccati recursion lost positive definiteness; Q or R is too ill-conditioned")
+        return gains
 
 
 def _solve_upper(U: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:

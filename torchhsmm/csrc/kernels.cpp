@@ -8,6 +8,7 @@
 // Shapes (row-major): init (B,K); trans (B,K,K) from,to; dur (B,K,D); log_emit (B,T,K);
 // lengths (B,) int64 in 1..T. The bound `cap` on exponents is kernels.exp_bound(dtype).
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -356,6 +357,115 @@ void predict(const S* table, const S* trans, const S* dur, const S* log_factor, 
   }
 }
 
+
+// Finite-horizon LQT (lqt.LQTSolver, eq. 15-17): the one-step backward Riccati recursion in
+// Cholesky form, fused (the torch reference is LQTSolver._solve_flat with block_size=1, same
+// operations in the same order, so the two agree to rounding). Per plan b, with z = [x; 1] (n1 = n+1)
+// and N = m + n1:
+//   W_t = V_tᵀ V_t, V_t = Lᵀ [I_r 0 −x̂_t] for Q_t = L Lᵀ (the factor from qfactor, else computed
+//   here; returns 1 when some Q_t is not positive definite and qfactor is null);
+//   λ = eps4 · max_t,i Q_t[i,i] (1 · eps4 if that is 0); terminal factor chol(W_{T-1} + λI);
+//   step s = T-1 … 0: E = Fᵀ L_z, G = D_s + E Eᵀ with D_s = step_R + λ step_shift (+ W_{s-1} in the
+//   z block for s ≥ 1), L = chol(G), L_z = L[m:, m:]; gains K̃_s = L_uu⁻ᵀ L_zuᵀ (m, n1).
+// Shapes: targets (B,T,n); Q, qfactor (B,T,r,r); Ft (N,n1); step_R, step_shift (N,N); gains
+// (B,T,m,n1). Returns 2 when a step's Hessian was not positive definite (NaN gains follow), else 0.
+template <typename S>
+int riccati(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targets, const S* Q, const S* qfactor,
+            const S* Ft, const S* step_R, const S* step_shift, S eps4, S* gains) {
+  const int64_t n1 = n + 1, N = m + n1;
+  std::vector<S> Lq(r * r), V(r * n1), W(n1 * n1), Lz(n1 * n1), E(N * n1), G(N * N), C(N * N), rows(m * n1);
+  int status = 0;
+  // Cholesky in place of the lower triangle of an (k, k) matrix (upper triangle zeroed); false if not PD
+  auto cholesky = [](S* a, int64_t k) {
+    bool ok = true;
+    for (int64_t j = 0; j < k; ++j) {
+      S d = a[j * k + j];
+      for (int64_t p = 0; p < j; ++p) d -= a[j * k + p] * a[j * k + p];
+      if (!(d > 0)) ok = false;
+      S ljj = std::sqrt(d);
+      a[j * k + j] = ljj;
+      for (int64_t i = j + 1; i < k; ++i) {
+        S v = a[i * k + j];
+        for (int64_t p = 0; p < j; ++p) v -= a[i * k + p] * a[j * k + p];
+        a[i * k + j] = v / ljj;
+      }
+      for (int64_t i = 0; i < j; ++i) a[i * k + j] = 0;
+    }
+    return ok;
+  };
+  for (int64_t b = 0; b < B; ++b) {
+    const S* x = targets + b * T * n;
+    const S* q = Q + b * T * r * r;
+    S lam = 0;
+    for (int64_t t = 0; t < T; ++t)
+      for (int64_t i = 0; i < r; ++i) lam = std::max(lam, q[t * r * r + i * r + i]);
+    lam = (lam > 0 ? lam : S(1)) * eps4;
+    // weight of x_t on z: W = Vᵀ V (n1, n1)
+    auto weight = [&](int64_t t) -> bool {
+      if (qfactor) {
+        std::memcpy(Lq.data(), qfactor + (b * T + t) * r * r, sizeof(S) * r * r);
+      } else {
+        std::memcpy(Lq.data(), q + t * r * r, sizeof(S) * r * r);
+        if (!cholesky(Lq.data(), r)) return false;
+      }
+      for (int64_t i = 0; i < r; ++i) {  // row i of V: Lᵀ[i, :] = L[:, i]
+        S acc = 0;
+        for (int64_t j = 0; j < r; ++j) {
+          V[i * n1 + j] = Lq[j * r + i];
+          acc += Lq[j * r + i] * x[t * n + j];
+        }
+        for (int64_t j = r; j < n; ++j) V[i * n1 + j] = 0;
+        V[i * n1 + n] = -acc;
+      }
+      for (int64_t i = 0; i < n1; ++i)
+        for (int64_t j = 0; j < n1; ++j) {
+          S acc = 0;
+          for (int64_t p = 0; p < r; ++p) acc += V[p * n1 + i] * V[p * n1 + j];
+          W[i * n1 + j] = acc;
+        }
+      return true;
+    };
+    for (int64_t i = 0; i < N * N; ++i) C[i] = step_R[i] + lam * step_shift[i];
+    if (!weight(T - 1)) return 1;
+    for (int64_t i = 0; i < n1; ++i)
+      for (int64_t j = 0; j < n1; ++j) Lz[i * n1 + j] = W[i * n1 + j] + (i == j ? lam : S(0));
+    if (!cholesky(Lz.data(), n1)) status = 2;
+    for (int64_t s = T - 1; s >= 0; --s) {
+      std::memcpy(G.data(), C.data(), sizeof(S) * N * N);
+      if (s >= 1) {
+        if (!weight(s - 1)) return 1;
+        for (int64_t i = 0; i < n1; ++i)
+          for (int64_t j = 0; j < n1; ++j) G[(m + i) * N + m + j] = W[i * n1 + j] + G[(m + i) * N + m + j];
+      }
+      for (int64_t i = 0; i < N; ++i)  // E = Fᵀ L_z (L_z lower triangular)
+        for (int64_t j = 0; j < n1; ++j) {
+          S acc = 0;
+          for (int64_t p = j; p < n1; ++p) acc += Ft[i * n1 + p] * Lz[p * n1 + j];
+          E[i * n1 + j] = acc;
+        }
+      for (int64_t i = 0; i < N; ++i)  // G += E Eᵀ (lower triangle is all the factorisation reads)
+        for (int64_t j = 0; j <= i; ++j) {
+          S acc = 0;
+          for (int64_t p = 0; p < n1; ++p) acc += E[i * n1 + p] * E[j * n1 + p];
+          G[i * N + j] += acc;
+        }
+      if (!cholesky(G.data(), N)) status = 2;
+      // K̃ = U⁻¹ L_zuᵀ with U = L_uuᵀ upper: back substitution row by row (lqt._solve_upper)
+      S* out = gains + (b * T + s) * m * n1;
+      for (int64_t i = m - 1; i >= 0; --i) {
+        for (int64_t c = 0; c < n1; ++c) {
+          S acc = G[(m + c) * N + i];
+          for (int64_t j = i + 1; j < m; ++j) acc -= G[j * N + i] * out[j * n1 + c];
+          out[i * n1 + c] = acc / G[i * N + i];
+        }
+      }
+      for (int64_t i = 0; i < n1; ++i)
+        for (int64_t j = 0; j < n1; ++j) Lz[i * n1 + j] = G[(m + i) * N + m + j];
+    }
+  }
+  return status;
+}
+
 }  // namespace
 
 #define TORCHHSMM_EXPORT(S, SUFFIX)                                                                                     \
@@ -388,6 +498,12 @@ void predict(const S* table, const S* trans, const S* dur, const S* log_factor, 
                                    int64_t W, int64_t H, double cap, S* out) {                                         \
     FlushSubnormals guard;                                                                                             \
     predict<S>(table, trans, dur, log_factor, K, W, H, S(cap), out);                                                   \
+  }                                                                                                                    \
+  extern "C" int riccati_##SUFFIX(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targets,            \
+                                  const S* Q, const S* qfactor, const S* Ft, const S* step_R, const S* step_shift,    \
+                                  double eps4, S* gains) {                                                             \
+    FlushSubnormals guard;                                                                                             \
+    return riccati<S>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, S(eps4), gains);                     \
   }
 
 TORCHHSMM_EXPORT(double, f64)
