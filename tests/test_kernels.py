@@ -189,3 +189,29 @@ def test_compiled_online_step_and_prediction_equal_the_reference(dtype):
         for backend in ("torch", "cpp"):
             with kernels.use_backend(backend):
                 torch.testing.assert_close(kernels.predict_steps(cut_table, trans, cut_dur, log_emit[0], H), ref, **tol)
+
+
+@pytest.mark.parametrize("D, H", [(12, 30), (31, 30), (40, 30), (25, 1), (300, 100)])
+def test_compiled_prediction_window_equals_the_plain_steps(D, H):
+    """The compiled prediction carries only the residual times that can still end inside the horizon
+    and applies each emission while shifting: the same marginals as H plain steps of propagate and
+    emit_step, to rounding (1e-14 in float64), with the table longer than, equal to and shorter
+    than the horizon, and with unreachable states (a left-to-right chain: zero mass rows)."""
+    if kernels._library() is None:
+        pytest.skip("no compiled kernels on this machine")
+    K = 5
+    log_init, log_trans, log_dur, log_emit = random_params(K, D, 4, seed=3)
+    chain = torch.full((K, K), -math.inf, dtype=F64)
+    chain[torch.arange(K - 1), torch.arange(1, K)] = 0.0
+    chain[K - 1, K - 1] = 0.0
+    for trans in (log_trans.exp(), chain.exp()):
+        init, dur = log_init.exp(), log_dur.exp()
+        table = None
+        with kernels.use_backend("torch"):
+            for t in range(3):
+                table, _, _ = kernels.filter_step(table, init, trans, dur, log_emit[t])
+            ref = kernels.predict_steps(table, trans, dur, log_emit[3], H)
+        with kernels.use_backend("cpp"):
+            got = kernels.predict_steps(table, trans, dur, log_emit[3], H)
+        torch.testing.assert_close(got, ref, rtol=0, atol=1e-14)
+        torch.testing.assert_close(got.sum(-1), torch.ones(H, dtype=F64), rtol=0, atol=1e-14)

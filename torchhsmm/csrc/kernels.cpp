@@ -347,13 +347,55 @@ S filter_step(S* table, const S* init, const S* trans, const S* dur, const S* le
 
 // H predicted steps from one filtered (K, W) table with constant per-state log-factors (K),
 // by the exact recursion (kernels.predict_steps); dur (K, W) as prepared there. Writes out (H, K).
+// Two savings, the marginals unchanged (the same products; only sums are taken in another order):
+// the emission's per-state factor is applied while the next step shifts the table (one pass per
+// step instead of two), and a residual time that cannot end inside the horizon is not carried
+// column by column: after h steps only the columns c < H - h - 1 can still feed an exit, the rest
+// of each row is one lump that only scales (its entries: the tail sums of dur), so a step costs
+// about H - h columns instead of W.
 template <typename S>
 void predict(const S* table, const S* trans, const S* dur, const S* log_factor, int64_t K, int64_t W, int64_t H, S cap,
              S* out) {
-  std::vector<S> tab(table, table + K * W), pred(K * W), mass(K), entry(K), factor(K);
+  std::vector<S> cur(table, table + K * W), next(K * W), tail(K * (W + 1)), lump(K, S(0)), scale(K, S(1)), mass(K),
+      entry(K), factor(K);
+  for (int64_t k = 0; k < K; ++k) {  // tail[k, j] = Σ_{d ≥ j} dur[k, d]
+    tail[k * (W + 1) + W] = 0;
+    for (int64_t d = W - 1; d >= 0; --d) tail[k * (W + 1) + d] = tail[k * (W + 1) + d + 1] + dur[k * W + d];
+  }
+  int64_t w = W;  // columns of cur carried one by one; the rest of row k is lump[k]
   for (int64_t h = 0; h < H; ++h) {
-    propagate(tab.data(), trans, dur, K, W, pred.data(), entry.data(), mass.data());
-    emit(pred.data(), mass.data(), log_factor, cap, K, W, tab.data(), out + h * K, factor.data());
+    const int64_t w_next = std::max<int64_t>(0, std::min(W, H - h - 1));
+    for (int64_t j = 0; j < K; ++j) entry[j] = 0;
+    for (int64_t k = 0; k < K; ++k) {
+      S e = cur[k * W] * scale[k];
+      if (e != 0)
+        for (int64_t j = 0; j < K; ++j) entry[j] += e * trans[k * K + j];
+    }
+    for (int64_t k = 0; k < K; ++k) {
+      const S* a = cur.data() + k * W;
+      const S* p = dur + k * W;
+      S* o = next.data() + k * W;
+      const S f = scale[k], en = entry[k];
+      S m = 0;
+      const int64_t shifted = std::min(w_next, w - 1);  // columns d with a[d + 1] carried
+#pragma omp simd reduction(+ : m)
+      for (int64_t d = 0; d < shifted; ++d) {
+        o[d] = a[d + 1] * f + en * p[d];
+        m += o[d];
+      }
+      for (int64_t d = shifted; d < w_next; ++d) {  // beyond the table's last column: only entries
+        o[d] = en * p[d];
+        m += o[d];
+      }
+      S rest = 0;  // carried columns that join the lump
+      for (int64_t c = w_next + 1; c < w; ++c) rest += a[c];
+      lump[k] = (rest + lump[k]) * f + en * tail[k * (W + 1) + w_next];
+      mass[k] = m + lump[k];
+    }
+    scales(mass.data(), log_factor, cap, K, out + h * K, factor.data());
+    for (int64_t k = 0; k < K; ++k) scale[k] = factor[k];
+    std::swap(cur, next);
+    w = w_next;
   }
 }
 
