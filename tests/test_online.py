@@ -159,3 +159,25 @@ def test_blocked_prediction_follows_changing_factors_and_tables():
         for y_s in (x[t, 2:], x[max(t - 3, 0), 2:] + 0.5):
             le = f.log_emission(y_s, (2,))
             torch.testing.assert_close(f.predict(45, y=y_s), _oracle(m, x[:t + 1], le, 45), rtol=0, atol=1e-10)
+
+
+def test_default_reading_reuses_the_steps_emission_exactly():
+    """predict() with no reading holds the last one (eq. 13): with predict_dims == dims it takes the
+    step's own emission of it, bit for bit what predict(y=last reading) computes; after a reading
+    with a missing entry, the held values; after a step without reading, still the last one."""
+    m = random_model()
+    f = Filter(m)  # dims = predict_dims = all
+    _, x = m.sample(8, generator=torch.Generator().manual_seed(5))
+    for t in range(4):
+        f.step(x[t])
+        assert torch.equal(f.predict(15), f.predict(15, y=x[t].clone()))
+    f.step(None)  # no reading: the last one is still what eq. 13 holds
+    assert torch.equal(f.predict(15), f.predict(15, y=x[3].clone()))
+    dropped = x[4].clone()
+    dropped[1] = float("nan")
+    f.step(dropped)
+    held = torch.where(torch.isnan(dropped), x[3], dropped)
+    assert torch.equal(f.predict(15), f.predict(15, y=held))
+    f.reset()
+    with pytest.raises(ValueError, match="at least one observation"):
+        f.predict(15)

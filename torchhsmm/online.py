@@ -141,6 +141,9 @@ class Filter:
                 half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (K,)
                 self._emission[d] = (means, L, (len(d) * math.log(2 * math.pi), half_logdet))
             self._zeros = torch.zeros(self.n_states, dtype=self.dtype)
+            # where predict_dims sit in dims: predict's default reading is a slice of the last one
+            self._predict_index = (torch.tensor([self.dims.index(d) for d in self.predict_dims])
+                                   if set(self.predict_dims) <= set(self.dims) else None)
             self._zero_column = torch.zeros(self.n_states, 1, dtype=self.dtype)
         self.reset()
 
@@ -151,6 +154,9 @@ class Filter:
         self._mass: Optional[Tensor] = None
         # the last valid value of each of ``dims`` (NaN where never observed): what eq. 13 holds
         self.last_y: Optional[Tensor] = None
+        # the (K,) log-density of last_y over dims when it was observed whole: predict's eq. 13 factor
+        # for predict_dims == dims, computed once per step
+        self._last_emission: Optional[Tensor] = None
 
     def _check_y(self, y, dims, name="y", allow_nan=False) -> Tensor:
         if not isinstance(y, Tensor):
@@ -270,7 +276,9 @@ class Filter:
         if y is not None:
             if observed is None:
                 self.last_y = y
-            else:  # eq. 13 holds the last valid value of each dimension through a dropout
+                self._last_emission = le
+            else:
+                self._last_emission = None  # eq. 13 holds the last valid value of each dimension through a dropout
                 seen = torch.tensor(observed)
                 held = y.new_full(y.shape, math.nan) if self.last_y is None else self.last_y
                 self.last_y = torch.where(seen, y, held)
@@ -299,11 +307,13 @@ class Filter:
         else:
             if y is None and self.last_y is None:
                 raise ValueError("y is required: no observation has been seen yet")
+            if y is None and self._last_emission is not None and self.predict_dims == self.dims:
+                return self._predict(self._last_emission, horizon)  # the step's own emission of last_y
             if y is None:
-                y = self.last_y[[self.dims.index(d) for d in self.predict_dims]] if set(self.predict_dims) <= set(self.dims) else None
-                if y is None:
+                if self._predict_index is None:
                     raise ValueError(f"y is required: the filter's dims {list(self.dims)} do not contain "
                                      f"predict_dims {list(self.predict_dims)}")
+                y = self.last_y.index_select(0, self._predict_index)
             else:
                 y = self._check_y(y, self.predict_dims, allow_nan=True)
             log_factor = self._masked_emission(y, self.predict_dims)

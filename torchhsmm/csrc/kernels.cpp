@@ -411,9 +411,11 @@ void predict(const S* table, const S* trans, const S* dur, const S* log_factor, 
 //   z block for s ≥ 1), L = chol(G), L_z = L[m:, m:]; gains K̃_s = L_uu⁻ᵀ L_zuᵀ (m, n1).
 // Shapes: targets (B,T,n); Q, qfactor (B,T,r,r); Ft (N,n1); step_R, step_shift (N,N); gains
 // (B,T,m,n1). Returns 2 when a step's Hessian was not positive definite (NaN gains follow), else 0.
-template <typename S>
-int riccati(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targets, const S* Q, const S* qfactor,
-            const S* Ft, const S* step_R, const S* step_shift, S eps4, S* gains) {
+// NN, MM, RR > 0 fix (n, m, r) at compile time (the loops unroll; same operations), 0: as passed.
+template <typename S, int64_t NN, int64_t MM, int64_t RR>
+int riccati_sized(int64_t B, int64_t T, int64_t n_, int64_t m_, int64_t r_, const S* targets, const S* Q,
+                  const S* qfactor, const S* Ft, const S* step_R, const S* step_shift, S eps4, S* gains) {
+  const int64_t n = NN ? NN : n_, m = MM ? MM : m_, r = RR ? RR : r_;
   const int64_t n1 = n + 1, N = m + n1;
   std::vector<S> Lq(r * r), V(r * n1), W(n1 * n1), Lz(n1 * n1), E(N * n1), G(N * N), C(N * N), rows(m * n1);
   int status = 0;
@@ -506,6 +508,19 @@ int riccati(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targ
     }
   }
   return status;
+}
+
+template <typename S>
+int riccati(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targets, const S* Q, const S* qfactor,
+            const S* Ft, const S* step_R, const S* step_shift, S eps4, S* gains) {
+  // the double integrators of the library: 3-D and 2-D, position-only or full-state weights
+  if (n == 6 && m == 3 && r == 3)
+    return riccati_sized<S, 6, 3, 3>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
+  if (n == 6 && m == 3 && r == 6)
+    return riccati_sized<S, 6, 3, 6>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
+  if (n == 4 && m == 2 && r == 2)
+    return riccati_sized<S, 4, 2, 2>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
+  return riccati_sized<S, 0, 0, 0>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
 }
 
 }  // namespace
