@@ -170,12 +170,14 @@ def test_default_reading_reuses_the_steps_emission_exactly():
     _, x = m.sample(8, generator=torch.Generator().manual_seed(5))
     for t in range(4):
         f.step(x[t])
+        assert f._last_emission is not None  # the shortcut is taken
         assert torch.equal(f.predict(15), f.predict(15, y=x[t].clone()))
     f.step(None)  # no reading: the last one is still what eq. 13 holds
     assert torch.equal(f.predict(15), f.predict(15, y=x[3].clone()))
     dropped = x[4].clone()
     dropped[1] = float("nan")
     f.step(dropped)
+    assert f._last_emission is None
     held = torch.where(torch.isnan(dropped), x[3], dropped)
     assert torch.equal(f.predict(15), f.predict(15, y=held))
     f.reset()
