@@ -7,11 +7,24 @@ driven through a dressing situation; every replanning tick (filter step + 100-st
 φ + GMR + product of the 2 frames + LQT over 100 steps) is timed on its own.
 
 Peers in the same run: the same tick with the pure-torch kernels (``kernels.set_backend("torch")``:
-the blocked renewal prediction instead of the compiled exact recursion), the same tick with the plain one-step Riccati recursion
-(``LQTSolver(block_size=1)``) and with the naive step-by-step prediction
-(``Filter._predict_stepwise`` in pure torch: one filter step per horizon step), and the controller tick against
-``lqt.feedback_control``. The first 10 ticks of each measurement are dropped (warm-up); the
+the blocked renewal prediction instead of the compiled exact recursion, the blocked torch Riccati
+instead of the compiled one), the same tick with only the Riccati sweep in torch (the blocked
+recursion: the tick as it was before the compiled sweep, issue 17 §2) and with the plain one-step
+torch recursion (``LQTSolver(block_size=1)``), with the naive step-by-step prediction
+(``Filter._predict_stepwise`` in pure torch: one filter step per horizon step), the LQT solve alone
+(compiled against both torch recursions, on the last plan's targets), and the controller tick
+against ``lqt.feedback_control``. The first 10 ticks of each measurement are dropped (warm-up); the
 policy's caches (frame targets, prediction constants) are filled during the run, as in a rollout.
+
+Where the time goes (one more run with a clock around each part; medians per part, the rest is
+the tick's median minus their sum): the filter step (eq. 9-11, 14: ξ's emission and the compiled
+step), the prediction (eq. 13, compiled), the φ schedule, the targets (GMR at φ and the product of
+frames: cached per frame pair, so per tick two gathers and one affine map), the LQT solve (eq. 15-17,
+compiled sweep plus its torch set-up), the eq. 16 reference of the first step, and the rest (Python
+of replan: dtype casts, the NaN check of the reading, ξ = A⁻¹(x − b), argmaxes, the Plan). Measured
+on a 2-core machine shared with other jobs, 2026-12-17, before the sweep was compiled (median tick
+1.49 ms): LQT 740 µs, prediction 163, filter step 127, φ 102, reference 89, rest ≈ 270; after:
+see the printed table.
 
 Prints a markdown table and writes ``benchmarks/results/policy.json`` (times in ms / µs as named).
 Run: ``python benchmarks/policy.py [--ticks N]``.
@@ -21,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import statistics
 import time
@@ -71,6 +85,52 @@ def replan_times(policy, demo, n_ticks, validate):
     return times[10:], plan  # the first ticks warm up caches
 
 
+class _TorchSolver:
+    """An LQTSolver whose solve runs on the torch kernels (the rest of the tick stays compiled)."""
+
+    def __init__(self, solver):
+        self.solver = solver
+
+    def solve(self, *args, **kwargs):
+        with kernels.use_backend("torch"):
+            return self.solver.solve(*args, **kwargs)
+
+
+def breakdown(policy, demo, n_ticks):
+    """Median µs of each part of the replanning tick (a clock around each; see the module docstring)."""
+    import torchhsmm.policy as module
+
+    parts = {name: [] for name in ("filter step", "prediction", "φ schedule", "targets", "LQT solve",
+                                   "eq. 16 reference", "plan")}
+
+    def clocked(fn, name):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            parts[name].append(time.perf_counter() - t0)
+            return out
+        return wrapper
+
+    saved = module._schedule, module._first_reference
+    policy.filter._step = clocked(policy.filter._step, "filter step")
+    policy.filter._predict = clocked(policy.filter._predict, "prediction")
+    policy.solver.solve = clocked(policy.solver.solve, "LQT solve")
+    policy._plan = clocked(policy._plan, "plan")
+    module._schedule = clocked(module._schedule, "φ schedule")
+    module._first_reference = clocked(module._first_reference, "eq. 16 reference")
+    try:
+        ticks, _ = replan_times(policy, demo, n_ticks, validate=False)
+    finally:
+        module._schedule, module._first_reference = saved
+        for obj, name in ((policy.filter, "_step"), (policy.filter, "_predict"), (policy.solver, "solve"),
+                          (policy, "_plan")):
+            obj.__dict__.pop(name, None)
+    med = {name: statistics.median(v[10:]) * 1e6 for name, v in parts.items() if name != "targets"}
+    med["targets"] = med.pop("plan") - med["LQT solve"] - med["eq. 16 reference"]
+    med["rest"] = statistics.median(ticks) * 1e6 - sum(med.values())
+    return med
+
+
 def per_call(fn, n):
     times = []
     for _ in range(n):
@@ -98,9 +158,28 @@ def main(argv=None):
     checked, _ = replan_times(policy, demo, args.ticks, validate=True)
 
     solver = policy.solver
-    policy.solver = LQTSolver(solver.A, solver.B, solver.R, block_size=1)
+    policy.solver = _TorchSolver(solver)  # the blocked torch recursion: the tick's Riccati before the compiled sweep
+    torch_riccati, _ = replan_times(policy, demo, args.ticks, validate=False)
+    one_step = LQTSolver(solver.A, solver.B, solver.R, block_size=1)
+    policy.solver = _TorchSolver(one_step)
     one_step_lqt, _ = replan_times(policy, demo, args.ticks, validate=False)
     policy.solver = solver
+    parts = breakdown(policy, demo, args.ticks)
+
+    # the LQT solve alone on the last plan's targets and precisions
+    with torch.inference_mode():
+        precision = policy._frame_targets(demo.A.to(policy.dtype), demo.b.to(policy.dtype))[3].index_select(0, plan.states)
+        target = plan.target
+        lqt_times = {}
+        for name, choice, which in (("compiled", backend, solver), ("torch", "torch", solver),
+                                    ("torch_one_step", "torch", one_step)):
+            with kernels.use_backend(choice):
+                lqt_times[name] = per_call(lambda: which.solve(target, precision, validate=False), 500)[50:]
+        with kernels.use_backend("torch"):
+            reference = solver.solve(target, precision, validate=False)
+        compiled = solver.solve(target, precision, validate=False)
+        lqt_gap = max(float((compiled.K - reference.K).abs().max() / reference.K.abs().max()),
+                      float((compiled.k - reference.k).abs().max() / reference.k.abs().max()))
 
     # the naive prediction: one filter step per horizon step, in place of the one replan calls
     filt = policy.filter
@@ -136,7 +215,15 @@ def main(argv=None):
         "replan_torch_kernels_median_ms": statistics.median(torch_kernels) * ms,
         "replan_validated_median_ms": statistics.median(checked) * ms,
         "replan_validated_p99_ms": percentile(checked, 0.99) * ms,
+        "replan_torch_riccati_median_ms": statistics.median(torch_riccati) * ms,
+        "replan_torch_riccati_p99_ms": percentile(torch_riccati, 0.99) * ms,
         "replan_one_step_lqt_median_ms": statistics.median(one_step_lqt) * ms,
+        "lqt_solve_us": statistics.median(lqt_times["compiled"]) * 1e6,
+        "lqt_solve_torch_us": statistics.median(lqt_times["torch"]) * 1e6,
+        "lqt_solve_torch_one_step_us": statistics.median(lqt_times["torch_one_step"]) * 1e6,
+        "lqt_compiled_vs_torch_max_rel_difference": lqt_gap,
+        "breakdown_us": parts,
+        "load_average": os.getloadavg()[0],
         "replan_stepwise_predict_median_ms": statistics.median(stepwise_predict) * ms,
         "control_tick_us": statistics.median(control) * 1e6,
         "feedback_control_us": statistics.median(peer_control) * 1e6,
@@ -144,6 +231,7 @@ def main(argv=None):
         "torch": torch.__version__,
     }
     out["ratio_torch_kernels"] = out["replan_torch_kernels_median_ms"] / out["replan_median_ms"]
+    out["ratio_torch_riccati"] = out["replan_torch_riccati_median_ms"] / out["replan_median_ms"]
     out["ratio_one_step_lqt"] = out["replan_one_step_lqt_median_ms"] / out["replan_median_ms"]
     out["ratio_stepwise_predict"] = out["replan_stepwise_predict_median_ms"] / out["replan_median_ms"]
     out["ratio_validated"] = out["replan_validated_median_ms"] / out["replan_median_ms"]
@@ -151,15 +239,24 @@ def main(argv=None):
     rows = [
         (f"replanning tick (K={K}, Dmax={DMAX}, H={HORIZON}, P=2, 3-D), median", f"{out['replan_median_ms']:.3f} ms",
          "target ≤ 1 ms"),
-        ("replanning tick, p99", f"{out['replan_p99_ms']:.3f} ms", "target ≤ 3 ms"),
+        ("replanning tick, p99", f"{out['replan_p99_ms']:.3f} ms", "target ≤ 2 ms"),
+        ("peer: tick with the torch Riccati sweep (blocked, as before), median",
+         f"{out['replan_torch_riccati_median_ms']:.3f} ms",
+         f"{out['ratio_torch_riccati']:.2f}× the tick; p99 {out['replan_torch_riccati_p99_ms']:.3f} ms"),
         ("peer: tick with the pure-torch kernels, median", f"{out['replan_torch_kernels_median_ms']:.3f} ms",
          f"{out['ratio_torch_kernels']:.2f}× the tick"),
         ("replanning tick with input validation, median", f"{out['replan_validated_median_ms']:.3f} ms",
          f"{out['ratio_validated']:.2f}× the unvalidated tick"),
-        ("peer: tick with one-step Riccati (block_size=1), median", f"{out['replan_one_step_lqt_median_ms']:.3f} ms",
+        ("peer: tick with the torch one-step Riccati (block_size=1), median",
+         f"{out['replan_one_step_lqt_median_ms']:.3f} ms",
          f"{out['ratio_one_step_lqt']:.2f}× the tick"),
         ("peer: tick with step-by-step prediction, median", f"{out['replan_stepwise_predict_median_ms']:.3f} ms",
          f"{out['ratio_stepwise_predict']:.2f}× the tick"),
+        ("LQT solve alone (compiled sweep), median", f"{out['lqt_solve_us']:.0f} µs",
+         f"torch blocked {out['lqt_solve_torch_us']:.0f} µs, torch one-step {out['lqt_solve_torch_one_step_us']:.0f} µs; "
+         f"gains differ by {lqt_gap:.1e} of the largest"),
+        *((f"  tick part: {name}, median", f"{value:.0f} µs", f"{value / (out['replan_median_ms'] * 1e3):.0%} of the tick")
+          for name, value in parts.items()),
         ("controller tick (ReplanningPolicy.control), median", f"{out['control_tick_us']:.1f} µs", "target ≤ 50 µs"),
         ("peer: lqt.feedback_control, median", f"{out['feedback_control_us']:.1f} µs",
          f"{out['ratio_feedback_control']:.2f}× the controller tick"),

@@ -336,6 +336,7 @@ def test_eq16_reference_reproduces_the_affine_law(gen, kernel_backend):
     u16 = feedback_control(gains.K_P, gains.K_V, reference, x)
     u_affine = gains.k - (gains.K @ x.unsqueeze(-1)).squeeze(-1)
     torch.testing.assert_close(u16, u_affine, rtol=1e-10, atol=1e-10)
+    assert torch.equal(tracking_reference(gains, targets, validate=False), reference)  # the checks only skipped
 
 
 def test_feedback_control_is_eq16(gen):
@@ -423,6 +424,9 @@ def test_remaining_input_errors_name_the_argument(gen):
         tracking_reference(wide, targets[..., :2])
     with pytest.raises(ValueError, match=r"gains.K_V is singular at some step"):
         tracking_reference(LQTGains(torch.zeros(5, 2, 4, dtype=DTYPE), torch.zeros(5, 2, dtype=DTYPE)), targets)
+    with pytest.raises(ValueError, match=r"gains.K_V is singular at some step"):  # also unvalidated
+        tracking_reference(LQTGains(torch.zeros(5, 2, 4, dtype=DTYPE), torch.zeros(5, 2, dtype=DTYPE)), targets,
+                           validate=False)
     with pytest.raises(TypeError, match=r"x must be a torch.Tensor; got list"):
         feedback_control(gains.K_P[0], gains.K_V[0], x0, [0.0] * 4)
     with pytest.raises(ValueError, match=r"K_V has shape \(2, 1\); expected \(\.\.\., 2, 2\) like K_P"):

@@ -544,26 +544,29 @@ def lqt_cost(x: torch.Tensor, u: torch.Tensor, targets: torch.Tensor, Q: torch.T
     return state_cost + control_cost
 
 
-def tracking_reference(gains: LQTGains, target_position: torch.Tensor) -> torch.Tensor:
+def tracking_reference(gains: LQTGains, target_position: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
     """Reference state ``x̂_t = [x̂^P_t; x̂^V_t]`` that makes eq. 16 equal the optimal affine law.
 
     Keeps ``x̂^P_t`` = target_position and solves ``K^V_t x̂^V_t = k_t − K^P_t x̂^P_t``, so that
     ``K^P (x̂^P − x^P) + K^V (x̂^V − x^V) = −K_t x + k_t`` for every state x. Needs m = n/2 and an
     invertible K^V (true for a double integrator with a positive-definite position weight).
 
+    ``validate=False`` skips the input checks (a trusted loop); a singular K^V is always an error.
+
     Shapes:
         gains: LQTGains with K (..., T, m, n), m = n/2; target_position: (..., T, n/2).
         Returns (..., T, n).
     """
     K_P, K_V, k = gains.K_P, gains.K_V, gains.k
-    _check_tensor(target_position, "target_position", k.dtype, like="gains")
     d = K_P.shape[-1]
-    if K_V.shape[-1] != d or K_V.shape[-2] != d:
-        raise ValueError(f"gains have K of shape {tuple(gains.K.shape)}; expected (..., T, d, 2d) with square K^V")
-    if target_position.dim() < 2 or target_position.shape[-2:] != (K_P.shape[-3], d):
-        raise ValueError(
-            f"target_position has shape {tuple(target_position.shape)}; expected (..., {K_P.shape[-3]}, {d})"
-        )
+    if validate:
+        _check_tensor(target_position, "target_position", k.dtype, like="gains")
+        if K_V.shape[-1] != d or K_V.shape[-2] != d:
+            raise ValueError(f"gains have K of shape {tuple(gains.K.shape)}; expected (..., T, d, 2d) with square K^V")
+        if target_position.dim() < 2 or target_position.shape[-2:] != (K_P.shape[-3], d):
+            raise ValueError(
+                f"target_position has shape {tuple(target_position.shape)}; expected (..., {K_P.shape[-3]}, {d})"
+            )
     rhs = k - (K_P @ target_position.unsqueeze(-1)).squeeze(-1)
     velocity, info = torch.linalg.solve_ex(K_V, rhs)
     if bool((info != 0).any()):

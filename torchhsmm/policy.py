@@ -374,7 +374,7 @@ def _world_targets(intercept: Tensor, slope: Tensor, cov: Tensor, A: Tensor, b: 
 def _first_reference(gains, target_position: Tensor) -> Tensor:
     """:func:`~torchhsmm.lqt.tracking_reference` of the first step only."""
     first = LQTGains(gains.K[:1], gains.k[:1])
-    return tracking_reference(first, target_position.unsqueeze(0))[0]
+    return tracking_reference(first, target_position.unsqueeze(0), validate=False)[0]
 
 
 def _describe(value) -> str:
