@@ -38,6 +38,14 @@ coarse recursion over lifted k-step blocks gives the value matrices at block bou
 blocks run their k steps at once, batched. ``block_size=1`` is the plain one-step recursion; all
 block sizes give the same gains up to rounding. :func:`lqt_batch` (lifted least squares) is the
 oracle in the tests.
+
+Compiled path. On the "cpp" kernel backend (float32/float64 CPU tensors, no autograd graph
+wanted: :func:`torchhsmm.kernels.uses_cpp`) the solve runs the one-step recursion above fused in
+C++ (:func:`torchhsmm.kernels.riccati_sweep`): the same weights, shift λ, factor fallback and
+operations in the same order as ``block_size=1`` here, which stays the reference; the gains agree
+with every torch block size to rounding (≈ 1e-14 of the largest gain in float64, tested). The
+benchmark's 3-D plan (T = 100) takes ≈ 40 µs in the sweep against ≈ 600-750 µs blocked in torch.
+``block_size`` only shapes the torch recursion.
 """
 
 from __future__ import annotations
