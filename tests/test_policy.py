@@ -368,3 +368,27 @@ def test_phi_crosses_one_where_the_demos_runs_end():
         plan = policy.replan(x[t], torch.zeros(2, dtype=F64), s[t], A, b)
     assert policy.current == 2 and (plan.states == 2).all() and (plan.phi == 1).all()
     assert float(plan.phi.max()) <= 1.0
+
+
+def test_rollout_on_the_compiled_kernels_equals_the_torch_reference(fitted):
+    """The whole loop (filter step, prediction, Riccati sweep) compiled against the pure-torch
+    kernels (blocked prediction, blocked Riccati): the same states and φ, gains and trajectory
+    to 1e-12 (relative to their largest entries) in float64."""
+    from torchhsmm import kernels
+
+    if kernels.get_backend() != "cpp":
+        pytest.skip("the compiled kernels could not be built on this machine")
+    data, model, phase = fitted
+    demo = data.demos.demo(0)
+    runs = {}
+    for backend in ("torch", "cpp"):
+        with kernels.use_backend(backend):
+            policy = ReplanningPolicy(model, phase, horizon=60)
+            runs[backend] = rollout(policy, PointMass(demo.x[0], dt=policy.dt / 5), 40, lambda t: demo.s[0],
+                                    lambda t: (demo.A, demo.b))
+    ref, got = runs["torch"], runs["cpp"]
+    assert torch.equal(got.states, ref.states)
+    torch.testing.assert_close(got.phi, ref.phi, rtol=0, atol=1e-12)
+    for name in ("K_P", "K_V", "reference", "x", "u"):
+        want = getattr(ref, name)
+        torch.testing.assert_close(getattr(got, name), want, rtol=0, atol=1e-12 * float(want.abs().max()))
