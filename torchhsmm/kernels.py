@@ -7,7 +7,9 @@ the HMM baseline) is built from the functions here:
 * :func:`propagate` — one step of the residual-time shift register (eq. 10-11);
 * :func:`backward_step` — one step of the matching scaled backward pass;
 * :func:`viterbi_step` — one max-product step over the elapsed-time table;
-* :func:`predict_steps` — the renewal prediction over a horizon (eq. 12-13).
+* :func:`predict_steps` — the renewal prediction over a horizon (eq. 12-13);
+* :func:`riccati_sweep` — the LQT's backward Riccati sweep (eq. 15-17), compiled only: its torch
+  reference is the recursion of :class:`torchhsmm.lqt.LQTSolver`, which calls it.
 
 The loops over time (:func:`forward_pass`, :func:`backward_pass`, :func:`viterbi_pass`,
 :func:`filter_step`, :func:`predict_steps`) have two backends. ``"torch"`` is the plain

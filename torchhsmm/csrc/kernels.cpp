@@ -2,8 +2,9 @@
 //
 // Plain C++ on raw, contiguous buffers (no torch headers: the build takes seconds). Each function
 // is the fused loop over time of a recursion whose plain reference is the pure-torch code in
-// torchhsmm/kernels.py; tests/test_kernels.py holds the two together. Every function exists for
-// double (suffix _f64) and float (_f32). Batches are flattened to B independent sequences.
+// torchhsmm/kernels.py (riccati: torchhsmm/lqt.py LQTSolver); tests/test_kernels.py and
+// tests/test_lqt.py hold the two together. Every function exists for double (suffix _f64) and
+// float (_f32). Batches are flattened to B independent sequences.
 //
 // Shapes (row-major): init (B,K); trans (B,K,K) from,to; dur (B,K,D); log_emit (B,T,K);
 // lengths (B,) int64 in 1..T. The bound `cap` on exponents is kernels.exp_bound(dtype).
