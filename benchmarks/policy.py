@@ -23,8 +23,11 @@ frames: cached per frame pair, so per tick two gathers and one affine map), the 
 compiled sweep plus its torch set-up), the eq. 16 reference of the first step, and the rest (Python
 of replan: dtype casts, the NaN check of the reading, ξ = A⁻¹(x − b), argmaxes, the Plan). Measured
 on a 2-core machine shared with other jobs, 2026-12-17, before the sweep was compiled (median tick
-1.49 ms): LQT 740 µs, prediction 163, filter step 127, φ 102, reference 89, rest ≈ 270; after:
-see the printed table.
+1.49 ms): LQT 740 µs, prediction 163, filter step 127, φ 102, reference 89, rest ≈ 270; after
+(same machine, load ≈ 3 from other jobs; median tick 0.58-0.69 ms against 1.54-1.68 ms for the
+tick before, run just before it): LQT ≈ 115 µs (the compiled sweep ≈ 40 µs, the rest its torch
+set-up and the gains' split), prediction ≈ 100, filter step ≈ 95, φ ≈ 80, reference ≈ 70,
+targets ≈ 50, rest ≈ 100.
 
 Prints a markdown table and writes ``benchmarks/results/policy.json`` (times in ms / µs as named).
 Run: ``python benchmarks/policy.py [--ticks N]``.
