@@ -189,3 +189,27 @@ def test_public_per_step_api_equals_the_checked_calls():
         fast.emission_factor(x[0, :2])
     fast.reset()
     assert fast.t == 0 and fast.table is None
+
+
+def test_default_reading_reuses_the_steps_emission_exactly():
+    """predict() with no reading holds the last one (eq. 13): with predict_dims == dims it takes the
+    step's own emission of it, bit for bit what predict(y=last reading) computes; after a reading
+    with a missing entry, the held values; after a step without reading, still the last one."""
+    m = random_model()
+    f = Filter(m)  # dims = predict_dims = all
+    _, x = m.sample(8, generator=torch.Generator().manual_seed(5))
+    for t in range(4):
+        f.step(x[t])
+        assert f._last_emission is not None  # the shortcut is taken
+        assert torch.equal(f.predict(15), f.predict(15, y=x[t].clone()))
+    f.step(None)  # no reading: the last one is still what eq. 13 holds
+    assert torch.equal(f.predict(15), f.predict(15, y=x[3].clone()))
+    dropped = x[4].clone()
+    dropped[1] = float("nan")
+    f.step(dropped)
+    assert f._last_emission is None
+    held = torch.where(torch.isnan(dropped), x[3], dropped)
+    assert torch.equal(f.predict(15), f.predict(15, y=held))
+    f.reset()
+    with pytest.raises(ValueError, match="at least one observation"):
+        f.predict(15)

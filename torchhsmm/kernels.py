@@ -9,7 +9,9 @@ the HMM baseline) is built from the functions here:
 * :func:`viterbi_step` — one max-product step over the elapsed-time table;
 * :func:`predict_steps` — the renewal prediction over a horizon (eq. 12-13), and
   :class:`BlockedPredictor`, the same solved a block of steps at a time (the pure-torch fast path
-  of the online filter, with :func:`predict_steps` as its plain reference).
+  of the online filter, with :func:`predict_steps` as its plain reference);
+* :func:`riccati_sweep` — the LQT's backward Riccati sweep (eq. 15-17), compiled only: its torch
+  reference is the recursion of :class:`torchhsmm.lqt.LQTSolver`, which calls it.
 
 The loops over time (:func:`forward_pass`, :func:`backward_pass`, :func:`viterbi_pass`,
 :func:`filter_step`, :func:`predict_steps`) have two backends. ``"torch"`` is the plain
@@ -73,6 +75,7 @@ __all__ = [
     "predict_steps",
     "BlockedPredictor",
     "PREDICT_BLOCK",
+    "riccati_sweep",
     "counters",
 ]
 
@@ -371,6 +374,8 @@ def _declare(lib) -> None:
         getattr(lib, f"filter_step_{suffix}").restype = dbl
         getattr(lib, f"predict_{suffix}").argtypes = [ptr] * 4 + [i64, i64, i64, dbl, ptr]
         getattr(lib, f"predict_{suffix}").restype = None
+        getattr(lib, f"riccati_{suffix}").argtypes = [i64] * 5 + [ptr] * 6 + [dbl, ptr]
+        getattr(lib, f"riccati_{suffix}").restype = i32
 
 
 _SUFFIX = {torch.float64: "f64", torch.float32: "f32"}
@@ -987,3 +992,27 @@ class BlockedPredictor:
         pred = propagate(table, self._trans, F.pad(self._durations_to(width), (0, 1)))[0][:, :-1]
         new, mass, _ = emit_step(pred, log_factor)
         return mass.unsqueeze(-1), new
+# ------------------------------------------------------------------------------------ LQT
+
+
+def riccati_sweep(targets: Tensor, Q: Tensor, Ft: Tensor, step_R: Tensor, step_shift: Tensor, m: int,
+                  q_factor: Optional[Tensor] = None) -> tuple[Tensor, int]:
+    """The compiled one-step Riccati recursion of :class:`torchhsmm.lqt.LQTSolver` (eq. 15-17).
+
+    Only the "cpp" path: the torch reference is ``LQTSolver._solve_flat`` (``block_size=1``
+    performs the same operations in the same order; any block size agrees to rounding), which
+    calls this when :func:`uses_cpp` accepts the tensors. Shapes: targets (Bt, T, n); Q (Bt, T, r, r),
+    r ∈ {n, n/2}; Ft (N, n1), step_R, step_shift (N, N) from ``LQTSolver._structure(1)``
+    (n1 = n + 1, N = m + n1); q_factor: None (Q is factored here) or lower Cholesky-like factors
+    (Bt, T, r, r) of Q. Returns gains K̃ (Bt, T, m, n1) with u = −K̃ [x; 1] and a status: 0, 1 when
+    some Q is not positive definite and q_factor is None (nothing computed: pass a factor), 2 when
+    the recursion lost positive definiteness (the gains then hold NaN).
+    """
+    Bt, T, n = targets.shape
+    r = Q.shape[-1]
+    gains = targets.new_empty(Bt, T, m, n + 1)
+    keep = [targets.contiguous(), Q.contiguous(), None if q_factor is None else q_factor.contiguous(),
+            Ft.contiguous(), step_R.contiguous(), step_shift.contiguous()]
+    status = _fn("riccati", targets.dtype)(Bt, T, n, m, r, *map(_ptr, keep), torch.finfo(targets.dtype).eps ** 0.25,
+                                           _ptr(gains))
+    return gains, status

@@ -38,6 +38,14 @@ coarse recursion over lifted k-step blocks gives the value matrices at block bou
 blocks run their k steps at once, batched. ``block_size=1`` is the plain one-step recursion; all
 block sizes give the same gains up to rounding. :func:`lqt_batch` (lifted least squares) is the
 oracle in the tests.
+
+Compiled path. On the "cpp" kernel backend (float32/float64 CPU tensors, no autograd graph
+wanted: :func:`torchhsmm.kernels.uses_cpp`) the solve runs the one-step recursion above fused in
+C++ (:func:`torchhsmm.kernels.riccati_sweep`): the same weights, shift λ, factor fallback and
+operations in the same order as ``block_size=1`` here, which stays the reference; the gains agree
+with every torch block size to rounding (≈ 1e-14 of the largest gain in float64, tested). The
+benchmark's 3-D plan (T = 100) takes ≈ 40 µs in the sweep against ≈ 600-750 µs blocked in torch.
+``block_size`` only shapes the torch recursion.
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from . import kernels
 from ._checks import check_batch_broadcast
 
 __all__ = [
@@ -323,6 +332,8 @@ class LQTSolver:
     def _solve_flat(self, targets: torch.Tensor, Q: torch.Tensor, validate: bool) -> torch.Tensor:
         """targets (Bt, T, n), Q (Bt, T, r, r), r ∈ {n, n/2} → gains K̃ (Bt, T, m, n+1) with u = −K̃ [x; 1]."""
         n, m, n1 = self.n, self.m, self.n + 1
+        if kernels.uses_cpp(targets, Q, self.A):
+            return self._solve_compiled(targets, Q, validate)
         N = m + n1
         Bt, T, r = targets.shape[0], targets.shape[1], Q.shape[-1]
         k = min(self.block_size or _default_block_size(T), T)
@@ -392,6 +403,19 @@ class LQTSolver:
         L = torch.stack(factors, 1).reshape(Bt, Tp, N, N)[:, pad:]
         # u minimises the [u; z] quadratic: K̃ = G_uu⁻¹ G_uz = L_uu⁻ᵀ L_zuᵀ.
         return _solve_upper(L[..., :m, :m].mT, L[..., m:, :m].mT)
+
+    def _solve_compiled(self, targets: torch.Tensor, Q: torch.Tensor, validate: bool) -> torch.Tensor:
+        """:meth:`_solve_flat` by the compiled one-step recursion (:func:`torchhsmm.kernels.riccati_sweep`:
+        the k = 1 recursion above, fused; the same weights, shift λ and factor fallback)."""
+        blk = self._structure(1)
+        gains, status = kernels.riccati_sweep(targets, Q, blk.Ft, blk.step_R, blk.step_shift, self.m)
+        if status == 1:  # a singular weight: the square root from eigh, for every step as above
+            eigenvalues, vectors = torch.linalg.eigh(Q)
+            factor_q = vectors * eigenvalues.clamp(min=0).sqrt().unsqueeze(-2)
+            gains, status = kernels.riccati_sweep(targets, Q, blk.Ft, blk.step_R, blk.step_shift, self.m, factor_q)
+        if validate and status != 0:
+            raise ValueError("the Riccati recursion lost positive definiteness; Q or R is too ill-conditioned")
+        return gains
 
 
 def _solve_upper(U: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
@@ -529,26 +553,29 @@ def lqt_cost(x: torch.Tensor, u: torch.Tensor, targets: torch.Tensor, Q: torch.T
     return state_cost + control_cost
 
 
-def tracking_reference(gains: LQTGains, target_position: torch.Tensor) -> torch.Tensor:
+def tracking_reference(gains: LQTGains, target_position: torch.Tensor, *, validate: bool = True) -> torch.Tensor:
     """Reference state ``x̂_t = [x̂^P_t; x̂^V_t]`` that makes eq. 16 equal the optimal affine law.
 
     Keeps ``x̂^P_t`` = target_position and solves ``K^V_t x̂^V_t = k_t − K^P_t x̂^P_t``, so that
     ``K^P (x̂^P − x^P) + K^V (x̂^V − x^V) = −K_t x + k_t`` for every state x. Needs m = n/2 and an
     invertible K^V (true for a double integrator with a positive-definite position weight).
 
+    ``validate=False`` skips the input checks (a trusted loop); a singular K^V is always an error.
+
     Shapes:
         gains: LQTGains with K (..., T, m, n), m = n/2; target_position: (..., T, n/2).
         Returns (..., T, n).
     """
     K_P, K_V, k = gains.K_P, gains.K_V, gains.k
-    _check_tensor(target_position, "target_position", k.dtype, like="gains")
     d = K_P.shape[-1]
-    if K_V.shape[-1] != d or K_V.shape[-2] != d:
-        raise ValueError(f"gains have K of shape {tuple(gains.K.shape)}; expected (..., T, d, 2d) with square K^V")
-    if target_position.dim() < 2 or target_position.shape[-2:] != (K_P.shape[-3], d):
-        raise ValueError(
-            f"target_position has shape {tuple(target_position.shape)}; expected (..., {K_P.shape[-3]}, {d})"
-        )
+    if validate:
+        _check_tensor(target_position, "target_position", k.dtype, like="gains")
+        if K_V.shape[-1] != d or K_V.shape[-2] != d:
+            raise ValueError(f"gains have K of shape {tuple(gains.K.shape)}; expected (..., T, d, 2d) with square K^V")
+        if target_position.dim() < 2 or target_position.shape[-2:] != (K_P.shape[-3], d):
+            raise ValueError(
+                f"target_position has shape {tuple(target_position.shape)}; expected (..., {K_P.shape[-3]}, {d})"
+            )
     rhs = k - (K_P @ target_position.unsqueeze(-1)).squeeze(-1)
     velocity, info = torch.linalg.solve_ex(K_V, rhs)
     if bool((info != 0).any()):

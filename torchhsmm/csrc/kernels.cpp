@@ -2,12 +2,14 @@
 //
 // Plain C++ on raw, contiguous buffers (no torch headers: the build takes seconds). Each function
 // is the fused loop over time of a recursion whose plain reference is the pure-torch code in
-// torchhsmm/kernels.py; tests/test_kernels.py holds the two together. Every function exists for
-// double (suffix _f64) and float (_f32). Batches are flattened to B independent sequences.
+// torchhsmm/kernels.py (riccati: torchhsmm/lqt.py LQTSolver); tests/test_kernels.py and
+// tests/test_lqt.py hold the two together. Every function exists for double (suffix _f64) and
+// float (_f32). Batches are flattened to B independent sequences.
 //
 // Shapes (row-major): init (B,K); trans (B,K,K) from,to; dur (B,K,D); log_emit (B,T,K);
 // lengths (B,) int64 in 1..T. The bound `cap` on exponents is kernels.exp_bound(dtype).
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -346,14 +348,180 @@ S filter_step(S* table, const S* init, const S* trans, const S* dur, const S* le
 
 // H predicted steps from one filtered (K, W) table with constant per-state log-factors (K),
 // by the exact recursion (kernels.predict_steps); dur (K, W) as prepared there. Writes out (H, K).
+// Two savings, the marginals unchanged (the same products; only sums are taken in another order):
+// the emission's per-state factor is applied while the next step shifts the table (one pass per
+// step instead of two), and a residual time that cannot end inside the horizon is not carried
+// column by column: after h steps only the columns c < H - h - 1 can still feed an exit, the rest
+// of each row is one lump that only scales (its entries: the tail sums of dur), so a step costs
+// about H - h columns instead of W.
 template <typename S>
 void predict(const S* table, const S* trans, const S* dur, const S* log_factor, int64_t K, int64_t W, int64_t H, S cap,
              S* out) {
-  std::vector<S> tab(table, table + K * W), pred(K * W), mass(K), entry(K), factor(K);
-  for (int64_t h = 0; h < H; ++h) {
-    propagate(tab.data(), trans, dur, K, W, pred.data(), entry.data(), mass.data());
-    emit(pred.data(), mass.data(), log_factor, cap, K, W, tab.data(), out + h * K, factor.data());
+  std::vector<S> cur(table, table + K * W), next(K * W), tail(K * (W + 1)), lump(K, S(0)), scale(K, S(1)), mass(K),
+      entry(K), factor(K);
+  for (int64_t k = 0; k < K; ++k) {  // tail[k, j] = Σ_{d ≥ j} dur[k, d]
+    tail[k * (W + 1) + W] = 0;
+    for (int64_t d = W - 1; d >= 0; --d) tail[k * (W + 1) + d] = tail[k * (W + 1) + d + 1] + dur[k * W + d];
   }
+  int64_t w = W;  // columns of cur carried one by one; the rest of row k is lump[k]
+  for (int64_t h = 0; h < H; ++h) {
+    const int64_t w_next = std::max<int64_t>(0, std::min(W, H - h - 1));
+    for (int64_t j = 0; j < K; ++j) entry[j] = 0;
+    for (int64_t k = 0; k < K; ++k) {
+      S e = cur[k * W] * scale[k];
+      if (e != 0)
+        for (int64_t j = 0; j < K; ++j) entry[j] += e * trans[k * K + j];
+    }
+    for (int64_t k = 0; k < K; ++k) {
+      const S* a = cur.data() + k * W;
+      const S* p = dur + k * W;
+      S* o = next.data() + k * W;
+      const S f = scale[k], en = entry[k];
+      S m = 0;
+      const int64_t shifted = std::min(w_next, w - 1);  // columns d with a[d + 1] carried
+#pragma omp simd reduction(+ : m)
+      for (int64_t d = 0; d < shifted; ++d) {
+        o[d] = a[d + 1] * f + en * p[d];
+        m += o[d];
+      }
+      for (int64_t d = shifted; d < w_next; ++d) {  // beyond the table's last column: only entries
+        o[d] = en * p[d];
+        m += o[d];
+      }
+      S rest = 0;  // carried columns that join the lump
+      for (int64_t c = w_next + 1; c < w; ++c) rest += a[c];
+      lump[k] = (rest + lump[k]) * f + en * tail[k * (W + 1) + w_next];
+      mass[k] = m + lump[k];
+    }
+    scales(mass.data(), log_factor, cap, K, out + h * K, factor.data());
+    for (int64_t k = 0; k < K; ++k) scale[k] = factor[k];
+    std::swap(cur, next);
+    w = w_next;
+  }
+}
+
+
+// Finite-horizon LQT (lqt.LQTSolver, eq. 15-17): the one-step backward Riccati recursion in
+// Cholesky form, fused (the torch reference is LQTSolver._solve_flat with block_size=1, same
+// operations in the same order, so the two agree to rounding). Per plan b, with z = [x; 1] (n1 = n+1)
+// and N = m + n1:
+//   W_t = V_tᵀ V_t, V_t = Lᵀ [I_r 0 −x̂_t] for Q_t = L Lᵀ (the factor from qfactor, else computed
+//   here; returns 1 when some Q_t is not positive definite and qfactor is null);
+//   λ = eps4 · max_t,i Q_t[i,i] (1 · eps4 if that is 0); terminal factor chol(W_{T-1} + λI);
+//   step s = T-1 … 0: E = Fᵀ L_z, G = D_s + E Eᵀ with D_s = step_R + λ step_shift (+ W_{s-1} in the
+//   z block for s ≥ 1), L = chol(G), L_z = L[m:, m:]; gains K̃_s = L_uu⁻ᵀ L_zuᵀ (m, n1).
+// Shapes: targets (B,T,n); Q, qfactor (B,T,r,r); Ft (N,n1); step_R, step_shift (N,N); gains
+// (B,T,m,n1). Returns 2 when a step's Hessian was not positive definite (NaN gains follow), else 0.
+// NN, MM, RR > 0 fix (n, m, r) at compile time (the loops unroll; same operations), 0: as passed.
+template <typename S, int64_t NN, int64_t MM, int64_t RR>
+int riccati_sized(int64_t B, int64_t T, int64_t n_, int64_t m_, int64_t r_, const S* targets, const S* Q,
+                  const S* qfactor, const S* Ft, const S* step_R, const S* step_shift, S eps4, S* gains) {
+  const int64_t n = NN ? NN : n_, m = MM ? MM : m_, r = RR ? RR : r_;
+  const int64_t n1 = n + 1, N = m + n1;
+  std::vector<S> Lq(r * r), V(r * n1), W(n1 * n1), Lz(n1 * n1), E(N * n1), G(N * N), C(N * N), rows(m * n1);
+  int status = 0;
+  // Cholesky in place of the lower triangle of an (k, k) matrix (upper triangle zeroed); false if not PD
+  auto cholesky = [](S* a, int64_t k) {
+    bool ok = true;
+    for (int64_t j = 0; j < k; ++j) {
+      S d = a[j * k + j];
+      for (int64_t p = 0; p < j; ++p) d -= a[j * k + p] * a[j * k + p];
+      if (!(d > 0)) ok = false;
+      S ljj = std::sqrt(d);
+      a[j * k + j] = ljj;
+      for (int64_t i = j + 1; i < k; ++i) {
+        S v = a[i * k + j];
+        for (int64_t p = 0; p < j; ++p) v -= a[i * k + p] * a[j * k + p];
+        a[i * k + j] = v / ljj;
+      }
+      for (int64_t i = 0; i < j; ++i) a[i * k + j] = 0;
+    }
+    return ok;
+  };
+  for (int64_t b = 0; b < B; ++b) {
+    const S* x = targets + b * T * n;
+    const S* q = Q + b * T * r * r;
+    S lam = 0;
+    for (int64_t t = 0; t < T; ++t)
+      for (int64_t i = 0; i < r; ++i) lam = std::max(lam, q[t * r * r + i * r + i]);
+    lam = (lam > 0 ? lam : S(1)) * eps4;
+    // weight of x_t on z: W = Vᵀ V (n1, n1)
+    auto weight = [&](int64_t t) -> bool {
+      if (qfactor) {
+        std::memcpy(Lq.data(), qfactor + (b * T + t) * r * r, sizeof(S) * r * r);
+      } else {
+        std::memcpy(Lq.data(), q + t * r * r, sizeof(S) * r * r);
+        if (!cholesky(Lq.data(), r)) return false;
+      }
+      for (int64_t i = 0; i < r; ++i) {  // row i of V: Lᵀ[i, :] = L[:, i]
+        S acc = 0;
+        for (int64_t j = 0; j < r; ++j) {
+          V[i * n1 + j] = Lq[j * r + i];
+          acc += Lq[j * r + i] * x[t * n + j];
+        }
+        for (int64_t j = r; j < n; ++j) V[i * n1 + j] = 0;
+        V[i * n1 + n] = -acc;
+      }
+      for (int64_t i = 0; i < n1; ++i)
+        for (int64_t j = 0; j < n1; ++j) {
+          S acc = 0;
+          for (int64_t p = 0; p < r; ++p) acc += V[p * n1 + i] * V[p * n1 + j];
+          W[i * n1 + j] = acc;
+        }
+      return true;
+    };
+    for (int64_t i = 0; i < N * N; ++i) C[i] = step_R[i] + lam * step_shift[i];
+    if (!weight(T - 1)) return 1;
+    for (int64_t i = 0; i < n1; ++i)
+      for (int64_t j = 0; j < n1; ++j) Lz[i * n1 + j] = W[i * n1 + j] + (i == j ? lam : S(0));
+    if (!cholesky(Lz.data(), n1)) status = 2;
+    for (int64_t s = T - 1; s >= 0; --s) {
+      std::memcpy(G.data(), C.data(), sizeof(S) * N * N);
+      if (s >= 1) {
+        if (!weight(s - 1)) return 1;
+        for (int64_t i = 0; i < n1; ++i)
+          for (int64_t j = 0; j < n1; ++j) G[(m + i) * N + m + j] = W[i * n1 + j] + G[(m + i) * N + m + j];
+      }
+      for (int64_t i = 0; i < N; ++i)  // E = Fᵀ L_z (L_z lower triangular)
+        for (int64_t j = 0; j < n1; ++j) {
+          S acc = 0;
+          for (int64_t p = j; p < n1; ++p) acc += Ft[i * n1 + p] * Lz[p * n1 + j];
+          E[i * n1 + j] = acc;
+        }
+      for (int64_t i = 0; i < N; ++i)  // G += E Eᵀ (lower triangle is all the factorisation reads)
+        for (int64_t j = 0; j <= i; ++j) {
+          S acc = 0;
+          for (int64_t p = 0; p < n1; ++p) acc += E[i * n1 + p] * E[j * n1 + p];
+          G[i * N + j] += acc;
+        }
+      if (!cholesky(G.data(), N)) status = 2;
+      // K̃ = U⁻¹ L_zuᵀ with U = L_uuᵀ upper: back substitution row by row (lqt._solve_upper)
+      S* out = gains + (b * T + s) * m * n1;
+      for (int64_t i = m - 1; i >= 0; --i) {
+        for (int64_t c = 0; c < n1; ++c) {
+          S acc = G[(m + c) * N + i];
+          for (int64_t j = i + 1; j < m; ++j) acc -= G[j * N + i] * out[j * n1 + c];
+          out[i * n1 + c] = acc / G[i * N + i];
+        }
+      }
+      for (int64_t i = 0; i < n1; ++i)
+        for (int64_t j = 0; j < n1; ++j) Lz[i * n1 + j] = G[(m + i) * N + m + j];
+    }
+  }
+  return status;
+}
+
+template <typename S>
+int riccati(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targets, const S* Q, const S* qfactor,
+            const S* Ft, const S* step_R, const S* step_shift, S eps4, S* gains) {
+  // the double integrators of the library: 3-D and 2-D, position-only or full-state weights
+  if (n == 6 && m == 3 && r == 3)
+    return riccati_sized<S, 6, 3, 3>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
+  if (n == 6 && m == 3 && r == 6)
+    return riccati_sized<S, 6, 3, 6>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
+  if (n == 4 && m == 2 && r == 2)
+    return riccati_sized<S, 4, 2, 2>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
+  return riccati_sized<S, 0, 0, 0>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, eps4, gains);
 }
 
 }  // namespace
@@ -388,6 +556,12 @@ void predict(const S* table, const S* trans, const S* dur, const S* log_factor, 
                                    int64_t W, int64_t H, double cap, S* out) {                                         \
     FlushSubnormals guard;                                                                                             \
     predict<S>(table, trans, dur, log_factor, K, W, H, S(cap), out);                                                   \
+  }                                                                                                                    \
+  extern "C" int riccati_##SUFFIX(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targets,            \
+                                  const S* Q, const S* qfactor, const S* Ft, const S* step_R, const S* step_shift,    \
+                                  double eps4, S* gains) {                                                             \
+    FlushSubnormals guard;                                                                                             \
+    return riccati<S>(B, T, n, m, r, targets, Q, qfactor, Ft, step_R, step_shift, S(eps4), gains);                     \
   }
 
 TORCHHSMM_EXPORT(double, f64)
