@@ -191,8 +191,53 @@ def test_compiled_online_step_and_prediction_equal_the_reference(dtype):
                 torch.testing.assert_close(kernels.predict_steps(cut_table, trans, cut_dur, log_emit[0], H), ref, **tol)
 
 
-* :func:`predict_steps` — the renewal prediction over a horizon (eq. 12-13), and
-  :class:`BlockedPredictor`, the same solved a block of steps at a time (the pure-torch fast path
-  of the online filter, with :func:`predict_steps` as its plain reference);
-* :func:`riccati_sweep` — the LQT's backward Riccati sweep (eq. 15-17), compiled only: its torch
-  reference is the recursion of :class:`torchhsmm.lqt.LQTSolver`, which calls it.
+@pytest.mark.parametrize("dtype", [F64, F32])
+@pytest.mark.parametrize("block", [1, 4, kernels.PREDICT_BLOCK])
+def test_blocked_prediction_equals_its_plain_reference(dtype, block):
+    """kernels.BlockedPredictor (the pure-torch fast path) against predict_steps on the torch
+    backend (the plain reference: H steps of propagate + emit_step), on the same filtered table:
+    horizons shorter and longer than Dmax and the block, ordinary and far (out-of-range) factors."""
+    tol = dict(rtol=0, atol=1e-10) if dtype == F64 else dict(rtol=0, atol=2e-5)
+    log_init, log_trans, log_dur, log_emit = random_params(5, 12, 8, seed=11, dtype=dtype)
+    init, trans, dur = log_init.exp(), log_trans.exp(), log_dur.exp()
+    with kernels.use_backend("torch"):
+        table = None
+        for t in range(8):
+            table, _, _ = kernels.filter_step(table, init, trans, dur, log_emit[t])
+    before = table.clone()
+    blocked = kernels.BlockedPredictor(trans.contiguous(), dur.contiguous(), block_size=block)
+    torch.testing.assert_close(blocked.surv, dur.flip(-1).cumsum(-1).flip(-1), rtol=0, atol=0)
+    for factor in (log_emit[0], torch.zeros(5, dtype=dtype), 300.0 * log_emit[1]):
+        for H in (1, 7, 30):
+            with kernels.use_backend("torch"):
+                ref = kernels.predict_steps(table, trans, dur, factor, H)
+            got = blocked.predict(table, factor, H)
+            assert got.shape == (H, 5)
+            torch.testing.assert_close(got, ref, **tol)
+    assert torch.equal(table, before)  # the table is not changed
+
+
+@pytest.mark.parametrize("D, H", [(12, 30), (31, 30), (40, 30), (25, 1), (300, 100)])
+def test_compiled_prediction_window_equals_the_plain_steps(D, H):
+    """The compiled prediction carries only the residual times that can still end inside the horizon
+    and applies each emission while shifting: the same marginals as H plain steps of propagate and
+    emit_step, to rounding (1e-14 in float64), with the table longer than, equal to and shorter
+    than the horizon, and with unreachable states (a left-to-right chain: zero mass rows)."""
+    if kernels._library() is None:
+        pytest.skip("no compiled kernels on this machine")
+    K = 5
+    log_init, log_trans, log_dur, log_emit = random_params(K, D, 4, seed=3)
+    chain = torch.full((K, K), -math.inf, dtype=F64)
+    chain[torch.arange(K - 1), torch.arange(1, K)] = 0.0
+    chain[K - 1, K - 1] = 0.0
+    for trans in (log_trans.exp(), chain.exp()):
+        init, dur = log_init.exp(), log_dur.exp()
+        table = None
+        with kernels.use_backend("torch"):
+            for t in range(3):
+                table, _, _ = kernels.filter_step(table, init, trans, dur, log_emit[t])
+            ref = kernels.predict_steps(table, trans, dur, log_emit[3], H)
+        with kernels.use_backend("cpp"):
+            got = kernels.predict_steps(table, trans, dur, log_emit[3], H)
+        torch.testing.assert_close(got, ref, rtol=0, atol=1e-14)
+        torch.testing.assert_close(got.sum(-1), torch.ones(H, dtype=F64), rtol=0, atol=1e-14)
