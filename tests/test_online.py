@@ -197,7 +197,7 @@ def test_default_reading_reuses_the_steps_emission_exactly():
     with a missing entry, the held values; after a step without reading, still the last one."""
     m = random_model()
     f = Filter(m)  # dims = predict_dims = all
-    _, x = m.sample(8, generator=torch.Generator().manual_seed(5))
+    x, _ = m.sample(8, generator=torch.Generator().manual_seed(5))
     for t in range(4):
         f.step(x[t])
         assert f._last_emission is not None  # the shortcut is taken
