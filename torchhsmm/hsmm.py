@@ -19,7 +19,7 @@ from .duration import censored_only, gaussian_log_durations, warn_if_outside_sup
 from .em import Anneal, EMConfig, EmissionWeights, FitResult, Params, fresh_seed, emission_weight_schedule, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob, marginal, masked_emission_log_prob
 from .init import INIT_METHODS, initial_labels
-from .kernels import _warn_at_caller
+from ._checks import warn_at_caller
 from .selection import SELECT_METHODS, demo_folds, heldout_log_likelihood
 
 __all__ = ["HSMM"]
@@ -492,7 +492,7 @@ class HSMM(nn.Module):
             generator = torch.Generator().manual_seed(seed)
         short = [i for i, d in enumerate(demos) if d.shape[0] < self.n_states]
         if short:  # e.g. (n_dims, T) demos read as n_dims steps, or single points given as demos
-            _warn_at_caller(f"demos {short} have {[demos[i].shape[0] for i in short]} time step(s), fewer than "
+            warn_at_caller(f"demos {short} have {[demos[i].shape[0] for i in short]} time step(s), fewer than "
                             f"n_states = {self.n_states}: such a demo cannot pass through every state; expected "
                             f"(T_n, {self.n_dims}) sequences, time first", UserWarning)
         packed = pack_demos(demos)

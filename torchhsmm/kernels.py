@@ -54,6 +54,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ._checks import warn_at_caller
+
 __all__ = [
     "BACKENDS",
     "exp_bound",
@@ -116,9 +118,6 @@ _DEFAULT_BUILD_TIMEOUT = 300.0  # seconds: waiting for another process's build p
 # -fopenmp-simd: the reduction loops vectorise (omp simd pragmas), no OpenMP runtime
 _CFLAGS = ("-O3", "-fopenmp-simd", "-std=c++17", "-fPIC", "-shared")
 _SOURCE = Path(__file__).resolve().with_name("csrc") / "kernels.cpp"
-# the library's and torch's own files, as imported and with symlinks resolved: frames a warning skips
-_NOT_THE_CALLER = tuple({str(Path(m.__file__).parent) + os.sep for m in (sys.modules[__name__], torch)}
-                        | {str(Path(m.__file__).resolve().parent) + os.sep for m in (sys.modules[__name__], torch)})
 
 
 def _backend_from_env() -> str:
@@ -219,17 +218,9 @@ def _compiled(required: bool):
         with _lock:
             warn, _built["warned"] = not _built["warned"], True
         if warn:
-            _warn_at_caller(f"torchhsmm: the compiled kernels could not be built ({_built['error']}); "
+            warn_at_caller(f"torchhsmm: the compiled kernels could not be built ({_built['error']}); "
                             "using the pure-torch kernels (same results, slower)")
     return lib
-
-
-def _warn_at_caller(message: str, category=RuntimeWarning) -> None:
-    """A warning attributed to the first frame outside torchhsmm and torch (the user's line)."""
-    frame, level = sys._getframe(0), 1
-    while frame is not None and frame.f_code.co_filename.startswith(_NOT_THE_CALLER):
-        frame, level = frame.f_back, level + 1
-    warnings.warn(message, category, stacklevel=level)
 
 
 def _library():

@@ -27,7 +27,7 @@ from torch import Tensor
 
 from .frames import frame_gaussians_to_world, lift_frames, validate_frames
 from .gaussian import condition
-from .kernels import _warn_at_caller
+from ._checks import warn_at_caller
 from .lqt import LQTGains, LQTSolver, double_integrator, stacked_feedback, tracking_reference
 from .online import Filter
 from .phase import PhaseModel, phase_schedule_numpy
@@ -228,7 +228,7 @@ class ReplanningPolicy:
         nearest = float(distance.min())
         if nearest > FAR_READING_SD:
             self._warned_far = True
-            _warn_at_caller(f"s = {[round(float(v), 4) for v in s]} lies {nearest:.1f} standard deviations from "
+            warn_at_caller(f"s = {[round(float(v), 4) for v in s]} lies {nearest:.1f} standard deviations from "
                             f"the nearest state's sensory Gaussian (more than {FAR_READING_SD:g} from every state): "
                             "far outside the demonstrations, or in other units (the model's lengths are in "
                             "metres); the policy extrapolates from it", UserWarning)
