@@ -14,38 +14,58 @@ spatial part of the error; the gap to the normal RMSE is the timing the model ge
 
 from __future__ import annotations
 
-from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import Callable, Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 
 from torchhsmm.data import Demos
-from torchhsmm.phase import fit_phase, path_phase
+from torchhsmm.phase import PhaseModel, fit_phase, path_phase
 from torchhsmm.policy import Plan, PointMass, ReplanningPolicy, Rollout, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
 
 from ._common import fit_collecting_notes
 
-__all__ = ["FIT_WARNINGS", "Settings", "clearance_cm", "demo_spread_cm", "duration_bound", "fit_variant", "leave_one_out",
+__all__ = ["Fitted", "Settings", "clearance_cm", "demo_spread_cm", "duration_bound", "fit_skill", "leave_one_out",
            "path_error_cm", "relative_rmse", "reproduce", "reproduce_oracle", "rmse_cm", "stats", "timing_path",
            "waiting_displacement_cm"]
 
 
+@dataclass
 class Settings:
-    """Model and policy settings of one data set (``select``, ``folds``, ``emission_weight``: see :meth:`HSMM.fit`).
+    """Model, EM and policy settings of one data set (``select``, ``folds``, ``emission_weight``: see
+    :meth:`HSMM.fit`; σ in metres and m/s, R in (m/s²)⁻² for 1 kg).
 
     ``emission_weight`` defaults to 1.0 (plain EM); :mod:`experiments.dressing` sets "auto", where
     ``experiments/stream_weights.py`` measured it (not a default for every task: with "auto" the
     S-shape options task chose the wrong option in 7 of 8 training reproductions).
+
+    ``velocity`` fits the velocity HSMM (σ ``reg_velocity`` on the velocity block, also for its
+    phase model); ``r_sweep``, ``substeps``, ``reproduce_train`` and ``loo`` are the extra knobs of
+    :mod:`experiments.relative_time` (``r_sweep`` always holds ``control_weight``; None: every demo).
     """
 
-    def __init__(self, n_states: int, max_duration: int, reg_motor: float, reg_sensory: float, restarts: int,
-                 control_weight: float, horizon: int, init: str = "bins", select: str = "likelihood",
-                 folds: Optional[int] = None, emission_weight=1.0):
-        self.n_states, self.max_duration, self.init = n_states, max_duration, init
-        self.reg_motor, self.reg_sensory = reg_motor, reg_sensory
-        self.restarts, self.control_weight, self.horizon = restarts, control_weight, horizon
-        self.select, self.folds = select, folds
-        self.emission_weight = emission_weight
+    n_states: int
+    max_duration: int
+    restarts: int
+    control_weight: float
+    horizon: int
+    reg_motor: float = 0.01
+    reg_sensory: float = 0.0
+    init: str = "bins"
+    select: str = "likelihood"
+    folds: Optional[int] = None
+    emission_weight: object = 1.0
+    velocity: bool = False
+    reg_velocity: float = 0.05
+    r_sweep: Tuple[float, ...] = ()
+    substeps: int = 5
+    reproduce_train: Optional[List[int]] = None
+    loo: Optional[List[int]] = None
+
+    def __post_init__(self):
+        if self.r_sweep:
+            self.r_sweep = tuple(sorted(set(self.r_sweep) | {self.control_weight}))
 
 
 def duration_bound(demos: Demos) -> int:
@@ -53,30 +73,41 @@ def duration_bound(demos: Demos) -> int:
     return int(1.3 * int(demos.lengths.max())) + 10
 
 
-FIT_WARNINGS: List[str] = []  # what EM warned about: the run fails on these at the end (after writing its outputs)
+class Fitted(NamedTuple):
+    """What :func:`fit_skill` returns: the HSMM, its relative-time model, EM's warnings (messages) and
+    the :class:`~torchhsmm.em.FitResult` (restart chosen, held-out scores)."""
+
+    model: SensorimotorHSMM
+    phase: PhaseModel
+    notes: List[str]
+    fit_result: object
 
 
-def fit_variant(demos: Demos, train: List[int], sensory: bool, cfg: Settings, seed: int):
-    """Fit the HSMM (with or without the sensory block) and its relative-time model on ``train``.
+def fit_skill(demos: Demos, train: List[int], cfg: Settings, *, seed: Optional[int] = None,
+              generator: Optional[torch.Generator] = None, sensory: bool = True) -> Fitted:
+    """Fit the sensorimotor HSMM (eq. 19's σ from ``cfg``) and its relative-time model on ``train``.
 
     Only the demos of ``train`` reach :meth:`HSMM.fit`, so a held-out restart selection nested in
-    a leave-one-out never sees the left-out demo. EM's warnings are collected into
-    ``FIT_WARNINGS``; an experiment fails on them once its outputs are written.
+    a leave-one-out never sees the left-out demo. ``sensory=False`` drops the sensory block. EM's
+    RuntimeWarnings come back as ``notes``: an experiment reports them and fails on them once its
+    outputs are written. Randomness: a fresh generator from ``seed``, or ``generator`` (drawn from).
     """
-    g = torch.Generator().manual_seed(seed)
+    if (seed is None) == (generator is None):
+        raise ValueError(f"fit_skill needs exactly one of seed and generator; got seed={seed!r}, "
+                         f"generator={generator!r}")
+    g = torch.Generator().manual_seed(seed) if generator is None else generator
     model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1] if sensory else 0,
-                             cfg.max_duration, dtype=demos.x.dtype)
+                             cfg.max_duration, dtype=demos.x.dtype, velocity=cfg.velocity)
     observations = model.demo_observations(demos)  # once, not once per training demo
     ys = [observations[n] for n in train]
-    result, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
-                                         n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False,
+    reg = model.regularisation(cfg.reg_motor, cfg.reg_sensory, velocity=cfg.reg_velocity if cfg.velocity else None)
+    result, notes = fit_collecting_notes(model, ys, reg=reg, n_restarts=cfg.restarts, init=cfg.init, generator=g,
+                                         verbose=False,
                                          select=cfg.select if len(train) > 1 else "likelihood",  # one demo: nothing to hold out
                                          folds=min(cfg.folds, len(train)) if cfg.folds else None,
                                          emission_weight=cfg.emission_weight)
-    FIT_WARNINGS.extend(notes)
-    phase = fit_phase(model, ys, reg=cfg.reg_motor)
-    model.fit_result = result  # for the structure summary
-    return model, phase
+    phase = fit_phase(model, ys, reg=cfg.reg_motor, reg_velocity=cfg.reg_velocity)
+    return Fitted(model, phase, notes, result)
 
 
 def _policy_settings(cfg: Optional[Settings], horizon: Optional[int], control_weight: Optional[float], who: str):

@@ -88,12 +88,10 @@ from robots.baxter import Baxter
 from robots.plant import ArmPlant
 from robots.sim import ArmSimulator
 from .tasks.dressing import DRESSING_PHASES, DressingTask, dressing_ground_truth, synthetic_dressing
-from torchhsmm.phase import fit_phase
 from torchhsmm.policy import PointMass, ReplanningPolicy, rollout
-from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, write_outputs
-from ._harness import stats
+from ._common import ClaimCheck, markdown_table, parser, write_outputs
+from ._harness import Settings, duration_bound, fit_skill, stats
 from .tasks.approach import approach_demos, random_scenarios
 
 NAME = "baxter_dressing"
@@ -141,19 +139,17 @@ def main(argv=None) -> dict:
     # demonstrations and model
     data = synthetic_dressing(n_dressing, n_waiting, task=task, generator=g)
     demos = data.demos
-    model = SensorimotorHSMM(8, 2, 3, 3, max_duration=300)
-    ys = model.demo_observations(demos)
     # time bins (left-to-right) initialisation: k-means on this data splits the demos into
     # separate short paths (the over-fitting of Fig. 10) for most seeds
-    fit, fit_notes = fit_collecting_notes(model, ys, reg=model.regularisation(0.01, 0.3), n_restarts=restarts,
-                                          init="bins", generator=g, verbose=False)
+    cfg = Settings(n_states=8, max_duration=300, restarts=restarts, control_weight=CONTROL_WEIGHT, horizon=100,
+                   reg_motor=0.01, reg_sensory=0.3, init="bins")
+    model, phase, fit_notes, fit = fit_skill(demos, list(range(demos.n_demos)), cfg, generator=g)
     # the expected note: the waiting state is only ever seen cut by the end of its demonstration
     # (right-censored), so EM pushes its duration against max_duration whatever that bound is; the
     # truncated table only drops the far tail of waiting, which the 3 s rollout never reaches
     for note in fit_notes:
         print(f"note from EM: {note}")
-    phase = fit_phase(model, ys)
-    policy = ReplanningPolicy(model, phase, dt=demos.dt, horizon=100, mode="sensory-constant",
+    policy = ReplanningPolicy(model, phase, dt=demos.dt, horizon=cfg.horizon, mode="sensory-constant",
                               observe="sensory", control_weight=CONTROL_WEIGHT)
     fitted = time.perf_counter()
 
@@ -672,12 +668,10 @@ def compare_controllers(robot, q0, x0, mass, quick: bool, generator, restarts: i
     data = approach_demos(synthetic_dressing(n_dressing, n_waiting, task=task, generator=generator), task,
                           n_approach, generator=generator)
     demos = data.demos
-    model = SensorimotorHSMM(8, 2, 3, 3, max_duration=int(1.3 * int(demos.lengths.max())) + 10)
+    cfg = Settings(n_states=8, max_duration=duration_bound(demos), restarts=2 if quick else restarts,
+                   control_weight=CONTROL_WEIGHT, horizon=100, reg_motor=0.01, reg_sensory=0.3, init="bins")
+    model, phase, notes, _ = fit_skill(demos, list(range(demos.n_demos)), cfg, generator=generator)
     ys = model.demo_observations(demos)
-    _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(0.01, 0.3),
-                                    n_restarts=2 if quick else restarts, init="bins", generator=generator,
-                                    verbose=False)
-    phase = fit_phase(model, ys)
     segments = segment_states(model, ys, data.phase)
     policies = {
         "proposed": ReplanningPolicy(model, phase, dt=demos.dt, horizon=100, mode="sensory-constant",

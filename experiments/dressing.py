@@ -44,12 +44,10 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from torchhsmm.data import Demos, load_demos_npz, load_pbdlib_test_wait
-from torchhsmm.phase import fit_phase
-from torchhsmm.sensorimotor import SensorimotorHSMM
 from torchhsmm.structure import analyse, format_route
 
-from ._common import fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import (FIT_WARNINGS, Settings, duration_bound, fit_variant, leave_one_out, path_error_cm, reproduce,
+from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
+from ._harness import (Settings, duration_bound, fit_skill, leave_one_out, path_error_cm, reproduce,
                        reproduce_oracle, rmse_cm, stats, waiting_displacement_cm)
 from ._plots import ellipse
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
@@ -86,13 +84,14 @@ PROTOCOLS = {
 }
 
 
-def structure_summary(model, ys: List[Tensor], train: List[int]) -> dict:
+def structure_summary(model, res, ys: List[Tensor], train: List[int]) -> dict:
     """What EM chose (:func:`torchhsmm.structure.analyse`): the restart, each demo's state sequence,
     the states only one demo uses (per-demo branches), broad or bimodal durations, the routes.
 
     Per-demo branches and broad durations are the overfitting that costs leave-one-out accuracy.
+    ``res``: the model's :class:`~torchhsmm.em.FitResult` (None: unknown).
     """
-    h, res = model, getattr(model, "fit_result", None)  # the model is the HSMM
+    h = model  # the model is the HSMM
     st = analyse(h, ys)
     return {
         "restart": None if res is None else res.best,
@@ -130,21 +129,24 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
     pool = list(range(demos.n_demos)) if PROTOCOLS[protocol][0] == "all" else dressing
     loo = pool if loo is None else loo
     fitted, loo_fits, oracles = {}, {}, {}
+    notes: List[str] = []  # EM's warnings over every fit of this evaluation
     results: Dict[str, dict] = {}
 
     def oracle_cm(key, train, fitted_model, n):
         """Timing-oracle RMSE of demo n (one per model, not per policy row: the oracle ignores the policy mode)."""
         cache = (key, tuple(train), n)
         if cache not in oracles:
-            oracles[cache] = rmse_cm(reproduce_oracle(*fitted_model, demos, n, cfg=cfg)[1], demos.demo(n).x)
+            oracles[cache] = rmse_cm(reproduce_oracle(fitted_model.model, fitted_model.phase, demos, n, cfg=cfg)[1],
+                                     demos.demo(n).x)
         return oracles[cache]
 
     bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: fits and reproductions", leave=False)
     for name, (sensory, mode, observe) in variants.items():
         key = "sm" if sensory else "mo"
         if key not in fitted:
-            fitted[key] = fit_variant(demos, pool, sensory, cfg, seed)
-        model, phase = fitted[key]
+            fitted[key] = fit_skill(demos, pool, cfg, seed=seed, sensory=sensory)
+            notes.extend(fitted[key].notes)
+        model, phase = fitted[key].model, fitted[key].phase
         train_err, train_path, train_oracle = [], [], []
         for n in dressing:
             x = reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
@@ -158,11 +160,12 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         def fit(train, key=key, sensory=sensory):
             cache = (key, tuple(train))
             if cache not in loo_fits:
-                loo_fits[cache] = fit_variant(demos, train, sensory, cfg, seed)
+                loo_fits[cache] = fit_skill(demos, train, cfg, seed=seed, sensory=sensory)
+                notes.extend(loo_fits[cache].notes)
             return loo_fits[cache]
 
         def score(fitted_fold, n, key=key):
-            x = reproduce(*fitted_fold, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
+            x = reproduce(fitted_fold.model, fitted_fold.phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
             if labels[n] == "waiting":
                 return ("waiting", waiting_displacement_cm(x))
             train = [m for m in pool if m != n]  # the fold's model: the left-out demo's path under it
@@ -205,12 +208,12 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
                                                "waiting_displacement_loo_per_demo", "oracle_train_per_demo",
                                                "oracle_test_per_demo")}
                      for k, v in results.items()},
-        "structure": {k: structure_summary(m, ys_of(m), pool) for k, (m, _) in fitted.items()},
+        "structure": {k: structure_summary(f.model, f.fit_result, ys_of(f.model), pool) for k, f in fitted.items()},
         "n_states": cfg.n_states, "max_duration": cfg.max_duration, "n_restarts": cfg.restarts, "init": cfg.init,
         "select": cfg.select, "folds": cfg.folds,
         "reg_motor_m": cfg.reg_motor, "reg_sensory_m": cfg.reg_sensory, "control_weight": cfg.control_weight,
         "dressing_demos": dressing, "waiting_demos": waiting, "leave_one_out_demos": loo, "dt": demos.dt,
-        "models": fitted,
+        "models": fitted, "notes": notes,
     }
 
 
@@ -274,7 +277,7 @@ def fail_on_notes(notes: List[str]) -> None:
 
 def _headline(res: dict) -> dict:
     """The keys metrics.json has always had (rmse_cm, waiting_displacement_cm, ...) from one protocol."""
-    return {k: v for k, v in res.items() if k != "models"}
+    return {k: v for k, v in res.items() if k not in ("models", "notes")}
 
 
 def main(argv=None) -> dict:
@@ -284,7 +287,7 @@ def main(argv=None) -> dict:
                    help=f"how EM's restarts are chosen (HSMM.fit select=; default {DEFAULT_SELECT})")
     args = p.parse_args(argv)
     t0 = time.time()
-    FIT_WARNINGS.clear()
+    fit_warnings: List[str] = []
     torch.set_num_threads(1)  # many small ops: one thread is faster on a shared 2-core machine
     quick = args.quick
     if args.demos is not None:
@@ -310,6 +313,7 @@ def main(argv=None) -> dict:
         res = evaluate(demos, cfg, args.seed, protocol=protocol, loo=quick_loo if quick else None,
                        label="synthetic" if args.demos is None else "npz")
         fitted = res.pop("models")
+        fit_warnings.extend(res.pop("notes"))
         models = fitted if protocol == "all_demos" else models
         by_protocol[protocol] = res
         texts.append(table(res, paper=args.demos is None))
@@ -342,6 +346,7 @@ def main(argv=None) -> dict:
             rec_res = evaluate(rec, rec_cfg, args.seed, protocol="all_demos", loo=[0, 4] if quick else None,
                                label="pbdlib")
             rec_models = rec_res.pop("models")
+            fit_warnings.extend(rec_res.pop("notes"))
             rec_text = table(rec_res, paper=False)
             print("\nTable 1 layout — recorded pbdlib demos HMR/test_wait (0-3 reach, 4-7 wait)")
             print(rec_text)
@@ -349,12 +354,12 @@ def main(argv=None) -> dict:
             sections.append(("recorded pbdlib demos HMR/test_wait", rec_text))
             _reproduction_figure(rec, rec_models["sm"], rec_cfg, [0, 4], args.out / "pbdlib_reproduction.png",
                                  title="pbdlib HMR/test_wait")
-    metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
+    metrics["fit_warnings"] = sorted(set(fit_warnings))
     metrics["seconds"] = time.time() - t0
     write_outputs(args.out, metrics, "\n\n".join(f"## {t}\n\n{s}" for t, s in sections),
                   "Dressing: RMSE between demonstrations and reproductions (Table 1)")
     print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")
-    fail_on_notes(FIT_WARNINGS)
+    fail_on_notes(fit_warnings)
     return metrics
 
 
@@ -385,7 +390,7 @@ def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
     plt.close(fig)
 
     # Fig. 8: state Gaussians in each frame and the sensory block
-    model = models["sm"][0]
+    model = models["sm"].model
     means, covs = model.frame_gaussians()
     sens = model.sensory_dims
     cov_all = model.covariances
@@ -426,7 +431,7 @@ def _reproduction_figure(demos: Demos, fitted, cfg: Settings, picks, path: Path,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    model, phase = fitted
+    model, phase = fitted.model, fitted.phase
     colors = plt.cm.tab10.colors
     fig, axes = plt.subplots(2, len(picks), figsize=(6 * len(picks), 7), gridspec_kw={"height_ratios": [2, 1]},
                              squeeze=False)

@@ -54,11 +54,9 @@ from tqdm.auto import tqdm
 from torchhsmm.data import Demos
 from torchhsmm.frames import frame_gaussians_to_world
 from torchhsmm.online import Filter
-from torchhsmm.phase import fit_phase
-from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import Settings, path_error_cm, reproduce, reproduce_oracle, rmse_cm
+from ._common import ClaimCheck, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
+from ._harness import Settings, fit_skill, path_error_cm, reproduce, reproduce_oracle, rmse_cm
 from ._plots import ellipse
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
                             obstacle_demos, s_shape_demos, side_option)
@@ -69,7 +67,6 @@ LOW_MASS = 0.05        # "low probability": the forward messages never put more 
 ACTIVE_MASS = 0.5      # "activated": the forward messages put more than half their mass on them at some tick
 SHARE = 0.8            # a claim over reproductions holds when it holds in >= 80 % of them
 NEAR_CM = 2.0          # "target reached": final distance below 2 cm
-FIT_WARNINGS: List[str] = []
 
 
 @dataclass
@@ -134,18 +131,14 @@ def pbdlib_setup(name: str, quick: bool) -> Optional[TaskSetup]:
 
 
 def fit(setup: TaskSetup, train: List[int], seed: int):
-    """Sensorimotor HSMM (frames + sensory block) and its relative-time model on demos ``train``."""
-    cfg, demos = setup.cfg, setup.demos
-    g = torch.Generator().manual_seed(seed)
-    model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, demos.s.shape[-1], cfg.max_duration,
-                             dtype=demos.x.dtype)
-    observations = model.demo_observations(demos)
+    """Sensorimotor HSMM (frames + sensory block) and its relative-time model on demos ``train``.
+
+    Returns (model, phase, the training demos' observations, EM's warnings named by the data set).
+    """
+    fitted = fit_skill(setup.demos, train, setup.cfg, seed=seed)
+    observations = fitted.model.demo_observations(setup.demos)
     ys = [observations[n] for n in train]
-    _, notes = fit_collecting_notes(model, ys, reg=model.regularisation(cfg.reg_motor, cfg.reg_sensory),
-                                    n_restarts=cfg.restarts, init=cfg.init, generator=g, verbose=False)
-    FIT_WARNINGS.extend(f"{setup.name}: {m}" for m in notes)
-    phase = fit_phase(model, ys, reg=cfg.reg_motor)
-    return model, phase, ys
+    return fitted.model, fitted.phase, ys, [f"{setup.name}: {m}" for m in fitted.notes]
 
 
 def state_usage(model, ys: List[torch.Tensor], groups: List[str]) -> Dict[str, List[int]]:
@@ -206,7 +199,7 @@ def evaluate(setup: TaskSetup, seed: int, loo: Optional[List[int]] = None) -> di
     loo = list(range(N)) if loo is None else loo
     everyone = list(range(N))
     bar = tqdm(total=1 + N + 2 * len(loo), desc=f"{setup.name}: fits and reproductions", leave=False)
-    model, phase, ys = fit(setup, everyone, seed)
+    model, phase, ys, notes = fit(setup, everyone, seed)
     usage = state_usage(model, ys, setup.situation)
     bar.update(1)
     train = []
@@ -216,12 +209,13 @@ def evaluate(setup: TaskSetup, seed: int, loo: Optional[List[int]] = None) -> di
     test = []
     for n in loo:
         held = [m for m in everyone if m != n]
-        m_loo, ph_loo, ys_loo = fit(setup, held, seed)
+        m_loo, ph_loo, ys_loo, fold_notes = fit(setup, held, seed)
+        notes.extend(fold_notes)
         bar.update(1)
         test.append(reproduce_one(setup, m_loo, ph_loo, n, state_usage(m_loo, ys_loo, [setup.situation[m] for m in held])))
         bar.update(1)
     bar.close()
-    return {"model": (model, phase), "usage": usage, "train": train, "test": test}
+    return {"model": (model, phase), "usage": usage, "train": train, "test": test, "notes": notes}
 
 
 def summarise(rows: List[dict], setup: TaskSetup) -> dict:
@@ -342,7 +336,7 @@ def _public(rows: List[dict]) -> List[dict]:
 
 
 def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = None):
-    """Evaluate one data set, print its tables, draw its figure; returns (metrics, markdown)."""
+    """Evaluate one data set, print its tables, draw its figure; returns (metrics, markdown, EM's warnings)."""
     t0 = time.time()
     res = evaluate(setup, seed, loo)
     res["train_summary"] = summarise(res["train"], setup)
@@ -371,7 +365,7 @@ def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = 
         "claims": cl, "claims_training": cl_train, "claim_names": checked.names, "claim_reasons": checked.reasons,
         "figure": figure, "seconds": time.time() - t0,
     }
-    return metrics, text
+    return metrics, text, res["notes"]
 
 
 CRITERIA = (f"Criteria: a state is *used* in a situation when it covers ≥ {USED_FRACTION:.0%} of that situation's "
@@ -387,7 +381,7 @@ CRITERIA = (f"Criteria: a state is *used* in a situation when it covers ≥ {USE
 def main(argv=None) -> dict:
     args = parser(__doc__.splitlines()[0], NAME).parse_args(argv)
     t0 = time.time()
-    FIT_WARNINGS.clear()
+    fit_warnings: List[str] = []
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     quick = args.quick
@@ -397,7 +391,8 @@ def main(argv=None) -> dict:
     for make in (s_shape_setup, obstacle_setup):
         setup = make(quick, args.seed)
         loo = _quick_loo(setup) if quick else None
-        m, text = run_task(setup, args.seed, args.out, loo)
+        m, text, notes = run_task(setup, args.seed, args.out, loo)
+        fit_warnings.extend(notes)
         metrics[setup.name] = m
         claims_all[setup.name] = m["claims"]
         sections.append((setup.title, text))
@@ -409,7 +404,8 @@ def main(argv=None) -> dict:
     else:
         for name in (["test_HMR"] if quick else ["test_HMR", "test_options"]):
             setup = pbdlib_setup(name, quick)
-            m, text = run_task(setup, args.seed, args.out, [0] if quick else None)  # quick: one left out
+            m, text, notes = run_task(setup, args.seed, args.out, [0] if quick else None)  # quick: one left out
+            fit_warnings.extend(notes)
             metrics[setup.name] = m
             claims_all[setup.name] = m["claims"]
             sections.append((setup.title, text))
@@ -419,7 +415,7 @@ def main(argv=None) -> dict:
     # the index's dotted names: <data set>.<claim>
     metrics["claim_names"] = {f"{g}.{k}": v for g in claims_all for k, v in metrics[g]["claim_names"].items()}
     metrics["claim_reasons"] = {f"{g}.{k}": v for g in claims_all for k, v in metrics[g]["claim_reasons"].items()}
-    metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
+    metrics["fit_warnings"] = sorted(set(fit_warnings))
     metrics["seconds"] = time.time() - t0
     body = CRITERIA + "\n\n" + "\n\n".join(f"## {t}\n\n{s}" for t, s in sections)
     write_outputs(args.out, metrics, body, "Options chosen by sensing (Figs 5 and 6)")

@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -53,12 +54,9 @@ import torch
 from tqdm.auto import tqdm
 
 from torchhsmm.data import Demos, stack_demos
-from torchhsmm.phase import fit_phase
-from torchhsmm.sensorimotor import SensorimotorHSMM
 
-from ._common import ClaimCheck, fit_collecting_notes, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import leave_one_out, reproduce, reproduce_oracle, rmse_cm, stats
-from ._harness import duration_bound
+from ._common import ClaimCheck, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
+from ._harness import Settings, duration_bound, fit_skill, leave_one_out, reproduce, reproduce_oracle, rmse_cm, stats
 from .dressing import synthetic_task
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
@@ -75,37 +73,17 @@ R_SWEEP = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
 R_SWEEP_QUICK = (1e-3, 1e-1)
 
 
-class Settings:
-    """Model and policy settings of one data set (σ in metres and m/s, R in (m/s²)⁻² for 1 kg)."""
+def fit_models(demos: Demos, train: List[int], cfg: Settings, seed: int) -> Tuple[dict, List[str]]:
+    """The position-only HSMM (for b) and the velocity HSMM with its phase model (for a and c) on ``train``.
 
-    def __init__(self, n_states: int, max_duration: int, restarts: int, horizon: int, control_weight: float,
-                 r_sweep: Sequence[float], reg_position: float = 0.01, reg_velocity: float = 0.05,
-                 substeps: int = 5, reproduce_train: Optional[List[int]] = None, loo: Optional[List[int]] = None):
-        self.n_states, self.max_duration, self.restarts, self.horizon = n_states, max_duration, restarts, horizon
-        self.control_weight, self.r_sweep = control_weight, tuple(sorted(set(r_sweep) | {control_weight}))
-        self.reg_position, self.reg_velocity, self.substeps = reg_position, reg_velocity, substeps
-        self.reproduce_train, self.loo = reproduce_train, loo  # None: every demo
-
-
-FIT_WARNINGS: List[str] = []
-
-
-def fit_models(demos: Demos, train: List[int], cfg: Settings, seed: int) -> dict:
-    """The position-only HSMM (for b) and the velocity HSMM with its phase model (for a and c) on ``train``."""
-    fitted = {}
+    Returns ({velocity: (model, phase or None)}, EM's warnings). ``cfg.velocity`` is ignored: both are fitted.
+    """
+    fitted, notes = {}, []
     for velocity in (False, True):
-        g = torch.Generator().manual_seed(seed)
-        model = SensorimotorHSMM(cfg.n_states, demos.n_frames, demos.dim, 0, cfg.max_duration,
-                                 dtype=demos.x.dtype, velocity=velocity)
-        observations = model.demo_observations(demos)
-        ys = [observations[n] for n in train]
-        reg = model.regularisation(cfg.reg_position, velocity=cfg.reg_velocity if velocity else None)
-        _, notes = fit_collecting_notes(model, ys, reg=reg, n_restarts=cfg.restarts, init="bins", generator=g,
-                                        verbose=False)
-        FIT_WARNINGS.extend(notes)
-        phase = fit_phase(model, ys, reg=cfg.reg_position, reg_velocity=cfg.reg_velocity) if velocity else None
-        fitted[velocity] = (model, phase)
-    return fitted
+        fit = fit_skill(demos, train, replace(cfg, velocity=velocity), seed=seed, sensory=False)
+        notes.extend(fit.notes)
+        fitted[velocity] = (fit.model, fit.phase if velocity else None)
+    return fitted, notes
 
 
 def variant_policy(fitted: dict, variant: str):
@@ -182,18 +160,24 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, label: str) -> dict:
     shown = everyone if cfg.reproduce_train is None else cfg.reproduce_train
     bar = tqdm(total=len(shown) + len(loo), desc=f"{label}: reproductions (train, then leave-one-out)",
                leave=False)
-    fitted = fit_models(demos, everyone, cfg, seed)
+    fitted, notes = fit_models(demos, everyone, cfg, seed)
+
+    def fit_fold(idx):
+        fold, fold_notes = fit_models(demos, idx, cfg, seed)
+        notes.extend(fold_notes)
+        return fold
+
     train, rollouts = [], {}
     for n in shown:
         scores, kept = reproduce_all(fitted, demos, n, cfg, cfg.r_sweep, keep=True)
         train.append(scores)
         rollouts[n] = kept
         bar.update(1)
-    test = leave_one_out(everyone, loo, lambda idx: fit_models(demos, idx, cfg, seed),
+    test = leave_one_out(everyone, loo, fit_fold,
                          lambda f, n: reproduce_all(f, demos, n, cfg, cfg.r_sweep), progress=lambda: bar.update(1))
     bar.close()
     return {"train": summarise(train, cfg.r_sweep), "test": summarise(test, cfg.r_sweep),
-            "fitted": fitted, "rollouts": rollouts, "train_demos": shown, "leave_one_out_demos": loo}
+            "fitted": fitted, "rollouts": rollouts, "train_demos": shown, "leave_one_out_demos": loo, "notes": notes}
 
 
 # ------------------------------------------------------------------ claims and tables
@@ -417,7 +401,7 @@ def run_dataset(demos: Demos, cfg: Settings, seed: int, label: str):
     out["by_control_weight"] = _strip(res)
     out["settings"] = {"n_states": cfg.n_states, "max_duration": cfg.max_duration, "n_restarts": cfg.restarts,
                        "horizon": cfg.horizon, "control_weight": R0, "r_sweep": list(cfg.r_sweep),
-                       "reg_position_m": cfg.reg_position, "reg_velocity_m_s": cfg.reg_velocity, "dt": demos.dt,
+                       "reg_position_m": cfg.reg_motor, "reg_velocity_m_s": cfg.reg_velocity, "dt": demos.dt,
                        "n_demos": demos.n_demos, "reproduced_train_demos": res["train_demos"],
                        "leave_one_out_demos": res["leave_one_out_demos"],
                        "peak_window_s": PEAK_WINDOW_S}
@@ -433,7 +417,7 @@ def main(argv=None) -> dict:
     p.add_argument("--control-weight", type=float, default=1e-3, help="R of eq. 15 for the main comparison")
     args = p.parse_args(argv)
     t0 = time.time()
-    FIT_WARNINGS.clear()
+    fit_warnings: List[str] = []
     torch.set_num_threads(1)
     quick = args.quick
     sweep = R_SWEEP_QUICK if quick else R_SWEEP
@@ -453,6 +437,7 @@ def main(argv=None) -> dict:
                    reproduce_train=[0, 1] if quick else None, loo=[0] if quick else None)
     print(f"synthetic 3-D dressing: {demos.n_demos} demonstrations, dt = {demos.dt} s, K = {cfg.n_states}")
     out, text, res = run_dataset(demos, cfg, args.seed, "synthetic")
+    fit_warnings.extend(res["notes"])
     floor = reference_floor(demos, task, demos.dt)
     out["noise_free_reference"] = floor
     text += (f"\n\nFor scale: the noise-free demonstration at the mean pace has an integrated squared jerk of "
@@ -479,12 +464,13 @@ def main(argv=None) -> dict:
                            control_weight=args.control_weight, r_sweep=sweep)
         print(f"\nrecorded S-shapes (pbdlib TPGMM/hmmr_plot): {rec.n_demos} demonstrations, dt = {rec.dt} s")
         rec_out, rec_text, rec_res = run_dataset(rec, rec_cfg, args.seed, "pbdlib")
+        fit_warnings.extend(rec_res["notes"])
         metrics["pbdlib_hmmr_plot"] = rec_out
         sections.append(("Recorded S-shapes, pbdlib TPGMM/hmmr_plot (Fig. 2)", rec_text))
         print("\n" + rec_text)
         figure(rec, rec_res["rollouts"][0], 0, rec_cfg, (0, 1), ("x", "y"), args.out / "fig13_s_shapes.png",
                "recorded S-shapes")
-    metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
+    metrics["fit_warnings"] = sorted(set(fit_warnings))
     metrics["seconds"] = time.time() - t0
     preface = ("Every demonstration is reproduced in its situation from durations and transitions only "
                "(policy mode time-only), on the training set (model learned from every demo) and by "

@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from ._common import ClaimCheck, markdown_table, parser, write_outputs
 from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
-from ._harness import FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce, reproduce_oracle
+from ._harness import Settings, duration_bound, fit_skill, reproduce, reproduce_oracle
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
 
 NAME = "shoe"
@@ -79,7 +79,7 @@ CONTROL_WEIGHT, HORIZON = 1e-3, 100
 
 def _reproduce_situation(fitted, demos, members, spec, cfg):
     """One rollout in the situation of ``members`` (they share start, foot and obstacle), as long as the longest."""
-    model, phase = fitted
+    model, phase = fitted.model, fitted.phase
     _, mode, observe = spec[1], spec[2], spec[3]
     T = max(int(demos.lengths[n]) for n in members)
     return reproduce(model, phase, demos, members[0], mode=mode, observe=observe, cfg=cfg, n_ticks=T)[1]
@@ -100,17 +100,19 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     tested = situations[-1:] if quick else situations
     results, paths = {}, {}
     fits, oracles = {}, {}  # the extra rows reuse the fits (and timing oracles) of the same model
+    notes: List[str] = []  # EM's warnings over every fit
 
     def fit(spec, cfg, train):
         key = (spec[0], spec[1], tuple(train))
         if key not in fits:
-            fits[key] = fit_variant(demos, train, spec[0], cfg, seed)
+            fits[key] = fit_skill(demos, train, cfg, seed=seed, sensory=spec[0])
+            notes.extend(fits[key].notes)
         return fits[key]
 
     def oracle(spec, cfg, train, fitted, n):
         key = (spec[0], spec[1], tuple(train), n)
         if key not in oracles:
-            oracles[key] = reproduce_oracle(*fitted, demos, n, cfg=cfg)[1]
+            oracles[key] = reproduce_oracle(fitted.model, fitted.phase, demos, n, cfg=cfg)[1]
         return oracles[key]
 
     everyone = list(range(demos.n_demos))
@@ -150,7 +152,7 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
                          "oracle_rmse_cm": {s: stats(v) for s, v in rmse_oracle.items()},
                          "pull_far_obstacle_cm": {s: stats(v) for s, v in pull.items()},
                          "per_demo_relative": rel, "pull_per_demo": pull, "models": full}
-    return {"results": results, "paths": paths, "spread_cm": spread, "members": members, "far": far}
+    return {"results": results, "paths": paths, "spread_cm": spread, "members": members, "far": far, "notes": notes}
 
 
 def _side(x: torch.Tensor, obstacle: torch.Tensor) -> int:
@@ -164,13 +166,18 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     spec = (True, "kmeans", "sensory-constant", "sensory")
     cfg = _settings(demos, 7, "kmeans", quick)
     everyone = list(range(demos.n_demos))
-    full = fit_variant(demos, everyone, True, cfg, seed)
+    full = fit_skill(demos, everyone, cfg, seed=seed)
+    notes = list(full.notes)  # EM's warnings over every fit
     loo = everyone[:1] + everyone[-1:] if quick else everyone
     obstacle = data.obstacle[0]
     out = {"train": {}, "test": {}}
     for split in ("train", "test"):
         for n in (loo if split == "test" else everyone):
-            fitted = full if split == "train" else fit_variant(demos, [m for m in everyone if m != n], True, cfg, seed)
+            if split == "train":
+                fitted = full
+            else:
+                fitted = fit_skill(demos, [m for m in everyone if m != n], cfg, seed=seed)
+                notes.extend(fitted.notes)
             x = _reproduce_situation(fitted, demos, [n], spec, cfg)
             side = int(data.side[n])
             row = {"demo_side": side, "path": x}
@@ -196,7 +203,7 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
             "max_final_distance_to_foot_cm": max(rows[n]["final_distance_to_foot_cm"] for n in reach) if reach else None,
             "per_demo": {int(n): {k: v for k, v in r.items() if k != "path"} for n, r in rows.items()},
         }
-    return {"summary": summary, "rows": out, "model": full, "loo_demos": loo}
+    return {"summary": summary, "rows": out, "model": full, "loo_demos": loo, "notes": notes}
 
 
 # ------------------------------------------------------------------ main
@@ -228,7 +235,6 @@ def claims(m: dict) -> ClaimCheck:
 def main(argv=None) -> dict:
     args = parser(__doc__.splitlines()[0], NAME).parse_args(argv)
     t0 = time.time()
-    FIT_WARNINGS.clear()
     torch.set_num_threads(1)
     quick = args.quick
     g = torch.Generator().manual_seed(args.seed)
@@ -278,7 +284,7 @@ def main(argv=None) -> dict:
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     _figures(data_b, res_b, data_a, res_a, args.out)
-    metrics["fit_warnings"] = sorted(set(FIT_WARNINGS))
+    metrics["fit_warnings"] = sorted(set(res_b["notes"] + res_a["notes"]))
     metrics["seconds"] = time.time() - t0
     write_outputs(args.out, metrics, text, "Shoe with an obstacle (Table 2, Fig. 18-22)")
     print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")

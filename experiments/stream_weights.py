@@ -33,8 +33,8 @@ import torch
 from torchhsmm.em import Anneal
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import (FIT_WARNINGS, Settings, duration_bound, fit_variant, reproduce, reproduce_oracle, rmse_cm,
-                       stats, waiting_displacement_cm)
+from ._harness import (Settings, duration_bound, fit_skill, reproduce, reproduce_oracle, rmse_cm, stats,
+                       waiting_displacement_cm)
 from ._sweep import add_arguments, run_sweep
 
 NAME = "stream_weights"
@@ -97,12 +97,10 @@ def cell(s: dict) -> dict:
     pool = _pool(demos, s["protocol"])
     fold = s["fold"]
     train = pool if fold < 0 else [m for m in pool if m != fold]
-    FIT_WARNINGS.clear()
-    model, phase = fit_variant(demos, train, sensory, cfg, s["seed"])
-    res = model.fit_result
+    model, phase, notes, res = fit_skill(demos, train, cfg, seed=s["seed"], sensory=sensory)
     chosen = res.emission_weight[res.best] if res.emission_weight else 1.0
     out = {"emission_weight": chosen if not isinstance(chosen, Anneal) else f"anneal from {chosen.start:.4g}",
-           "objective": res.objective, "fit_warnings": list(FIT_WARNINGS), "dressing": {}, "waiting": {},
+           "objective": res.objective, "fit_warnings": list(notes), "dressing": {}, "waiting": {},
            "oracle": {}, "heldout_nats_per_point": None}
     targets = pool if fold < 0 else [fold]
     for n in targets:

@@ -69,11 +69,11 @@ def _four_demos():
 
 
 @pytest.mark.parametrize("train", [[0, 2], [3, 1]])
-def test_fit_variant_fits_on_the_train_demos_only(monkeypatch, train):
+def test_fit_skill_fits_on_the_train_demos_only(monkeypatch, train):
     """A leave-one-out leak (fitting on every demo whatever ``train`` says) only improves scores,
     so the smoke tests cannot see it: the fit and the phase model must get exactly these demos."""
     from experiments import _harness
-    from experiments._harness import Settings, fit_variant
+    from experiments._harness import Settings, fit_skill
 
     demos = _four_demos()
     seen = {}
@@ -91,7 +91,7 @@ def test_fit_variant_fits_on_the_train_demos_only(monkeypatch, train):
     monkeypatch.setattr(_harness, "fit_phase", spy_phase)
     cfg = Settings(n_states=2, max_duration=40, reg_motor=1e-3, reg_sensory=1e-3, restarts=1, control_weight=1e-4,
                    horizon=10, init="bins")
-    model, _ = fit_variant(demos, train, True, cfg, seed=0)
+    model = fit_skill(demos, train, cfg, seed=0).model
     every = model.demo_observations(demos)
     for stage in ("fit", "phase"):
         assert len(seen[stage]) == len(train), stage
@@ -100,7 +100,7 @@ def test_fit_variant_fits_on_the_train_demos_only(monkeypatch, train):
 def _small_dressing(n_dressing=3):
     """Three synthetic dressing demos (no waiting), cut to every 4th step, and a sensorimotor fit on them."""
     from torchhsmm.data import Demos
-    from experiments._harness import Settings, duration_bound, fit_variant
+    from experiments._harness import Settings, duration_bound, fit_skill
     from experiments.tasks.dressing import synthetic_dressing
 
     torch.set_num_threads(1)
@@ -109,7 +109,49 @@ def _small_dressing(n_dressing=3):
                   demos.dt * 4)
     cfg = Settings(n_states=4, max_duration=duration_bound(demos), reg_motor=0.01, reg_sensory=0.3, restarts=1,
                    control_weight=1e-3, horizon=15)
-    return demos, cfg, fit_variant(demos, list(range(demos.n_demos)), True, cfg, seed=0)
+    fitted = fit_skill(demos, list(range(demos.n_demos)), cfg, seed=0)
+    return demos, cfg, (fitted.model, fitted.phase)
+
+
+def test_fit_skill_returns_ems_notes_and_result_and_sets_nothing_on_the_model():
+    """EM's warnings and the FitResult come back with the fit (no module-level list, no attribute set
+    on the model); a seed and the same-seeded generator give the same fit; sensory=False drops the block."""
+    import warnings
+
+    from experiments._harness import Settings, fit_skill
+
+    demos = _four_demos()
+    # Dmax far below the demos' length: EM warns that durations press against it
+    cfg = Settings(n_states=2, max_duration=3, reg_motor=1e-3, reg_sensory=1e-3, restarts=1, control_weight=1e-4,
+                   horizon=10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the notes are collected, not re-issued
+        fitted = fit_skill(demos, [0, 1, 2, 3], cfg, seed=0)
+    assert fitted.notes and all(isinstance(m, str) for m in fitted.notes)
+    assert fitted.fit_result.log_likelihood.shape == (1,)
+    assert not hasattr(fitted.model, "fit_result")
+    again = fit_skill(demos, [0, 1, 2, 3], cfg, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(again.model.means, fitted.model.means)
+    motor = fit_skill(demos, [0, 1], cfg, seed=0, sensory=False)
+    assert motor.model.sensory_dim == 0 and fitted.model.sensory_dim == demos.s.shape[-1]
+
+
+def test_fit_skill_needs_exactly_one_source_of_randomness():
+    from experiments._harness import Settings, fit_skill
+
+    cfg = Settings(n_states=2, max_duration=40, restarts=1, control_weight=1e-4, horizon=10)
+    with pytest.raises(ValueError, match="exactly one of seed and generator; got seed=None"):
+        fit_skill(_four_demos(), [0, 1], cfg)
+    with pytest.raises(ValueError, match="exactly one of seed and generator; got seed=0"):
+        fit_skill(_four_demos(), [0, 1], cfg, seed=0, generator=torch.Generator())
+
+
+def test_settings_r_sweep_always_holds_the_control_weight():
+    from experiments._harness import Settings
+
+    cfg = Settings(n_states=2, max_duration=40, restarts=1, control_weight=1e-3, horizon=10, r_sweep=(1e-1, 1e-4))
+    assert cfg.r_sweep == (1e-4, 1e-3, 1e-1)
+    assert Settings(n_states=2, max_duration=40, restarts=1, control_weight=1e-3, horizon=10).r_sweep == ()
 
 
 def test_timing_oracle_follows_the_demos_own_viterbi_runs():

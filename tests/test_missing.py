@@ -279,14 +279,14 @@ def test_float32_filter_and_batch_path_with_gaps():
 @pytest.fixture(scope="module")
 def dressing():
     """The quick dressing experiment's model (3 dressing + 2 waiting demos, K = 10), as the harness fits it."""
-    from experiments._harness import Settings, duration_bound, fit_variant
+    from experiments._harness import Settings, duration_bound, fit_skill
     from experiments.dressing import synthetic_task
     from experiments.tasks.dressing import synthetic_dressing
 
     demos = synthetic_dressing(3, 2, task=synthetic_task(True), generator=torch.Generator().manual_seed(0)).demos
     cfg = Settings(n_states=10, max_duration=duration_bound(demos), reg_motor=0.01, reg_sensory=0.3, restarts=3,
                    control_weight=1e-3, horizon=100)
-    model, phase = fit_variant(demos, list(range(demos.n_demos)), True, cfg, seed=0)
+    model, phase, _, _ = fit_skill(demos, list(range(demos.n_demos)), cfg, seed=0)
     return demos, cfg, model, phase
 
 
