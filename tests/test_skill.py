@@ -220,7 +220,7 @@ def test_config_round_trip_and_errors():
     assert back.covariance == "block" and back.means.dtype == torch.float32
     with pytest.raises(ValueError, match="config\\['dtype'\\] must name a floating torch dtype"):
         HSMM.from_config({**HSMM(2, 2, 5).config(), "dtype": "int64"})
-    with pytest.raises(ValueError, match="config does not describe an HSMM"):
+    with pytest.raises(ValueError, match="config does not describe the model HSMM"):
         HSMM.from_config({"n_states": 2})
 
 

@@ -135,14 +135,15 @@ class HSMM(nn.Module):
 
     @classmethod
     def from_config(cls, config: Mapping) -> "HSMM":
-        """A model with the structure of :meth:`config` (parameters at their initial values)."""
+        """A model with the structure of :meth:`config` (parameters at their initial values); a
+        subclass's :meth:`config` holds its own constructor arguments, so this serves it too."""
         config = dict(config)
         censored = config.pop("censored_only_states", [])
         config["dtype"] = _dtype(config.get("dtype", "float64"))
         try:
             model = cls(**config)
         except TypeError as err:
-            raise ValueError(f"config does not describe an HSMM ({err}); got keys {sorted(config)}") from None
+            raise ValueError(f"config does not describe the model {cls.__name__} ({err}); got keys {sorted(config)}") from None
         model.censored_only_states = [int(k) for k in censored]
         return model
 

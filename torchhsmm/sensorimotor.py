@@ -13,14 +13,14 @@ eq. 19 gives each its own σ (σ_P, σ_v) through a per-dimension regularisation
 
 from __future__ import annotations
 
-from typing import List, Mapping, Optional
+from typing import List, Optional
 
 import torch
 from torch import Tensor
 
 from .em import EMConfig, FitResult
 from .frames import project, validate_frames
-from .hsmm import HSMM, _dtype
+from .hsmm import HSMM
 
 __all__ = ["SensorimotorHSMM"]
 
@@ -77,19 +77,6 @@ class SensorimotorHSMM(HSMM):
                 "sensory_dim": self.sensory_dim, "max_duration": self.max_duration,
                 "dtype": str(self.means.dtype).removeprefix("torch."), "velocity": self.velocity,
                 "censored_only_states": list(self.censored_only_states)}
-
-    @classmethod
-    def from_config(cls, config: Mapping) -> "SensorimotorHSMM":
-        """A model with the structure of :meth:`config` (parameters at their initial values)."""
-        config = dict(config)
-        censored = config.pop("censored_only_states", [])
-        config["dtype"] = _dtype(config.get("dtype", "float64"))
-        try:
-            model = cls(**config)
-        except TypeError as err:
-            raise ValueError(f"config does not describe a SensorimotorHSMM ({err}); got keys {sorted(config)}") from None
-        model.censored_only_states = [int(k) for k in censored]
-        return model
 
     @property
     def frame_dim(self) -> int:
