@@ -1,4 +1,5 @@
-"""Small matplotlib helpers shared by the experiments (the library itself never plots)."""
+"""Matplotlib helpers only the experiments need (Gaussians, state keys and reproductions are in
+:mod:`torchhsmm.plot`)."""
 
 from __future__ import annotations
 
@@ -11,17 +12,6 @@ def agg():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def ellipse(ax, mean, cov, color, alpha=0.3, n_std=1.0):
-    """A covariance ellipse (2-D mean and 2 × 2 covariance) at ``n_std`` standard deviations."""
-    import numpy as np
-    from matplotlib.patches import Ellipse
-
-    vals, vecs = np.linalg.eigh(np.asarray(cov, dtype=float))
-    angle = float(np.degrees(np.arctan2(vecs[1, -1], vecs[0, -1])))
-    w, h = 2 * n_std * np.sqrt(np.clip(vals[::-1], 0, None))
-    ax.add_patch(Ellipse(tuple(np.asarray(mean, dtype=float)), w, h, angle=angle, color=color, alpha=alpha, lw=0))
 
 
 def structure_graph(ax, structure, title: str = "", colors=None):

@@ -44,12 +44,12 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from torchhsmm.data import Demos, load_demos_npz, load_pbdlib_test_wait
+from torchhsmm.plot import ellipse, state_colors, state_key
 from torchhsmm.structure import analyse, format_route
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import (Settings, duration_bound, fit_skill, leave_one_out, path_error_cm, reproduce,
                        reproduce_oracle, rmse_cm, stats, waiting_displacement_cm)
-from ._plots import ellipse
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
@@ -394,11 +394,11 @@ def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
     means, covs = model.frame_gaussians()
     sens = model.sensory_dims
     cov_all = model.covariances
-    colors = plt.cm.tab10.colors
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.5))
+    colors = state_colors(model.n_states)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 5))
     titles = ["(a) end-effector, robot frame", "(b) end-effector, hand frame", "(c) hand, robot frame (sensory)"]
     for k in range(model.n_states):
-        c = colors[k % 10]
+        c = colors[k]
         for j in range(2):
             ellipse(axes[j], means[k, j][:2], covs[k, j][:2, :2], c, n_std=2.0)
             axes[j].plot(*means[k, j, :2].tolist(), "+", color=c)
@@ -414,7 +414,9 @@ def _figures(demos: Demos, models: dict, cfg: Settings, out: Path) -> None:
         ax.set(title=t, xlabel="x [m]", ylabel="y [m]")
         ax.autoscale_view()
         ax.set_aspect("equal", adjustable="datalim")
-    fig.suptitle("States learned by EM (ellipses: ±2σ)")
+    state_key(axes[2], model.n_states, colors, loc="best")
+    fig.suptitle("States learned by EM, sensorimotor model (ellipses: ±2σ, + the mean, one colour per state: see the key;\n"
+                 "grey lines: every demonstration seen from that frame)", fontsize=10)
     fig.tight_layout()
     fig.savefig(out / "states.png", dpi=120)
     plt.close(fig)
@@ -432,12 +434,13 @@ def _reproduction_figure(demos: Demos, fitted, cfg: Settings, picks, path: Path,
     import matplotlib.pyplot as plt
 
     model, phase = fitted.model, fitted.phase
-    colors = plt.cm.tab10.colors
-    fig, axes = plt.subplots(2, len(picks), figsize=(6 * len(picks), 7), gridspec_kw={"height_ratios": [2, 1]},
+    colors = state_colors(model.n_states)
+    fig, axes = plt.subplots(2, len(picks), figsize=(6 * len(picks), 7.5), gridspec_kw={"height_ratios": [2, 1]},
                              squeeze=False)
     for col, n in enumerate(picks):
         out, x = reproduce(model, phase, demos, n, mode="sensory-constant", observe="sensory", cfg=cfg)
         demo = demos.demo(n)
+        label = (demos.labels or ["?"] * (n + 1))[n]
         ax = axes[0, col]
         # state Gaussians in the world for this situation, transparency = sensory likelihood (Fig. 9)
         from torchhsmm.frames import frame_gaussians_to_world
@@ -447,20 +450,29 @@ def _reproduction_figure(demos: Demos, fitted, cfg: Settings, picks, path: Path,
         like = model.sensory_log_emissions(demo.s[:1]).squeeze(0)
         weight = (like - like.max()).exp()
         for k in range(model.n_states):
-            ellipse(ax, world.loc[k][:2], world.cov[k][:2, :2], colors[k % 10],
-                    alpha=0.05 + 0.45 * float(weight[k]), n_std=2.0)
+            ellipse(ax, world.loc[k][:2], world.cov[k][:2, :2], colors[k], alpha=0.05 + 0.45 * float(weight[k]),
+                    n_std=2.0)
         ax.plot(demo.x[:, 0], demo.x[:, 1], "k--", lw=1, label="demonstration")
         ax.plot(x[:, 0], x[:, 1], "r", lw=1.5, label="reproduction")
+        # markers, so that a reproduction that stays put (waiting) is visible at this scale
+        ax.plot(*x[0, :2].tolist(), "rs", ms=5, label="reproduction: start")
+        ax.plot(*x[-1, :2].tolist(), "r^", ms=7, label="reproduction: end")
         ax.plot(demo.s[0, 0], demo.s[0, 1], "ko", label="hand")
-        ax.set(title=f"{title}: demo {n} ({(demos.labels or ['?'] * (n + 1))[n]})", xlabel="x [m]", ylabel="y [m]")
+        moved = 100 * float((x - x[0]).norm(dim=-1).max())
+        score = (f"RMSE {rmse_cm(x, demo.x):.2f} cm" if label != "waiting" else f"moved at most {moved:.1f} cm")
+        ax.set_title(f"{title}: demo {n} ({label})\nsensorimotor model, training set: {score}", fontsize=9)
+        ax.set(xlabel="x [m]", ylabel="y [m]")
         ax.set_aspect("equal", adjustable="datalim")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
         ax2 = axes[1, col]
         t = out.plan_t.numpy()
         for k in range(model.n_states):
-            ax2.plot(t, out.filtered[:, k], color=colors[k % 10], label=f"state {k}")
+            ax2.plot(t, out.filtered[:, k], color=colors[k], label=f"state {k}")
         ax2.set(xlabel="t [s]", ylabel="forward variable", ylim=(-0.05, 1.05))
     axes[1, -1].legend(fontsize=7, ncol=2)
+    fig.suptitle("Ellipses: the states' Gaussians (±2σ) in this situation, one colour per state (as in the lower panels); "
+                 "opacity: how likely each state is\nunder the first hand reading (Fig. 9). Lower panels: the forward "
+                 "variable of each state over the reproduction.", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

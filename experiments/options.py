@@ -54,10 +54,10 @@ from tqdm.auto import tqdm
 from torchhsmm.data import Demos
 from torchhsmm.frames import frame_gaussians_to_world
 from torchhsmm.online import Filter
+from torchhsmm.plot import ellipse
 
 from ._common import ClaimCheck, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import Settings, fit_skill, path_error_cm, reproduce, reproduce_oracle, rmse_cm
-from ._plots import ellipse
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
                             obstacle_demos, s_shape_demos, side_option)
 

@@ -234,7 +234,9 @@ def _rebuild(s: dict, best: dict):
 
 
 def _figures(cells, results, props, out: Path, props_any=None) -> None:
-    from ._plots import agg, ellipse, structure_graph
+    from torchhsmm.plot import ellipse
+
+    from ._plots import agg, structure_graph
 
     plt = agg()
     variants = sorted({p["n_demos"] for p in props})
