@@ -155,8 +155,8 @@ def main(argv=None):
 
     def fit20(dtype=torch.float64):
         m = HSMM(K, N_DIMS, DMAX, dtype=dtype)
-        return m.fit([d.to(dtype) for d in demos], n_restarts=20, tol=TOL, generator=torch.Generator().manual_seed(0),
-                     verbose=False)
+        return m.fit([d.to(dtype) for d in demos], n_restarts=20, reg=1e-3, tol=TOL,
+                     generator=torch.Generator().manual_seed(0), verbose=False)
 
     em_20_s, res = timed(fit20, R)
     em_20_f32_s, res32 = timed(lambda: fit20(torch.float32), R)

@@ -42,7 +42,7 @@ from .duration import duration_moments, gaussian_log_durations
 from .gaussian import emission_log_prob
 from .messages import filter_messages, forward_backward, hmm_forward_backward, hmm_viterbi, last_marginals
 
-__all__ = ["EMConfig", "fresh_seed", "Params", "FitResult", "Anneal", "EmissionWeights", "emission_weight_schedule", "PackedDemos", "Stats",
+__all__ = ["EMConfig", "DEFAULT_REG", "fresh_seed", "Params", "FitResult", "Anneal", "EmissionWeights", "emission_weight_schedule", "PackedDemos", "Stats",
            "pack_demos", "gaussian_stats", "tikhonov_covariance",
            "gaussian_m_step", "e_step", "summarise", "m_step", "end_m_step", "run_em", "params_from_labels",
            "demo_log_likelihoods"]
@@ -67,6 +67,11 @@ class Params(NamedTuple):
 
     def index(self, idx) -> "Params":
         return Params(*(None if p is None else p[idx] for p in self))
+
+
+#: σ of eq. 19 when neither ``reg`` nor ``prior`` is given, for every model class: 1 cm for
+#: positions in metres (the paper's motor σ)
+DEFAULT_REG = 0.01
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from . import messages, sampling
 from .duration import censored_only, gaussian_log_durations, warn_if_outside_support
-from .em import Anneal, EMConfig, EmissionWeights, FitResult, Params, fresh_seed, emission_weight_schedule, pack_demos, params_from_labels, run_em
+from .em import DEFAULT_REG, Anneal, EMConfig, EmissionWeights, FitResult, Params, fresh_seed, emission_weight_schedule, pack_demos, params_from_labels, run_em
 from .gaussian import emission_log_prob, marginal, masked_emission_log_prob
 from .init import INIT_METHODS, initial_labels
 from ._checks import warn_at_caller
@@ -400,8 +400,9 @@ class HSMM(nn.Module):
             init: "kmeans", "bins" (left-to-right, equal time bins) or "random".
             reg: σ of the Tikhonov term Σ += σ² I (eq. 19), a standard deviation in data units:
                 one float for every dimension, a dict group → σ, or a (n_dims,) tensor of σ per
-                dimension (e.g. σ_P and σ_v inside one [position, velocity] group); 1e-3 when
-                neither ``reg`` nor ``prior`` is given.
+                dimension (e.g. σ_P and σ_v inside one [position, velocity] group);
+                :data:`~torchhsmm.em.DEFAULT_REG` (0.01, for every model class) when neither
+                ``reg`` nor ``prior`` is given.
             max_iter, tol: EM stops when the mean log-likelihood per point changes by at most
                 ``tol`` relative.
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
@@ -486,7 +487,7 @@ class HSMM(nn.Module):
                 raise ValueError(f"prior works with procedure='hsmm' only; got procedure={procedure!r}")
             reg_var = None
         else:
-            reg_var = self._reg_variance(1e-3 if reg is None else reg)
+            reg_var = self._reg_variance(DEFAULT_REG if reg is None else reg)
         seed = None
         if generator is None:  # a fresh seed, recorded in the result so that the fit can be repeated
             seed = fresh_seed()

@@ -192,15 +192,12 @@ class SensorimotorHSMM(HSMM):
     def fit(self, demos, config: Optional[EMConfig] = None, **kwargs) -> FitResult:
         """Fit the HSMM by EM on the observations of ``demos`` (a ``Demos`` or a list of y tensors).
 
-        ``config`` and keyword arguments as in :meth:`HSMM.fit`; ``reg`` (σ per group, see
-        :meth:`regularisation`) is 0.01 when neither ``reg`` nor a ``prior`` is given.
+        ``config`` and keyword arguments as in :meth:`HSMM.fit` (``reg``: σ per group, see
+        :meth:`regularisation`; the same default as :meth:`HSMM.fit`).
         Returns the :class:`~torchhsmm.em.FitResult`; the model takes the selected restart.
         """
         # a Demos is itself a (named) tuple: recognise it first
         ys = self.demo_observations(demos) if hasattr(demos, "demo") else demos
-        base = EMConfig() if config is None else config
-        if kwargs.get("reg", base.reg) is None and kwargs.get("prior", base.prior) is None:
-            kwargs["reg"] = 0.01
         return super().fit(ys, config, **kwargs)
 
     def sensory_log_emissions(self, s: Tensor) -> Tensor:
