@@ -23,6 +23,7 @@ from torchhsmm.data import Demos
 from torchhsmm.phase import PhaseModel, fit_phase, path_phase
 from torchhsmm.policy import Plan, PointMass, ReplanningPolicy, Rollout, rollout
 from torchhsmm.sensorimotor import SensorimotorHSMM
+from torchhsmm.skill import default_max_duration as duration_bound  # Dmax from the data (one rule, the library's)
 
 from ._common import fit_collecting_notes
 
@@ -66,11 +67,6 @@ class Settings:
     def __post_init__(self):
         if self.r_sweep:
             self.r_sweep = tuple(sorted(set(self.r_sweep) | {self.control_weight}))
-
-
-def duration_bound(demos: Demos) -> int:
-    """Dmax from the data: a state may cover a whole demonstration (waiting), with margin for its spread."""
-    return int(1.3 * int(demos.lengths.max())) + 10
 
 
 class Fitted(NamedTuple):

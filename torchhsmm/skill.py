@@ -100,7 +100,7 @@ class FitSettings:
 def default_max_duration(demos) -> int:
     """Dmax from the data: a state may cover a whole demonstration (e.g. waiting), with margin.
 
-    ``int(1.3 · longest demo) + 10`` steps (the rule of the experiments' ``duration_bound``).
+    ``int(1.3 · longest demo) + 10`` steps (the experiments use the same rule as ``duration_bound``).
     """
     return int(1.3 * int(demos.lengths.max())) + 10
 
