@@ -114,19 +114,19 @@ def breakdown(policy, demo, n_ticks):
             return out
         return wrapper
 
-    saved = module._schedule, module._first_reference
+    saved = module.phase_schedule_numpy, module._first_reference
     policy.filter._step = clocked(policy.filter._step, "filter step")
     policy.filter._predict = clocked(policy.filter._predict, "prediction")
     policy.solver.solve = clocked(policy.solver.solve, "LQT solve")
-    policy._plan = clocked(policy._plan, "plan")
-    module._schedule = clocked(module._schedule, "φ schedule")
+    policy.plan_from = clocked(policy.plan_from, "plan")
+    module.phase_schedule_numpy = clocked(module.phase_schedule_numpy, "φ schedule")
     module._first_reference = clocked(module._first_reference, "eq. 16 reference")
     try:
         ticks, _ = replan_times(policy, demo, n_ticks, validate=False)
     finally:
-        module._schedule, module._first_reference = saved
+        module.phase_schedule_numpy, module._first_reference = saved
         for obj, name in ((policy.filter, "_step"), (policy.filter, "_predict"), (policy.solver, "solve"),
-                          (policy, "_plan")):
+                          (policy, "plan_from")):
             obj.__dict__.pop(name, None)
     med = {name: statistics.median(v[10:]) * 1e6 for name, v in parts.items() if name != "targets"}
     med["targets"] = med.pop("plan") - med["LQT solve"] - med["eq. 16 reference"]
