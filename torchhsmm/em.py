@@ -97,6 +97,7 @@ class EMConfig:
     missing: str = "error"
     end: bool = True
     emission_weight: object = 1.0
+    accelerate: Optional[bool] = None
 
     def updated(self, **overrides) -> "EMConfig":
         """This config with ``overrides`` (field names) replaced; a TypeError names an unknown one."""
@@ -120,9 +121,11 @@ class FitResult(NamedTuple):
         ``select="heldout"`` highest held-out predictive log-likelihood).
     log_likelihood: (R,) final total log-likelihood of each restart.
     history: R lists, mean log-likelihood per data point at each EM iteration.
-    n_iter: (R,) iterations run; converged: (R,) bool; decreased: (R,) bool, True when the
-        log-likelihood fell by more than rounding at some iteration (possible with eq. 19's
-        regularisation or a re-seeded state, which make the M-step inexact).
+    n_iter: (R,) iterations run (E-steps, including the rejected extrapolations of an
+        accelerated MAP-EM, whose ``history`` then has fewer entries); converged: (R,) bool;
+        decreased: (R,) bool, True when the log-likelihood fell by more than rounding at some
+        iteration (possible with eq. 19's regularisation or a re-seeded state, which make the
+        M-step inexact).
     params: :class:`Params` of every restart, leading dimension R.
     log_prior: (R,) final log-prior of each restart under MAP-EM (``fit(prior=...)``), else None;
         then ``best`` maximises log-likelihood + log-prior and ``history`` holds that objective.
@@ -596,12 +599,19 @@ def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_m
 def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Optional[Tensor], block_mask, max_iter: int,
            tol: float, generator: torch.Generator, procedure: str = "hsmm", min_dur_std: float = 1.0,
            censored: bool = True, verbose: bool = False, prior=None,
-           emission_weights: Optional[EmissionWeights] = None) -> FitResult:
+           emission_weights: Optional[EmissionWeights] = None, accelerate: bool = False) -> FitResult:
     """EM over all restarts at once; converged restarts leave the batch.
 
     With ``prior`` (HSMM procedure only) this is MAP-EM: the M-step is the prior's MAP update, no
     state is re-seeded, and the objective recorded in ``history`` is (log-likelihood + log-prior)
-    per point. Convergence: ``|ΔL| ≤ tol · |L|`` for that objective per point L (relative tolerance).
+    per point. Convergence: ``|ΔL| ≤ tol · |L|`` for that objective per point L (relative tolerance),
+    over one EM step (consecutive ``history`` entries), the same criterion as eq. 19's EM on its
+    log-likelihood.
+    ``accelerate`` (MAP-EM only, no tempering): SQUAREM steps (:mod:`torchhsmm.bayes.squarem`)
+    between EM steps; an extrapolated point enters ``history`` only when its objective is at least
+    the last entry's (so ``history`` never decreases), a rejected one costs an E-step (counted in
+    ``n_iter``) and EM continues from the plain step. Convergence is tested on the EM steps only
+    (the gain of an extrapolation is not an EM step's change). The fixed points are those of EM.
     A restart whose log-likelihood becomes −inf is dropped (a RuntimeWarning says how many and
     why; ``FitResult.dropped``); only when every restart is dropped does EM raise.
 
@@ -626,6 +636,10 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     if prior is not None and hmm:
         raise ValueError("prior works with procedure='hsmm' only; got procedure='hmm-then-count'")
     tempered = emission_weights is not None and not bool((emission_weights.schedule == 1).all())
+    if accelerate and (prior is None or tempered):
+        raise ValueError("accelerate=True needs MAP-EM (a prior: its log-posterior is the objective that accepts or "
+                         "rejects a step) without tempering (emission_weight 1); got "
+                         + ("no prior" if prior is None else "emission weights != 1"))
     if tempered and hmm:
         raise ValueError("emission_weight != 1 works with procedure='hsmm' only; got procedure='hmm-then-count'")
     if tempered:
@@ -663,6 +677,17 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     final_ll = torch.full((R,), float("-inf"), dtype=dtype)
     final_lp = torch.zeros(R, dtype=dtype)
     active = torch.arange(R)
+    if accelerate:
+        from .bayes.squarem import STEP_FACTOR, extrapolate
+
+        # per restart: 0 at an accepted point θ0 (the next one is θ1 = M(θ0)), 1 at θ1 (the next
+        # is θ' extrapolated from θ0, θ1, θ2 = M(θ1)), 2 at θ' (accept it, or fall back to θ2)
+        phase = torch.zeros(R, dtype=torch.long)
+        step_max = torch.ones(R, dtype=dtype)
+        alpha_used = torch.full((R,), -1.0, dtype=dtype)
+        theta0 = [None if p is None else p.clone() for p in state]
+        theta1 = [None if p is None else p.clone() for p in state]
+        theta2 = [None if p is None else p.clone() for p in state]
     bar = tqdm(total=max_iter, desc=f"EM ({procedure}, {R} restarts)", disable=not verbose, leave=False)
     lengths_b = lengths.expand(1, -1)
     for it in range(max_iter * n_levels):
@@ -676,6 +701,10 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
             post = _posterior(packed, cur, max_duration, censored, w_cur, w_groups if tempered else None)
         ll = post.log_likelihood.sum(-1)  # tempered when tempered
         finite = torch.isfinite(ll)
+        trial = (phase[active] == 2) if accelerate else torch.zeros(len(active), dtype=torch.bool)
+        if accelerate and (trial & ~finite).any():
+            # an extrapolated point the data cannot have: a rejected step, not a dropped restart
+            finite = finite | trial
         if not finite.all():
             # zero likelihood under one restart's parameters: drop that restart, not the whole fit
             dropped[active[~finite]] = True
@@ -699,15 +728,32 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
             lp = prior.log_prob(cur)
         objective = ll + lp
         done = torch.zeros(len(active), dtype=torch.bool)
+        rejected = torch.zeros(len(active), dtype=torch.bool)
         for i, r in enumerate(active.tolist()):
             value = objective[i].item() / M
             conv = False
+            if accelerate and trial[i]:
+                phase[r] = 0  # θ' accepted: the new θ0; rejected: θ2 is the next point, the new θ0
+                if not (value >= history[r][-1]):  # also rejects NaN
+                    rejected[i] = True
+                    step_max[r] = max(1.0, float(step_max[r]) / STEP_FACTOR)
+                    at_level[r] += 1
+                    n_iter[r] = it + 1
+                    if at_level[r] >= max_iter:  # out of iterations: end at the last accepted point, θ1
+                        done[i] = True
+                        for p, q in zip(state, theta1):
+                            if p is not None:
+                                p[r] = q[r]
+                    continue
+                if float(alpha_used[r]) == -float(step_max[r]):
+                    step_max[r] = float(step_max[r]) * STEP_FACTOR
             if at_level[r] > 0:  # the objective changes with the level: compare within one only
                 prev = history[r][-1]
                 delta = value - prev
                 if delta < -1e-9 * max(1.0, abs(prev)):
                     decreased[r] = True
-                conv = abs(delta) <= tol * abs(prev)
+                # the criterion is one EM step's change: an extrapolated point's gain is not one
+                conv = abs(delta) <= tol * abs(prev) and not (accelerate and trial[i])
             history[r].append(value)
             history_level[r].append(int(level[r]))
             at_level[r] += 1
@@ -726,6 +772,19 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
         keep = ~done
         if not keep.any():
             break
+        if accelerate and (keep & rejected).any():
+            # a rejected θ': EM continues from θ2 = M(θ1), already computed
+            back = active[keep & rejected]
+            for p, q in zip(state, theta2):
+                if p is not None:
+                    p[back] = q[back]
+            keep = keep & ~rejected
+        if accelerate:
+            active = active[~done]
+            if not keep[~done].any():
+                continue  # only fall-backs left: their θ2 is evaluated next
+            post = type(post)(*(p[~done] for p in post))
+            cur, keep = cur.index((~done).nonzero().flatten()), keep[~done]
         # ---- M-step for the restarts still running
         sel = keep.nonzero().flatten()
         rows = active[sel]
@@ -737,10 +796,32 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
                 means, cov, _ = _reseed_collapsed(X, means, cov, Nk, collapse_threshold, generator, g_cov, rows)
                 return means, cov
             new = m_step(stats, cur.index(sel), reg_var, block_mask, min_dur_std, reseed=reseed)
+        if accelerate:
+            ph = phase[rows]
+            at0, at1 = rows[ph == 0], rows[ph == 1]
+            for p0, p1, p2, c, v in zip(theta0, theta1, theta2, cur.index(sel), new):
+                if p0 is not None:
+                    p0[at0] = c[ph == 0]  # the accepted point just evaluated, and its EM step
+                    p1[at0] = v[ph == 0]
+                    p2[at1] = v[ph == 1]
+            if len(at1):
+                t0, t1, t2 = (Params(*(None if p is None else p[at1] for p in th)) for th in (theta0, theta1, theta2))
+                t_new, alpha = extrapolate(t0, t1, t2, step_max[at1])
+                alpha_used[at1] = alpha
+                # the plain step at the maximum step length counts as accepted at it (θ2 never loses)
+                grow = (alpha == -1.0) & (step_max[at1] == 1.0)
+                step_max[at1[grow]] = STEP_FACTOR
+                # α = −1 is the plain step θ2: evaluate it as the next accepted point
+                phase[at1] = torch.where(alpha == -1.0, 0, 2)
+                new = Params(*(None if v is None else v.clone() for v in new))
+                for v, t in zip(new, t_new):
+                    if v is not None:
+                        v[ph == 1] = t
+            phase[rows[ph == 0]] = 1
         for p, v in zip(state, new):
             if p is not None:
                 p[rows] = v
-        active = active[sel]
+        active = active[sel] if not accelerate else active
     bar.close()
 
     if dropped.any():

@@ -403,14 +403,23 @@ class HSMM(nn.Module):
                 dimension (e.g. σ_P and σ_v inside one [position, velocity] group);
                 :data:`~torchhsmm.em.DEFAULT_REG` (0.01, for every model class) when neither
                 ``reg`` nor ``prior`` is given.
-            max_iter, tol: EM stops when the mean log-likelihood per point changes by at most
-                ``tol`` relative.
+            max_iter, tol: EM stops when the mean log-likelihood per point (under ``prior``: the
+                log-posterior per point) changes by at most ``tol`` relative over one EM step.
+                ``max_iter`` counts E-steps.
             procedure: "hsmm" (genuine HSMM EM) or "hmm-then-count" (baseline, see :mod:`em`).
             min_duration_std: floor of the duration standard deviation, in steps.
             censored: the last segment of each demo is right-censored (cut by the recording).
             prior: a :class:`torchhsmm.bayes.HSMMPrior` in place of ``reg``: MAP-EM with conjugate
                 priors (the objective in ``history`` is log-likelihood + log-prior per point; no
                 state is re-seeded and ``min_duration_std`` is replaced by the duration prior).
+            accelerate: SQUAREM steps between the EM steps of MAP-EM (:mod:`torchhsmm.bayes.squarem`):
+                None (default) uses them wherever they apply, i.e. with ``prior`` and
+                ``emission_weight`` 1; True requires that (a ValueError otherwise: eq. 19 has no
+                objective to accept or reject a step by); False is plain EM. An extrapolated point
+                is kept only when it raises the log-posterior, so the fixed points and the
+                convergence criterion are EM's; it pays where EM crawls (several times fewer
+                E-steps at tight ``tol``), and a restart that converges in a few steps may take
+                one or two more.
             select: which restart the model keeps. "likelihood": the best training
                 log-likelihood. "heldout": the best held-out predictive log-likelihood, each
                 restart's initialisation refitted by EM on each fold's training demos and scored
@@ -453,7 +462,7 @@ class HSMM(nn.Module):
             raise TypeError(f"config must be a torchhsmm.em.EMConfig or None; got {type(config).__name__}")
         cfg = (EMConfig() if config is None else config).updated(**overrides)
         (n_restarts, init, reg, prior, max_iter, tol, procedure, min_duration_std, censored, select, folds, missing,
-         end, emission_weight) = (getattr(cfg, f.name) for f in dataclasses.fields(cfg))
+         end, emission_weight, accelerate) = (getattr(cfg, f.name) for f in dataclasses.fields(cfg))
         if missing != "error":
             raise ValueError(f"fit takes missing='error' only; got missing={missing!r}: training on data with gaps "
                              "would need EM for Gaussians with missing values (not implemented); "
@@ -503,6 +512,17 @@ class HSMM(nn.Module):
         weights = self._emission_weights(emission_weight, select, n_restarts, float(packed.lengths.double().mean()))
         if weights is not None and procedure != "hsmm":
             raise ValueError(f"emission_weight != 1 works with procedure='hsmm' only; got procedure={procedure!r}")
+        tempered = weights is not None and not bool((weights.schedule == 1).all())
+        if accelerate is not None and not isinstance(accelerate, bool):
+            raise TypeError(f"accelerate must be None, True or False; got {type(accelerate).__name__} {accelerate!r}")
+        if accelerate and prior is None:
+            raise ValueError("accelerate=True needs MAP-EM (prior=...): eq. 19 has no objective to accept or reject "
+                             "an extrapolated step; got reg without a prior")
+        if accelerate and tempered:
+            raise ValueError("accelerate=True works with emission_weight=1 only (the tempered objective changes "
+                             f"between levels); got emission_weight={emission_weight!r}")
+        if accelerate is None:  # default: on wherever it applies
+            accelerate = prior is not None and not tempered
         labels = initial_labels(init, packed.X, packed.lengths.tolist(), self.n_states, n_restarts, generator)
         start = params_from_labels(packed, labels, self.n_states, reg_var, self.block_mask(), min_duration_std,
                                    prior=prior, end=end)
@@ -511,12 +531,12 @@ class HSMM(nn.Module):
                              for p in start))
         result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
                         procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose,
-                        prior=prior, emission_weights=weights)
+                        prior=prior, emission_weights=weights, accelerate=accelerate)
         if fold_sets is not None:
             scores = heldout_log_likelihood(demos, labels, self.n_states, self.max_duration, reg_var, self.block_mask(),
                                             fold_sets, max_iter, tol, generator, procedure=procedure,
                                             min_duration_std=min_duration_std, censored=censored, prior=prior,
-                                            end=end, emission_weights=weights)
+                                            end=end, emission_weights=weights, accelerate=accelerate)
             total = scores.total.masked_fill(result.dropped, float("-inf"))  # a dropped restart is never kept
             result = result._replace(best=int(total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))

@@ -1,7 +1,7 @@
 """The Bayesian variant of the HSMM: priors in place of eq. (19)'s Tikhonov term.
 
 * :mod:`torchhsmm.bayes.prior`: conjugate priors and MAP-EM (``HSMM.fit(demos, prior=...)``),
-  torch only.
+  torch only; :mod:`torchhsmm.bayes.squarem`: the SQUAREM extrapolation MAP-EM uses by default.
 * :mod:`torchhsmm.bayes.pyro_model`: ``HSMMDistribution`` (a Pyro distribution whose log_prob is
   the differentiable marginal likelihood) and ``BayesianHSMM`` (priors as Pyro sites, SVI from
   the MAP-EM fit, NUTS for small models, relabelled posterior samples).
