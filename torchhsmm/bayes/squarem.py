@@ -24,9 +24,12 @@ that used it, divided by 4 (not below 1) after a rejected one (the defaults of t
 package).
 
 Coordinates: log-probabilities centred per row (renormalised after the step; structural −inf
-entries stay −inf), duration means, log duration stds, means, Cholesky factors with log
-diagonals (so every extrapolated covariance is positive definite and keeps the block pattern of
-the factors). The end probabilities are not extrapolated (θ' takes θ₂'s).
+entries stay −inf), log duration means and stds, means, Cholesky factors with log diagonals (so
+every extrapolated covariance is positive definite and keeps the block pattern of the factors).
+The step length comes from one norm over all of them, so none may be in units that swamp the
+rest: duration means in steps (tens) did, and made α follow the durations alone (on the ring
+benchmark 114 E-steps over 20 restarts with them, 108 on the log scale, 92 for eq. 19). The end
+probabilities are not extrapolated (θ' takes θ₂'s).
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ def to_coords(p: Params) -> List[Tensor]:
     L = p.scale_tril
     diag = torch.diagonal(L, dim1=-2, dim2=-1)
     Lc = L.tril(-1) + torch.diag_embed(diag.log())
-    return [_centred(p.log_init), _centred(p.log_trans), p.dur_mean, p.dur_std.log(), p.means, Lc]
+    return [_centred(p.log_init), _centred(p.log_trans), p.dur_mean.log(), p.dur_std.log(), p.means, Lc]
 
 
 def from_coords(c: List[Tensor], like: Params) -> Params:
@@ -72,7 +75,21 @@ def from_coords(c: List[Tensor], like: Params) -> Params:
     lt = _normalised(c[1], torch.isfinite(like.log_trans))
     Lc = c[5]
     L = Lc.tril(-1) + torch.diag_embed(torch.diagonal(Lc, dim1=-2, dim2=-1).exp())
-    return Params(li, lt, c[2], c[3].exp(), c[4], L, like.log_end)
+    return Params(li, lt, c[2].exp(), c[3].exp(), c[4], L, like.log_end)
+
+
+def _flat(c: List[Tensor]) -> Tensor:
+    R = c[0].shape[0]
+    return torch.cat([x.reshape(R, -1) for x in c], -1)
+
+
+def _unflat(f: Tensor, like: List[Tensor]) -> List[Tensor]:
+    out, at = [], 0
+    for x in like:
+        n = x[0].numel()
+        out.append(f[:, at:at + n].reshape(x.shape))
+        at += n
+    return out
 
 
 def extrapolate(theta0: Params, theta1: Params, theta2: Params, step_max: Tensor) -> Tuple[Params, Tensor]:
@@ -83,34 +100,34 @@ def extrapolate(theta0: Params, theta1: Params, theta2: Params, step_max: Tensor
     three is not extrapolated (θ' takes θ₂'s entry and its −inf pattern).
     """
     R = theta0.log_init.shape[0]
-    c0, c1, c2 = to_coords(theta0), to_coords(theta1), to_coords(theta2)
-    # entries finite in all three points are extrapolated; the others follow θ₂
-    keep = [torch.isfinite(a) & torch.isfinite(b) & torch.isfinite(c) for a, b, c in
-            zip([theta0.log_init, theta0.log_trans], [theta1.log_init, theta1.log_trans],
-                [theta2.log_init, theta2.log_trans])]
-    keep += [torch.ones_like(x, dtype=torch.bool) for x in c0[2:]]
-    r = [torch.where(k, b - a, torch.zeros_like(a)) for a, b, k in zip(c0, c1, keep)]
-    v = [torch.where(k, c - 2 * b + a, torch.zeros_like(a)) for a, b, c, k in zip(c0, c1, c2, keep)]
-    rn = torch.sqrt(sum(x.reshape(R, -1).square().sum(-1) for x in r))
-    vn = torch.sqrt(sum(x.reshape(R, -1).square().sum(-1) for x in v))
+    c2 = to_coords(theta2)
+    f0, f1, f2 = _flat(to_coords(theta0)), _flat(to_coords(theta1)), _flat(c2)
+    # entries finite in all three points are extrapolated (−inf log-probabilities have coordinate
+    # 0 in each, so r = v = 0 there); the others follow θ₂
+    keep = torch.ones_like(f0, dtype=torch.bool)
+    n_init, n_trans = theta0.log_init[0].numel(), theta0.log_trans[0].numel()
+    for t in (theta0, theta1, theta2):
+        keep[:, :n_init] &= torch.isfinite(t.log_init).reshape(R, -1)
+        keep[:, n_init:n_init + n_trans] &= torch.isfinite(t.log_trans).reshape(R, -1)
+    zero = torch.zeros((), dtype=f0.dtype)
+    r = torch.where(keep, f1 - f0, zero)
+    v = torch.where(keep, f2 - 2 * f1 + f0, zero)
+    rn, vn = torch.linalg.vector_norm(r, dim=-1), torch.linalg.vector_norm(v, dim=-1)
     tiny = torch.finfo(rn.dtype).tiny
     ratio = torch.where(vn > tiny, rn / vn.clamp_min(tiny), step_max)
     alpha = -torch.minimum(ratio.clamp_min(1.0), step_max)
-    out = []
-    for a, b, c, ri, vi, k in zip(c0, c1, c2, r, v, keep):
-        al = alpha.reshape((R,) + (1,) * (a.ndim - 1))
-        new = a - 2 * al * ri + al * al * vi
-        out.append(torch.where(k, new, c))
-    theta = from_coords(out, theta2)
+    al = alpha.unsqueeze(-1)
+    f = torch.where(keep, f0 - 2 * al * r + al * al * v, f2)
+    theta = from_coords(_unflat(f, c2), theta2)
     # a step that overflows (exp of a huge log-std or log-diagonal) is no candidate: take θ2
-    ok = torch.ones(R, dtype=torch.bool)
+    bad = torch.zeros(R, dtype=torch.bool)
+    for t in theta[:6]:
+        bad |= (torch.isnan(t) | (t == float("inf"))).reshape(R, -1).any(-1)
     for t in theta[2:6]:
-        ok &= torch.isfinite(t).reshape(R, -1).all(-1)
-    for t in theta[:2]:
-        ok &= ~torch.isnan(t).reshape(R, -1).any(-1) & (t < float("inf")).reshape(R, -1).all(-1)
-    alpha = torch.where(ok, alpha, -torch.ones_like(alpha))
+        bad |= (t == float("-inf")).reshape(R, -1).any(-1)
+    alpha = torch.where(bad, -torch.ones_like(alpha), alpha)
     # α = −1 is θ₂ to the last bit (the round trip through the coordinates is not)
-    plain = (alpha == -1.0)
+    plain = alpha == -1.0
     theta = Params(*(None if t is None else torch.where(plain.reshape((R,) + (1,) * (t.ndim - 1)), t2, t)
                      for t, t2 in zip(theta, theta2)))
     return theta, alpha
