@@ -186,3 +186,24 @@ def test_default_accelerates_map_em_only():
     ra = a.fit(demos, reg=1e-3, n_restarts=3, verbose=False, generator=torch.Generator().manual_seed(1))
     rb = b.fit(demos, reg=1e-3, n_restarts=3, accelerate=False, verbose=False, generator=torch.Generator().manual_seed(1))
     assert ra.history == rb.history
+
+
+def test_heldout_selection_refits_with_the_same_setting(monkeypatch):
+    # select="heldout" refits every restart on each fold: with the fit's accelerate, resolved
+    import torchhsmm.selection as selection
+
+    seen = []
+    real = selection.run_em
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["accelerate"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(selection, "run_em", spy)
+    demos = ring_case()
+    for accelerate, want in ((None, True), (False, False)):
+        seen.clear()
+        model = HSMM(4, 3, 40)
+        model.fit(demos, n_restarts=2, prior=weak_prior(model, demos), select="heldout", folds=2, accelerate=accelerate,
+                  verbose=False, generator=torch.Generator().manual_seed(0))
+        assert seen == [want, want]
