@@ -719,6 +719,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
             post = type(post)(*(p[keep_finite] for p in post))
             cur, ll, active = cur.index(keep_finite), ll[keep_finite], active[keep_finite]
             w_cur = w_cur[keep_finite] if tempered else None
+            trial = trial[keep_finite]
         if prior is None:
             lp = torch.zeros_like(ll)
         elif tempered:
