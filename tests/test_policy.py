@@ -228,8 +228,11 @@ def test_bad_input_errors_name_the_argument(fitted):
     demo = data.demos.demo(0)
     policy = ReplanningPolicy(model, phase, horizon=20)
     x, v, s, A, b = demo.x[0], torch.zeros(2, dtype=F64), demo.s[0], demo.A, demo.b
-    with pytest.raises(ValueError, match=r"x has shape \(1, 2\); expected \(2,\)"):
+    # a (1, 2) x is a batch of one situation (tests/test_policy_batch.py): v must then be (1, 2)
+    with pytest.raises(ValueError, match=r"v has shape \(2,\); expected \(1, 2\) velocity for a batch of 1"):
         policy.replan(x[None], v, s, A, b)
+    with pytest.raises(ValueError, match=r"x has shape \(1, 1, 2\); expected \(2,\)"):
+        policy.replan(x[None, None], v, s, A, b)
     with pytest.raises(ValueError, match=r"v has shape \(3,\); expected \(2,\)"):
         policy.replan(x, torch.zeros(3, dtype=F64), s, A, b)
     with pytest.raises(ValueError, match=r"s has shape \(3,\); expected \(2,\) sensory values"):

@@ -704,7 +704,15 @@ def filter_step(table: Optional[Tensor], init: Tensor, trans: Tensor, dur: Tenso
     Shapes: table (K, D) or None; init (K,), trans (K, K), dur (K, D) probabilities;
     log_emit_t (K,). Returns the new table (K, D) (a new tensor), probs (K,) and the
     log-increment (a Python float).
+
+    A leading batch of B streams (each with its own tables: the policy's batch of situations):
+    table (B, K, D) or None, init (B, K), trans (B, K, K), dur (B, K, D), log_emit_t (B, K);
+    returns the tables (B, K, D), probs (B, K) and the log-increments as a (B,) tensor. The
+    compiled path runs the one-stream kernel on each stream's slice of one buffer (the same
+    numbers as B single calls); the torch path is the same operations broadcast over the batch.
     """
+    if dur.dim() == 3:
+        return _filter_step_batch(table, init, trans, dur, log_emit_t)
     if uses_cpp(trans, dur, log_emit_t) and trans.is_contiguous() and dur.is_contiguous():
         K, D = dur.shape
         new = torch.empty_like(dur) if table is None else table.clone()
@@ -718,20 +726,41 @@ def filter_step(table: Optional[Tensor], init: Tensor, trans: Tensor, dur: Tenso
     return new, probs, float(inc)
 
 
+def _filter_step_batch(table: Optional[Tensor], init: Tensor, trans: Tensor, dur: Tensor, log_emit_t: Tensor):
+    """:func:`filter_step` over a leading batch (B, K, D) (see there)."""
+    Bn, K, D = dur.shape
+    for name, value, shape in (("table", table, (Bn, K, D)), ("init", init, (Bn, K)), ("trans", trans, (Bn, K, K)),
+                               ("log_emit_t", log_emit_t, (Bn, K))):
+        if value is not None and tuple(value.shape) != shape:  # the compiled path reads exactly these buffers
+            raise ValueError(f"{name} has shape {tuple(value.shape)}; expected {shape} for dur {tuple(dur.shape)}")
+    if uses_cpp(trans, dur, log_emit_t):
+        new = torch.empty_like(dur) if table is None else table.contiguous().clone()
+        probs = torch.empty_like(log_emit_t, memory_format=torch.contiguous_format)
+        keep = [init.contiguous(), trans.contiguous(), dur.contiguous(), log_emit_t.contiguous()]
+        step, bound, first = _fn("filter_step", dur.dtype), exp_bound(dur.dtype), int(table is None)
+        size = dur.element_size()
+        tab, ini, tra, du, le, pr = (_ptr(new), *map(_ptr, keep), _ptr(probs))
+        inc = [step(tab + b * K * D * size, ini + b * K * size, tra + b * K * K * size, du + b * K * D * size,
+                    le + b * K * size, K, D, first, bound, pr + b * K * size) for b in range(Bn)]
+        return new, probs, torch.tensor(inc, dtype=dur.dtype)
+    pred = init.unsqueeze(-1) * dur if table is None else propagate(table, trans, dur)[0]
+    return emit_step(pred, log_emit_t)
+
+
 def prediction_tables(table: Tensor, dur: Tensor, surv: Tensor, horizon: int):
     """The filtered table and duration table cut to what a ``horizon``-step prediction can see.
 
     Residual times and durations longer than the horizon end after it, so they are lumped into
     one last column (``W = horizon + 1`` when ``Dmax > horizon``): the state marginals of every
-    predicted step stay exact. Shapes: table, dur, surv (K, D) with surv(d) = P(duration ≥ d);
-    returns table (K, W), dur (K, W), both contiguous.
+    predicted step stay exact. Shapes: table, dur, surv (..., K, D) with surv(d) = P(duration ≥ d);
+    returns table (..., K, W), dur (..., K, W), both contiguous.
     """
     D = dur.shape[-1]
     if D <= horizon + 1:
         return table.contiguous(), dur.contiguous()
     W = horizon + 1
-    table = torch.cat([table[:, :W - 1], table[:, W - 1:].sum(-1, keepdim=True)], -1)
-    dur = torch.cat([dur[:, :W - 1], surv[:, W - 1:W]], -1)
+    table = torch.cat([table[..., :W - 1], table[..., W - 1:].sum(-1, keepdim=True)], -1)
+    dur = torch.cat([dur[..., :W - 1], surv[..., W - 1:W]], -1)
     return table.contiguous(), dur.contiguous()
 
 
@@ -742,19 +771,38 @@ def predict_steps(table: Tensor, trans: Tensor, dur: Tensor, log_factor: Tensor,
     Shapes: table (K, W) filtered, trans (K, K), dur (K, W) (e.g. from :func:`prediction_tables`),
     log_factor (K,). Returns (horizon, K): row h-1 = p(z_{t+h} | y_0..y_t, constant factors).
     The table is not changed.
+
+    A leading batch of B streams: table, dur (B, K, W), trans (B, K, K), log_factor (B, K) →
+    (B, horizon, K). The compiled path runs the one-stream kernel on each stream's slice of one
+    buffer (the same numbers as B single calls); the torch path, this function's plain
+    reference, is the same operations broadcast over the batch.
     """
     if uses_cpp(table, trans, dur, log_factor):
-        K, W = table.shape
-        out = table.new_empty(horizon, K)
+        K, W = table.shape[-2:]
+        batch = table.shape[:-2]
+        out = table.new_empty(*batch, horizon, K)
         keep = [table.contiguous(), trans.contiguous(), dur.contiguous(), log_factor.contiguous()]
-        _fn("predict", table.dtype)(*map(_ptr, keep), K, W, horizon, exp_bound(table.dtype), _ptr(out))
+        predict, bound = _fn("predict", table.dtype), exp_bound(table.dtype)
+        if not batch:
+            predict(*map(_ptr, keep), K, W, horizon, bound, _ptr(out))
+            return out
+        Bn = batch[0]
+        for name, value, shape in (("trans", trans, (Bn, K, K)), ("dur", dur, (Bn, K, W)), ("log_factor", log_factor, (Bn, K))):
+            if tuple(value.shape) != shape:  # the compiled path reads exactly these buffers
+                raise ValueError(f"{name} has shape {tuple(value.shape)}; expected {shape} for table {tuple(table.shape)}")
+        size = table.element_size()
+        tab, tra, du, fac = map(_ptr, keep)
+        o = _ptr(out)
+        for b in range(Bn):
+            predict(tab + b * K * W * size, tra + b * K * K * size, du + b * K * W * size, fac + b * K * size,
+                    K, W, horizon, bound, o + b * horizon * K * size)
         return out
     out = []
     for _ in range(horizon):
         pred, _ = propagate(table, trans, dur)
         table, mass, _ = emit_step(pred, log_factor)
         out.append(mass)
-    return torch.stack(out)
+    return torch.stack(out, -2)
 
 
 # ------------------------------------------------------------------------------ blocked renewal prediction

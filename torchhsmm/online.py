@@ -33,7 +33,7 @@ from torch import Tensor
 from . import kernels
 from .gaussian import _check_observed, marginal, whitened_log_prob
 
-__all__ = ["Filter", "FilterStep", "PREDICT_MODES", "MIN_END"]
+__all__ = ["Filter", "FilterBatch", "FilterStep", "PREDICT_MODES", "MIN_END"]
 
 PREDICT_MODES = ("sensory-constant", "transitions")
 MIN_END = 0.05  # run-time floor of the end probabilities (Filter, min_end)
@@ -348,6 +348,128 @@ class Filter:
     def _predict_stepwise(self, factor: Tensor, H: int) -> Tensor:
         """The plain reference of the prediction: H steps of the filter recursion on the full table."""
         return self._fold(kernels.predict_steps(self.table, self._trans, self._dur, self._lift(factor.log()), H))
+
+
+class FilterBatch:
+    """B streams filtered together: one table (B, R, D) stepped and predicted in one call per tick.
+
+    Built from :class:`Filter` objects: one (every stream uses its model) or one per stream
+    (stacked models, e.g. the leave-one-out folds: stream i uses ``filters[i]``'s model). The
+    models must share the number of states, the dims and predict_dims and the dtype; their
+    table sizes may differ and are padded exactly: a model with fewer rows (R_i = K + E_i, E_i
+    its states with an ended copy) gets rows of zero initial, transition and duration
+    probability, which never carry mass; a shorter Dmax gets duration columns of probability
+    0. Zero rows and columns add exact zeros to every sum, so each stream's numbers are those of
+    its own :class:`Filter` up to the order of the rounding.
+
+    :meth:`step` is :meth:`Filter.step` for all B at once (eq. 14; NaN entries of a stream's
+    reading are marginalised for that stream alone), :meth:`predict_from` is
+    :meth:`Filter.predict_from` (eq. 12-13) by the exact recursion
+    (:func:`~torchhsmm.kernels.predict_steps` over the batch). No input checks: the batched
+    policy (:class:`~torchhsmm.policy.ReplanningPolicy`) validates its inputs.
+    """
+
+    def __init__(self, filters: Sequence[Filter], batch: int):
+        filters = list(filters)
+        if len(filters) not in (1, batch):
+            raise ValueError(f"filters has {len(filters)} filters; expected 1 or the batch size {batch}")
+        first = filters[0]
+        for i, f in enumerate(filters[1:], 1):
+            same = (f.n_states == first.n_states and f.dims == first.dims and f.predict_dims == first.predict_dims
+                    and f.dtype == first.dtype)
+            if not same:
+                raise ValueError(f"filters[{i}] has {f.n_states} states, dims {list(f.dims)}, predict_dims "
+                                 f"{list(f.predict_dims)} and dtype {f.dtype}; expected those of filters[0] "
+                                 f"({first.n_states}, {list(first.dims)}, {list(first.predict_dims)}, {first.dtype})")
+        self.batch, self.n_states, self.dtype = batch, first.n_states, first.dtype
+        self.dims, self.predict_dims = first.dims, first.predict_dims
+        self.members = filters if len(filters) == batch else filters * batch  # stream i's own Filter
+        K = self.n_states
+        R = max(f._rows for f in filters)
+        D = max(f.max_duration for f in filters)
+        dtype = self.dtype
+
+        def padded(f):
+            r, d = f._rows, f.max_duration
+            init = torch.zeros(R, dtype=dtype)
+            init[:r] = f._init
+            trans = torch.zeros(R, R, dtype=dtype)
+            trans[:r, :r] = f._trans
+            dur = torch.zeros(R, D, dtype=dtype)
+            dur[:r, :d] = f._dur
+            row_state = torch.zeros(R, dtype=torch.long)  # a padded row has no mass: any state will do
+            row_state[:K] = torch.arange(K)
+            if f._ended is not None:
+                row_state[K:r] = f._ended
+            fold = torch.zeros(R, K, dtype=dtype)
+            fold[torch.arange(r), row_state[:r]] = 1.0
+            return init, trans, dur, row_state, fold
+
+        per = [padded(f) for f in filters]
+        stack = lambda i: torch.stack([p[i] for p in per]).expand(batch, *per[0][i].shape).contiguous()
+        self._init, self._trans, self._dur, self._row_state, fold = (stack(i) for i in range(5))
+        self._surv = self._dur.flip(-1).cumsum(-1).flip(-1)
+        # rows are the states themselves (no ended copy, no padding): lift and fold are identities
+        self._plain = R == K
+        self._fold_matrix = fold
+        self._cut_durations: Dict[int, Tensor] = {}
+        self._emission: Dict[Tuple[int, ...], tuple] = {}
+        for d in {self.dims, self.predict_dims}:
+            parts = [f._emission[d] for f in filters]
+            self._emission[d] = tuple(torch.stack([p[i] for p in parts]).expand(batch, *parts[0][i].shape)
+                                      for i in range(3))
+        self._zeros = torch.zeros(batch, K, dtype=dtype)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every stream: the next step is t = 0."""
+        self.t = 0
+        self.table: Optional[Tensor] = None  # (B, R, D)
+
+    def emission(self, y: Tensor, dims: Tuple[int, ...]) -> Tensor:
+        """(B, K) log-densities of the observed (non-NaN) entries of each stream's reading y (B, len(dims));
+        a stream with a missing entry takes its own filter's marginal (:meth:`Filter.emission_factor`)."""
+        means, L, half_logdet = self._emission[dims]
+        out = whitened_log_prob((y.unsqueeze(-2) - means).unsqueeze(-1), L, half_logdet)[..., 0]
+        missing = torch.isnan(y).any(-1)
+        if bool(missing.any()):
+            out = out.clone()
+            for i in missing.nonzero().flatten().tolist():
+                out[i] = self.members[i]._masked_emission(y[i], dims)
+        return out
+
+    def _lift(self, factor: Tensor) -> Tensor:
+        return factor if self._plain else factor.gather(-1, self._row_state)
+
+    def _fold(self, probs: Tensor) -> Tensor:
+        """(B, ..., R) row probabilities → (B, ..., K): a 0/1 matrix, so each state's value is the exact
+        sum of its running and ended rows (the other terms are exact zeros)."""
+        if self._plain:
+            return probs
+        if probs.dim() == 2:
+            return (probs.unsqueeze(-2) @ self._fold_matrix).squeeze(-2)
+        return probs @ self._fold_matrix
+
+    @torch.no_grad()
+    def step(self, y: Optional[Tensor]) -> FilterStep:
+        """One step for every stream (eq. 14): y (B, len(dims)) with NaN entries missing, or None
+        (the duration-only step). Returns FilterStep(probs (B, K), log_increment (B,))."""
+        le = self._zeros if y is None else self.emission(y, self.dims)
+        self.table, mass, inc = kernels.filter_step(self.table, self._init, self._trans, self._dur, self._lift(le))
+        self.t += 1
+        return FilterStep(self._fold(mass), inc)
+
+    @torch.no_grad()
+    def predict_from(self, log_factor: Optional[Tensor], horizon: int) -> Tensor:
+        """(B, horizon, K) predicted state probabilities from the current tables with constant
+        (B, K) log-factors (None: eq. 12, durations and transitions alone; an :meth:`emission`
+        held constant: eq. 13), on the tables cut to the horizon (exact)."""
+        factor = self._lift(self._zeros if log_factor is None else log_factor)
+        cut = self._cut_durations.get(horizon)
+        if cut is None:
+            cut = self._cut_durations[horizon] = kernels.prediction_tables(self._dur, self._dur, self._surv, horizon)[1]
+        table = kernels.prediction_tables(self.table, self._dur, self._surv, horizon)[0]
+        return self._fold(kernels.predict_steps(table, self._trans, cut, factor, horizon))
 
 
 def _with_ended_copies(init: Tensor, trans: Tensor, dur: Tensor, end: Tensor):

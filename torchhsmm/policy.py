@@ -19,8 +19,11 @@ any object with ``position``, ``velocity`` and ``step(u, f_ext)`` (the Baxter ar
 
 from __future__ import annotations
 
+import copy
 import math
-from typing import Callable, List, NamedTuple, Optional
+from typing import Callable, List, NamedTuple, Optional, Sequence, Union
+
+import numpy as np
 
 import torch
 from torch import Tensor
@@ -29,7 +32,7 @@ from .frames import frame_gaussians_to_world, lift_frames, validate_frames
 from .gaussian import condition
 from ._checks import warn_at_caller
 from .lqt import LQTGains, LQTSolver, double_integrator, stacked_feedback, tracking_reference
-from .online import Filter
+from .online import Filter, FilterBatch
 from .phase import PhaseModel, phase_schedule_numpy
 
 __all__ = ["Plan", "ReplanningPolicy", "PointMass", "Rollout", "rollout", "POLICY_MODES"]
@@ -51,6 +54,9 @@ class Plan(NamedTuple):
     missing (NaN) entry (0: the reading is complete);
     hold: True when the reading has been missing for longer than ``max_missing_s`` and the plan
     is the safe hold (target at the current position, K^P = 0, damping K^V only).
+
+    A plan of a batch of B situations (:meth:`ReplanningPolicy.replan` with x of shape (B, d))
+    has a leading B on every tensor above, and missing_ticks (B,) int and hold (B,) bool tensors.
     """
 
     filtered: Tensor
@@ -69,6 +75,9 @@ class Plan(NamedTuple):
 
     def __repr__(self) -> str:
         """A summary (horizon, current and planned states, φ range, hold), not the tensors."""
+        if self.states.dim() == 2:
+            return (f"Plan(batch of {self.states.shape[0]}, H={self.states.shape[1]}, now={self.filtered.argmax(-1).tolist()}, "
+                    f"hold={self.hold.tolist()})")
         H = int(self.states.shape[0])
         runs = torch.unique_consecutive(self.states).tolist()
         shown = runs if len(runs) <= 8 else runs[:8] + ["…"]
@@ -108,6 +117,16 @@ class ReplanningPolicy:
             policy plans as usual. Not used in "time-only" mode, which ignores the reading.
         hold_damping: c of the safe hold, u = −c v (s⁻¹ for a unit mass): no stiffness, so the
             robot only brakes (its speed decays as e^(−c t)) and ``Plan.hold`` says so.
+
+    Batch of situations. :meth:`replan` and :func:`rollout` also take a leading batch of B
+    situations (x, v (B, d), s (B, ds), A (B, P, d, d), b (B, P, d), a plant with (B, d)
+    position and velocity): per tick one filter step, one prediction
+    (:class:`~torchhsmm.online.FilterBatch`), one GMR and product of frames and one Riccati
+    solve (eq. 15-17, a leading batch of the LQT solver) for all B, and the controller tick
+    (eq. 16) for all B at once. Each element keeps its own filter table, dropout count and safe
+    hold. Element i equals a single policy run on situation i to rounding (tested to 1e-12 in
+    float64); the single (1-D x) call is unchanged. :meth:`stack` makes one batched policy of
+    several fitted models (element i uses model i).
     """
 
     def __init__(self, model, phase: Optional[PhaseModel] = None, dt: float = 0.01, horizon: int = 100,
@@ -177,7 +196,47 @@ class ReplanningPolicy:
                     eye = torch.eye(len(idx), dtype=cov.dtype).expand_as(cov)
                     whiten = torch.linalg.solve_triangular(L, eye, upper=False)
                     self._sensory_whiten = (model.means.detach()[:, idx].clone(), whiten)
+        self._members: Optional[List["ReplanningPolicy"]] = None  # stack(): one policy per batch element
+        self._bt: Optional[dict] = None  # constants of the batched path for one batch size (_batch_tables)
         self.reset()
+
+    @classmethod
+    def stack(cls, policies: Sequence["ReplanningPolicy"]) -> "ReplanningPolicy":
+        """One batched policy of B policies built with the same settings: element i of every
+        batched :meth:`replan` uses ``policies[i]``'s model and phase model (e.g. the
+        leave-one-out folds, each fitted without its left-out demo).
+
+        The models must share K, the frames, the dimensions and the dtype; their Dmax and end
+        states may differ: the filter's tables are padded exactly (rows and columns of zero
+        probability, :class:`~torchhsmm.online.FilterBatch`). The stacked policy plans batches
+        of exactly B situations (x of shape (B, d)); the policies themselves are not changed.
+        """
+        policies = list(policies)
+        if not policies or not all(isinstance(p, ReplanningPolicy) for p in policies):
+            raise TypeError(f"policies must be a non-empty sequence of ReplanningPolicy; got "
+                            f"{[type(p).__name__ for p in policies]}")
+        first = policies[0]
+
+        def settings(p):
+            m = p.model
+            return (type(p).__name__, p.dt, p.horizon, p.mode, p.observe, p.max_missing_s, p.hold_damping,
+                    tuple(p.solver.R.flatten().tolist()), m.n_states, m.n_frames, m.motor_dim, m.sensory_dim,
+                    p._blocks, p.dtype, tuple(m.sensory_dims), p.phase is None)
+
+        names = ("class", "dt", "horizon", "mode", "observe", "max_missing_s", "hold_damping", "control_weight",
+                 "n_states", "n_frames", "motor_dim", "sensory_dim", "velocity blocks", "dtype", "sensory_dims",
+                 "phase is None")
+        want = settings(first)
+        for i, p in enumerate(policies[1:], 1):
+            got = settings(p)
+            if got != want:
+                j = next(j for j in range(len(got)) if got[j] != want[j])
+                raise ValueError(f"policies[{i}] has {names[j]} {got[j]!r}; expected {want[j]!r} like policies[0]")
+        out = copy.copy(first)
+        out._members, out._bt = policies, None
+        out.filter = copy.copy(first.filter)  # the stacked policy's reset must not touch policies[0]
+        out.reset()
+        return out
 
     def reset(self) -> None:
         self.filter.reset()
@@ -185,8 +244,16 @@ class ReplanningPolicy:
         self.elapsed = 0
         self.missing_ticks = 0
         self._held_s: Optional[Tensor] = None  # last valid value of each sensory entry (eq. 13)
+        self._batch_size: Optional[int] = None  # B of the batched calls since the reset
+        if self._bt is not None:
+            self._bt["filter"].reset()
 
     def _check(self, x, v, s, A, b):
+        if isinstance(x, Tensor) and x.dim() == 2:
+            return self._check_batch(x, v, s, A, b)
+        if self._members is not None:
+            raise ValueError(f"x has shape {tuple(getattr(x, 'shape', ()))}; a stacked policy plans a batch of "
+                             f"{len(self._members)} situations: expected ({len(self._members)}, {self.model.motor_dim})")
         d, ds = self.model.motor_dim, self.model.sensory_dim
         for name, value, shape in (("x", x, f"({d},) position"), ("v", v, f"({d},) velocity"),
                                    ("s", s, f"({ds},) sensory values")):
@@ -262,12 +329,17 @@ class ReplanningPolicy:
         Shapes: x, v (d,) robot position and velocity (world); s (ds,) sensory reading (or None
         for a motor-only model), NaN entries missing (dropout: see ``max_missing_s``);
         A (P, d, d), b (P, d) the current frames. Returns :class:`Plan`.
+        A batch of B situations: x, v (B, d), s (B, ds), A (B, P, d, d), b (B, P, d) (class
+        docstring); the Plan then has a leading B. The batch size is fixed from the first batched
+        call until :meth:`reset`.
         ``validate=False`` skips the input checks (a trusted loop; frames are re-validated only
         when they change anyway). Runs in inference mode (less per-operation overhead than
         no_grad): the Plan's tensors are inference tensors, to be read or cloned, not modified
         in place.
         """
-        if validate:
+        if isinstance(x, Tensor) and x.dim() == 2:
+            return self._replan_batch(x, v, s, A, b, validate)
+        if validate or self._members is not None:
             self._check(x, v, s, A, b)
         dtype = self.dtype
         x, A, b = x.to(dtype), A.to(dtype), b.to(dtype)
@@ -317,8 +389,12 @@ class ReplanningPolicy:
         Shapes: states (H,) int; phi (H,); A (P, d, d), b (P, d) in the policy's dtype (unchecked);
         filtered (K,), probs (H, K) are recorded in the Plan only. :meth:`replan` calls it with
         the filter's prediction; a reproduction that follows a given timing (the experiments'
-        timing oracle) calls it with that timing instead.
+        timing oracle) calls it with that timing instead. A batch: states, phi (B, H); A (B, P, d, d),
+        b (B, P, d); filtered (B, K), probs (B, H, K) (the Plan's missing_ticks and hold are then
+        the batch's counts and False: :meth:`replan` applies the safe hold after it).
         """
+        if states.dim() == 2:
+            return self._plan_from_batch(states, phi, A, b, filtered, probs)
         m0, m1, cov, precision = self._frame_targets(A, b)
         target = torch.addcmul(m0.index_select(0, states), m1.index_select(0, states), phi.unsqueeze(-1))
         precision = precision.index_select(0, states)
@@ -347,10 +423,188 @@ class ReplanningPolicy:
     @staticmethod
     def control(plan: Plan, x: Tensor, v: Tensor) -> Tensor:
         """Eq. 16 with the first step's gains: u = K^P (x̂^P − x) + K^V (x̂^V − v)
-        (:func:`~torchhsmm.lqt.stacked_feedback`). Shapes (d,) → (d,)."""
-        gain = plan.gain if plan.gain is not None else torch.cat([plan.K_P[0], plan.K_V[0]], -1)
-        return stacked_feedback(gain, plan.reference, torch.cat([x, v]))
+        (:func:`~torchhsmm.lqt.stacked_feedback`). Shapes (d,) → (d,), or a batch (B, d) → (B, d)
+        with a batched plan."""
+        gain = plan.gain if plan.gain is not None else torch.cat([plan.K_P[..., 0, :, :], plan.K_V[..., 0, :, :]], -1)
+        return stacked_feedback(gain, plan.reference, torch.cat([x, v], -1))
 
+
+    # ------------------------------------------------------------------ batch of situations
+
+    def _batch_tables(self, B: int) -> dict:
+        """Constants of the batched path for B elements (built once per batch size): the
+        :class:`~torchhsmm.online.FilterBatch`, the per-state local targets (B, K, P, D), the φ
+        clocks (B, K) and the far-reading test of every element's model."""
+        members = self._members if self._members is not None else [self]
+        if self._bt is not None and self._bt["B"] == B:
+            return self._bt
+        many = len(members) > 1
+
+        def stacked(values):
+            t = torch.stack(values) if many else values[0].unsqueeze(0)
+            return t.expand(B, *t.shape[1:])
+
+        whiten = None
+        if all(m._sensory_whiten is not None for m in members):
+            whiten = tuple(stacked([m._sensory_whiten[i] for m in members]) for i in range(2))
+        self._bt = {
+            "B": B, "filter": FilterBatch([m.filter for m in members], B),
+            "local": tuple(stacked([m._local[i] for m in members]) for i in range(3)),
+            "expected": np.stack([m._expected_np for m in members] * (1 if many else B)),
+            "whiten": whiten, "rows": torch.arange(B).unsqueeze(-1),
+            "world_for": None, "world": None, "validated": None, "factor_for": None, "factor": None,
+        }
+        return self._bt
+
+    def _check_batch(self, x, v, s, A, b):
+        """The input checks of :meth:`_check` for a batch: every argument names its expected (B, ...) shape."""
+        d, ds, P = self.model.motor_dim, self.model.sensory_dim, self.model.n_frames
+        for name, value in (("x", x), ("v", v), ("s", s), ("A", A), ("b", b)):
+            if value is not None and not isinstance(value, Tensor):
+                raise TypeError(f"{name} is a {type(value).__name__}; expected a torch.Tensor")
+        B = x.shape[0]
+        if self._members is not None and B != len(self._members):
+            raise ValueError(f"x has a batch of {B} situations; expected {len(self._members)}, one per stacked model")
+        if self._batch_size is not None and B != self._batch_size:
+            raise ValueError(f"x has a batch of {B} situations; expected {self._batch_size} like the previous "
+                             "ticks (reset() to change the batch)")
+        expected = [("x", x, (B, d), "position"), ("v", v, (B, d), "velocity"), ("A", A, (B, P, d, d), "frames"),
+                    ("b", b, (B, P, d), "frame origins")]
+        if ds:
+            expected.append(("s", s, (B, ds), "sensory values"))
+        for name, value, shape, what in expected:
+            if not isinstance(value, Tensor) or tuple(value.shape) != shape:
+                raise ValueError(f"{name} has shape {tuple(getattr(value, 'shape', ()))}; expected {shape} {what} "
+                                 f"for a batch of {B} situations")
+        if not bool(torch.isfinite(torch.cat([x.to(self.dtype), v.to(self.dtype)], -1)).all()):
+            bad = "x" if not bool(torch.isfinite(x).all()) else "v"
+            raise ValueError(f"{bad} contains NaN or inf; only the sensory reading s may have missing (NaN) entries")
+        if ds and bool(torch.isinf(s).any()):
+            raise ValueError("s contains inf; a missing sensory entry is NaN, inf is an error")
+        bt = self._batch_tables(B)
+        seen = bt["validated"]
+        if seen is None or A is not seen[0] or b is not seen[2] or A._version != seen[1] or b._version != seen[3]:
+            validate_frames(A, b)
+            bt["validated"] = (A, A._version, b, b._version)
+        if bt["whiten"] is not None and not self._warned_far:
+            self._warn_if_far_batch(s.to(self.dtype), *bt["whiten"])
+
+    def _warn_if_far_batch(self, s: Tensor, mean: Tensor, whiten: Tensor) -> None:
+        """:meth:`_warn_if_far` for every element at once (one warning per policy)."""
+        distance = (whiten @ (s.unsqueeze(-2) - mean).unsqueeze(-1)).squeeze(-1).norm(dim=-1).amin(-1)  # (B,)
+        judged = torch.isfinite(s).all(-1)
+        if bool((judged & (distance > FAR_READING_SD)).any()):
+            i = int((judged & (distance > FAR_READING_SD)).nonzero()[0])
+            self._warned_far = True
+            warn_at_caller(f"s[{i}] = {[round(float(u), 4) for u in s[i]]} lies {float(distance[i]):.1f} standard "
+                            f"deviations from the nearest state's sensory Gaussian (more than {FAR_READING_SD:g} from "
+                            "every state): far outside the demonstrations, or in other units (the model's lengths "
+                            "are in metres); the policy extrapolates from it", UserWarning)
+
+    def _frame_targets_batch(self, A: Tensor, b: Tensor):
+        """:meth:`_frame_targets` for a batch: m0, m1 (B, K, D), cov and precision (B, K, D, D), for
+        each element's model and frames (eq. 5-8), recomputed only when the frames change."""
+        bt = self._bt
+        seen = bt["world_for"]
+        if seen is not None and torch.equal(A, seen[0]) and torch.equal(b, seen[1]):
+            return bt["world"]
+        intercept, slope, cov = bt["local"]
+        A_l, b_l = lift_frames(A, b, self._blocks)  # (B, P, D, D), (B, P, D)
+        offsets = torch.stack([b_l, torch.zeros_like(b_l)]).unsqueeze(2)  # (2, B, 1, P, D)
+        world = frame_gaussians_to_world(torch.stack([intercept, slope]), cov, A_l.unsqueeze(1), offsets,
+                                         validate=False)
+        bt["world"] = (world.loc[0], world.loc[1], world.cov[0], world.precision[0])
+        bt["world_for"] = (A.clone(), b.clone())
+        return bt["world"]
+
+    def _replan_batch(self, x: Tensor, v: Tensor, s: Optional[Tensor], A: Tensor, b: Tensor, validate: bool) -> Plan:
+        """:meth:`replan` for a batch of B situations (shapes: :meth:`replan`)."""
+        if validate:
+            self._check_batch(x, v, s, A, b)
+        B = x.shape[0]
+        self._batch_size = B
+        bt = self._batch_tables(B)
+        dtype = self.dtype
+        x, v, A, b = x.to(dtype), v.to(dtype), A.to(dtype), b.to(dtype)
+        s = s.to(dtype) if s is not None and self.model.sensory_dim else None
+        first = not isinstance(self.missing_ticks, Tensor)
+        if first:  # the first tick since reset: per-element state
+            self.missing_ticks = torch.zeros(B, dtype=torch.long)
+            self.elapsed = torch.zeros(B, dtype=torch.long)
+        if s is not None:
+            nan = torch.isnan(s)
+            missing = nan.any(-1)
+            self.missing_ticks = torch.where(missing, self.missing_ticks + 1, 0)
+            held = s.new_full(s.shape, math.nan) if self._held_s is None else self._held_s
+            self._held_s = torch.where(nan, held, s)  # eq. 13 holds the last valid value of each entry
+        else:
+            self.missing_ticks = torch.zeros(B, dtype=torch.long)
+        filt = bt["filter"]
+        # 1. filter (eq. 9-11, 14) on eq. 1's observation per element; NaN entries of s marginalised
+        if self.mode == "time-only":
+            step = filt.step(None)
+        elif self.observe == "sensory":
+            step = filt.step(s)
+        else:
+            xi = self.model.motor_observations(x.unsqueeze(-2), A.unsqueeze(-4), b.unsqueeze(-3),
+                                               v.unsqueeze(-2))[:, 0]  # (B, P·D)
+            step = filt.step(xi if s is None else torch.cat([xi, s], -1))
+        current = step.probs.argmax(-1)
+        if self.current is not None:
+            self.elapsed = torch.where(current == self.current, self.elapsed + 1, 0)
+        self.current = current
+        # 2. plan (eq. 12 or 13) and the most probable state per step
+        factor = None
+        if self.mode == "sensory-constant":
+            if bt["factor_for"] is None or not torch.equal(self._held_s, bt["factor_for"]):
+                bt["factor"] = filt.emission(self._held_s, filt.predict_dims)
+                bt["factor_for"] = self._held_s.clone()
+            factor = bt["factor"]
+        probs = filt.predict_from(factor, self.horizon)  # (B, H, K)
+        states = probs.argmax(-1)
+        # 3. φ per element (its own model's clock), then targets and gains for all at once
+        planned, now, elapsed = states.numpy(), current.numpy(), self.elapsed.numpy()
+        phi = torch.from_numpy(np.stack([
+            phase_schedule_numpy(planned[i], bt["expected"][i], int(elapsed[i]) + 1 if planned[i, 0] == now[i] else None)
+            for i in range(B)]))
+        plan = self._plan_from_batch(states, phi, A, b, step.probs, probs)
+        if self.mode == "time-only" or self._max_missing_ticks is None:
+            return plan
+        hold = self.missing_ticks > self._max_missing_ticks
+        if not bool(hold.any()):
+            return plan
+        return self._safe_hold_batch(plan, hold, x)
+
+    def _plan_from_batch(self, states: Tensor, phi: Tensor, A: Tensor, b: Tensor, filtered: Tensor,
+                         probs: Tensor) -> Plan:
+        """:meth:`plan_from` for a batch: states, phi (B, H); one Riccati solve for all B."""
+        B = states.shape[0]
+        bt = self._batch_tables(B)
+        m0, m1, cov, precision = self._frame_targets_batch(A, b)
+        rows = bt["rows"]
+        target = torch.addcmul(m0[rows, states], m1[rows, states], phi.unsqueeze(-1))  # (B, H, D)
+        gains = self.solver.solve(target, precision[rows, states], validate=False)
+        d = self.model.motor_dim
+        first = LQTGains(gains.K[:, :1], gains.k[:, :1])
+        reference = tracking_reference(first, target[:, :1, :d], validate=False)[:, 0]
+        missing = self.missing_ticks if isinstance(self.missing_ticks, Tensor) else torch.zeros(B, dtype=torch.long)
+        return Plan(filtered, probs, states, phi, target, cov[rows, states], gains.K_P, gains.K_V, gains.k,
+                    reference, gains.K[:, 0].contiguous(), missing, torch.zeros(B, dtype=torch.bool))
+
+    def _safe_hold_batch(self, plan: Plan, hold: Tensor, x: Tensor) -> Plan:
+        """:meth:`_safe_hold` for the elements where ``hold`` (B,) is True; the others keep their plan."""
+        B, H, d = x.shape[0], self.horizon, self.model.motor_dim
+        zeros = x.new_zeros(B, d)
+        target = torch.cat([x] + [zeros] * (self._blocks - 1), -1)  # (B, D): here, at rest
+        damping = self.hold_damping * torch.eye(d, dtype=x.dtype)
+        h3, h4 = hold.view(B, 1, 1), hold.view(B, 1, 1, 1)
+        gain_hold = torch.cat([torch.zeros_like(damping), damping], -1)
+        return plan._replace(
+            target=torch.where(h3, target.unsqueeze(1).expand(B, H, -1), plan.target),
+            K_P=torch.where(h4, 0.0, plan.K_P), K_V=torch.where(h4, damping, plan.K_V),
+            feedforward=torch.where(h3, 0.0, plan.feedforward),
+            reference=torch.where(hold.view(B, 1), torch.cat([x, zeros], -1), plan.reference),
+            gain=torch.where(h3, gain_hold, plan.gain), hold=hold)
 
 def _local_targets(model, phase: Optional[PhaseModel]):
     """Per state and frame, the target in the frame as an affine function of φ (eq. 3-4).
@@ -393,12 +647,14 @@ def _describe(value) -> str:
 
 
 class PointMass:
-    """Unit-mass point in d dimensions, ``m ẍ = u + f_ext``, semi-implicit Euler at ``dt``."""
+    """Unit-mass point in d dimensions, ``m ẍ = u + f_ext``, semi-implicit Euler at ``dt``.
+
+    A batch of B independent points: position and velocity (B, d), u and f_ext (B, d)."""
 
     def __init__(self, position: Tensor, velocity: Optional[Tensor] = None, dt: float = 0.002, mass: float = 1.0):
-        """position, velocity: (d,) tensors in m and m/s (velocity default zero); dt in s; mass in kg."""
-        if not isinstance(position, Tensor) or position.ndim != 1 or not position.dtype.is_floating_point:
-            raise TypeError(f"position must be a floating (d,) torch.Tensor in metres; got "
+        """position, velocity: (d,) or (B, d) tensors in m and m/s (velocity default zero); dt in s; mass in kg."""
+        if not isinstance(position, Tensor) or position.ndim not in (1, 2) or not position.dtype.is_floating_point:
+            raise TypeError(f"position must be a floating (d,) or (B, d) torch.Tensor in metres; got "
                             f"{_describe(position)}")
         if velocity is not None and (not isinstance(velocity, Tensor) or velocity.shape != position.shape):
             raise TypeError(f"velocity must be a torch.Tensor of shape {tuple(position.shape)} like position; got "
@@ -444,9 +700,10 @@ class Rollout(NamedTuple):
     hold: Optional[Tensor] = None
 
 
-def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[float], Optional[Tensor]],
-            frames: Callable[[float], tuple], force: Optional[Callable[[float, Tensor, Tensor], Tensor]] = None,
-            substeps: int = 5, record: Optional[Callable[[object], dict]] = None) -> Rollout:
+def rollout(policy: ReplanningPolicy, plant, n_ticks: Union[int, Sequence[int], Tensor],
+            sensory: Callable[[float], Optional[Tensor]], frames: Callable[[float], tuple],
+            force: Optional[Callable[[float, Tensor, Tensor], Tensor]] = None, substeps: int = 5,
+            record: Optional[Callable[[object], dict]] = None) -> Union[Rollout, List[Rollout]]:
     """Drive ``plant`` with the policy for ``n_ticks`` replanning ticks of ``policy.dt``.
 
     Args:
@@ -456,7 +713,20 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[fl
         force: optional (t, x, v) → external force (d,) on the plant (a push).
         substeps: control ticks per replanning tick (500 Hz for 100 Hz planning: 5).
         record: optional plant → dict of extra per-control-tick values (e.g. joint states).
+
+    A batch of B situations: a plant with (B, d) position and velocity (e.g. a batched
+    :class:`PointMass`); sensory t → (B, ds), frames t → (A (B, P, d, d), b (B, P, d)), force
+    (t, x, v) → (B, d), all B elements planned and controlled together (one batched
+    :meth:`~ReplanningPolicy.replan` and one eq. 16 tick per step). ``n_ticks`` is an int or B
+    per-element lengths: the loop runs the longest, and element i's record stops after its own
+    ``n_ticks[i]`` ticks (masked, not padded: what happens to it afterwards is not recorded, so
+    the callbacks must only accept any t up to the longest). Returns a list of B
+    :class:`Rollout`, element i's own record, exactly what a single rollout of it returns in
+    shapes (record values that are tensors with a leading B are split per element).
     """
+    position = getattr(plant, "position", None)
+    if isinstance(position, Tensor) and position.dim() == 2:
+        return _rollout_batch(policy, plant, n_ticks, sensory, frames, force, substeps, record)
     if isinstance(n_ticks, bool) or not isinstance(n_ticks, int) or n_ticks < 1:
         raise ValueError(f"n_ticks must be an int >= 1; got {n_ticks!r}")
     policy.reset()
@@ -500,3 +770,77 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: int, sensory: Callable[[fl
         {k: torch.stack(v) if isinstance(v[0], Tensor) else v for k, v in extra.items()},
         torch.tensor([p.missing_ticks for p in plans]), torch.tensor([p.hold for p in plans]),
     )
+
+
+def _rollout_batch(policy, plant, n_ticks, sensory, frames, force, substeps, record) -> List[Rollout]:
+    """:func:`rollout` for a batched plant (see there)."""
+    B = plant.position.shape[0]
+    if isinstance(n_ticks, Tensor):
+        n_ticks = n_ticks.tolist()
+    if isinstance(n_ticks, (list, tuple)):
+        if len(n_ticks) != B:
+            raise ValueError(f"n_ticks has {len(n_ticks)} lengths; expected one per situation: B = {B} "
+                             f"(the plant's position is {tuple(plant.position.shape)})")
+        lengths = list(n_ticks)
+    else:
+        lengths = [n_ticks] * B
+    for n in lengths:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"n_ticks must be an int >= 1 or B such ints; got {n_ticks!r}")
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be an int >= 1; got {substeps!r}")
+    policy.reset()
+    dt_c = policy.dt / substeps
+    log = {k: [] for k in ("t", "x", "v", "u", "f")}
+    plans: List[Plan] = []
+    plan_t = []
+    extra: dict = {}
+    no_force = None
+    for i in range(max(lengths)):
+        t = i * policy.dt
+        A, b = frames(t)
+        plan = policy.replan(plant.position, plant.velocity, sensory(t), A, b)
+        plans.append(plan)
+        plan_t.append(t)
+        for j in range(substeps):
+            tc = t + j * dt_c
+            x, v = plant.position, plant.velocity
+            u = policy.control(plan, x, v)  # eq. 16 for all B at once
+            if force is not None:
+                f = force(tc, x, v)
+            else:
+                no_force = torch.zeros_like(u) if no_force is None else no_force
+                f = no_force
+            log["t"].append(tc)
+            log["x"].append(x)
+            log["v"].append(v)
+            log["u"].append(u)
+            log["f"].append(f)
+            if record is not None:
+                for k, value in record(plant).items():
+                    extra.setdefault(k, []).append(value)
+            plant.step(u, f)
+    dtype = policy.dtype
+    t_all = torch.tensor(log["t"], dtype=dtype)
+    plan_t = torch.tensor(plan_t, dtype=dtype)
+    stack = {k: torch.stack(log[k], 1) for k in ("x", "v", "u", "f")}  # (B, N, d)
+    fields = {
+        "filtered": torch.stack([p.filtered for p in plans], 1), "states": torch.stack([p.states for p in plans], 1),
+        "phi": torch.stack([p.phi for p in plans], 1), "targets": torch.stack([p.target for p in plans], 1),
+        "target_cov": torch.stack([p.target_cov for p in plans], 1),
+        "K_P": torch.stack([p.K_P[:, 0] for p in plans], 1), "K_V": torch.stack([p.K_V[:, 0] for p in plans], 1),
+        "reference": torch.stack([p.reference for p in plans], 1),
+        "missing_ticks": torch.stack([p.missing_ticks for p in plans], 1),
+        "hold": torch.stack([p.hold for p in plans], 1),
+    }
+    extra_t = {k: torch.stack(v, 1) if isinstance(v[0], Tensor) and v[0].dim() >= 1 and v[0].shape[0] == B else v
+               for k, v in extra.items()}
+    out = []
+    for e, M in enumerate(lengths):
+        N = M * substeps
+        f = {k: value[e, :M].contiguous() for k, value in fields.items()}
+        ex = {k: value[e, :N].contiguous() if isinstance(value, Tensor) else value[:N] for k, value in extra_t.items()}
+        out.append(Rollout(t_all[:N], *(stack[k][e, :N].contiguous() for k in ("x", "v", "u", "f")), plan_t[:M],
+                           f["filtered"], f["states"], f["phi"], f["targets"], f["target_cov"], f["K_P"], f["K_V"],
+                           f["reference"], ex, f["missing_ticks"], f["hold"]))
+    return out
