@@ -29,6 +29,12 @@ tick before, run just before it): LQT ≈ 115 µs (the compiled sweep ≈ 40 µs
 set-up and the gains' split), prediction ≈ 100, filter step ≈ 95, φ ≈ 80, reference ≈ 70,
 targets ≈ 50, rest ≈ 100.
 
+Batch of situations (issue 17 §1): ``replan_batch16_ms`` is the median of one batched tick for
+16 situations at once (the same model; the 9 demos' starts, frames and readings, cycled, each
+start moved by a few mm so that no two are equal), 16 batched point masses following the plans;
+its peer in the same run, ``replan_16_singles_ms``, is the median over ticks of the sum of 16
+single ticks, one policy per situation (what a loop over the situations costs).
+
 Prints a markdown table and writes ``benchmarks/results/policy.json`` (times in ms / µs as named).
 Run: ``python benchmarks/policy.py [--ticks N]``.
 """
@@ -134,6 +140,46 @@ def breakdown(policy, demo, n_ticks):
     return med
 
 
+def situations(data, n=16):
+    """n situations from the demos (cycled): starts (n, d) moved by a few mm, readings (n, ds), frames."""
+    demos = [data.demos.demo(i % data.demos.n_demos) for i in range(n)]
+    shift = 0.003 * torch.arange(n, dtype=demos[0].x.dtype).unsqueeze(-1) / n
+    return (torch.stack([d.x[0] for d in demos]) + shift, torch.stack([d.s[0] for d in demos]),
+            torch.stack([d.A for d in demos]), torch.stack([d.b for d in demos]))
+
+
+def batch_times(policy, starts, s, A, b, n_ticks):
+    """Seconds per batched replan call for len(starts) situations at once (5 control ticks per plan)."""
+    policy.reset()
+    plant = PointMass(starts, dt=policy.dt / 5)
+    times = []
+    for _ in range(n_ticks):
+        t0 = time.perf_counter()
+        plan = policy.replan(plant.position, plant.velocity, s, A, b, validate=False)
+        times.append(time.perf_counter() - t0)
+        for _ in range(5):
+            plant.step(policy.control(plan, plant.position, plant.velocity))
+    return times[10:]
+
+
+def singles_times(policies, starts, s, A, b, n_ticks):
+    """Seconds per tick for len(starts) single policies, one per situation, one after the other."""
+    plants = [PointMass(x, dt=p.dt / 5) for p, x in zip(policies, starts)]
+    for p in policies:
+        p.reset()
+    times = []
+    for _ in range(n_ticks):
+        total = 0.0
+        for i, (p, plant) in enumerate(zip(policies, plants)):
+            t0 = time.perf_counter()
+            plan = p.replan(plant.position, plant.velocity, s[i], A[i], b[i], validate=False)
+            total += time.perf_counter() - t0
+            for _ in range(5):
+                plant.step(p.control(plan, plant.position, plant.velocity))
+        times.append(total)
+    return times[10:]
+
+
 def per_call(fn, n):
     times = []
     for _ in range(n):
@@ -199,6 +245,14 @@ def main(argv=None):
     filt.__dict__.pop("_predict", None)
     filt.__dict__.pop("predict", None)
 
+    # 16 situations in one batched tick against 16 single ticks (issue 17 §1)
+    starts, s16, A16, b16 = situations(data, 16)
+    batched_policy = ReplanningPolicy(model, phase, dt=data.demos.dt, horizon=HORIZON, mode="sensory-constant")
+    batch16 = batch_times(batched_policy, starts, s16, A16, b16, args.ticks)
+    single_policies = [ReplanningPolicy(model, phase, dt=data.demos.dt, horizon=HORIZON, mode="sensory-constant")
+                       for _ in range(16)]
+    singles16 = singles_times(single_policies, starts, s16, A16, b16, args.ticks)
+
     x, v = demo.x[0] + 0.01, torch.zeros(3, dtype=demo.x.dtype)
     control = per_call(lambda: policy.control(plan, x, v), 5000)[100:]
     state = torch.cat([x, v])
@@ -230,6 +284,9 @@ def main(argv=None):
         "replan_stepwise_predict_median_ms": statistics.median(stepwise_predict) * ms,
         "control_tick_us": statistics.median(control) * 1e6,
         "feedback_control_us": statistics.median(peer_control) * 1e6,
+        "replan_batch16_ms": statistics.median(batch16) * ms,
+        "replan_batch16_p99_ms": percentile(batch16, 0.99) * ms,
+        "replan_16_singles_ms": statistics.median(singles16) * ms,
         "python": platform.python_version(),
         "torch": torch.__version__,
     }
@@ -239,6 +296,7 @@ def main(argv=None):
     out["ratio_stepwise_predict"] = out["replan_stepwise_predict_median_ms"] / out["replan_median_ms"]
     out["ratio_validated"] = out["replan_validated_median_ms"] / out["replan_median_ms"]
     out["ratio_feedback_control"] = out["feedback_control_us"] / out["control_tick_us"]
+    out["ratio_16_singles"] = out["replan_16_singles_ms"] / out["replan_batch16_ms"]
     rows = [
         (f"replanning tick (K={K}, Dmax={DMAX}, H={HORIZON}, P=2, 3-D), median", f"{out['replan_median_ms']:.3f} ms",
          "target ≤ 1 ms"),
@@ -248,6 +306,10 @@ def main(argv=None):
          f"{out['ratio_torch_riccati']:.2f}× the tick; p99 {out['replan_torch_riccati_p99_ms']:.3f} ms"),
         ("peer: tick with the pure-torch kernels, median", f"{out['replan_torch_kernels_median_ms']:.3f} ms",
          f"{out['ratio_torch_kernels']:.2f}× the tick"),
+        ("replanning tick for a batch of 16 situations (one batched tick), median",
+         f"{out['replan_batch16_ms']:.3f} ms", f"target ≤ 4 ms for all 16; p99 {out['replan_batch16_p99_ms']:.3f} ms"),
+        ("peer: 16 single ticks (one policy per situation), median of their sum",
+         f"{out['replan_16_singles_ms']:.3f} ms", f"{out['ratio_16_singles']:.2f}× the batched tick"),
         ("replanning tick with input validation, median", f"{out['replan_validated_median_ms']:.3f} ms",
          f"{out['ratio_validated']:.2f}× the unvalidated tick"),
         ("peer: tick with the torch one-step Riccati (block_size=1), median",

@@ -263,3 +263,23 @@ def test_bad_batched_inputs_name_the_argument(data, folds):
         rollout(policy, plant, [3, 0], lambda t: s, lambda t: (A, b))
     with pytest.raises(TypeError, match=r"position must be a floating \(d,\) or \(B, d\) torch.Tensor"):
         PointMass(torch.zeros(2, 2, 2, dtype=F64))
+
+
+def test_batched_phase_schedule_is_the_single_one_row_by_row():
+    """phase_schedule_batch_numpy against phase_schedule_numpy per row, bit for bit: runs cut by
+    the horizon, continued first runs (elapsed), one-step runs and single-run plans."""
+    import numpy as np
+
+    from torchhsmm.phase import phase_schedule_batch_numpy, phase_schedule_numpy
+
+    rng = np.random.default_rng(0)
+    B, H, K = 40, 30, 5
+    states = np.repeat(rng.integers(0, K, size=(B, H // 3)), 3, axis=1)
+    states[::4] = rng.integers(0, K, size=(B // 4 + (B % 4 > 0), 1))  # single-run plans
+    states[1::5, 7] = (states[1::5, 7] + 1) % K  # one-step runs
+    expected = rng.uniform(0.5, 40.0, size=(B, K))
+    elapsed = np.where(rng.random(B) < 0.5, rng.integers(0, 50, size=B), -1)
+    got = phase_schedule_batch_numpy(states, expected, elapsed)
+    for i in range(B):
+        want = phase_schedule_numpy(states[i], expected[i], None if elapsed[i] < 0 else int(elapsed[i]))
+        assert np.array_equal(got[i], want), i

@@ -20,7 +20,7 @@ from torch import Tensor
 from .gaussian import condition
 
 __all__ = ["PhaseModel", "relative_time", "fit_phase", "run_durations", "path_phase", "gmr", "static_targets", "phase_schedule",
-           "phase_schedule_numpy"]
+           "phase_schedule_numpy", "phase_schedule_batch_numpy"]
 
 
 class PhaseModel(NamedTuple):
@@ -259,3 +259,36 @@ def phase_schedule_numpy(states: np.ndarray, expected: np.ndarray, elapsed: Opti
     ell_t = np.repeat(ell, lengths)
     phi = np.where(ell_t > 1, -1 + 2 * tau / np.maximum(ell_t - 1, 1), 0).astype(expected.dtype, copy=False)
     return np.clip(phi, -1.0, 1.0, out=phi)
+
+
+def phase_schedule_batch_numpy(states: np.ndarray, expected: np.ndarray, elapsed: np.ndarray) -> np.ndarray:
+    """:func:`phase_schedule_numpy` for a batch of B plans at once (the batched policy's tick).
+
+    states (B, H) int; expected (B, K) float, row i the clock of plan i's model; elapsed (B,)
+    int, −1 where plan i starts a new run (``elapsed=None`` of the single call). Returns φ (B, H).
+    Row i is ``phase_schedule_numpy(states[i], expected[i], elapsed[i] or None)`` bit for bit:
+    the same elementwise operations, with each step's run start, length and clock gathered
+    per step instead of per run.
+    """
+    B, H = states.shape
+    dtype = expected.dtype
+    change = np.empty((B, H), dtype=bool)
+    change[:, 0] = True
+    np.not_equal(states[:, 1:], states[:, :-1], out=change[:, 1:])
+    steps = np.arange(H)
+    start = np.maximum.accumulate(np.where(change, steps, 0), axis=1)  # (B, H): first step of each step's run
+    after = np.empty((B, H), dtype=np.int64)  # one past the last step of each step's run
+    after[:, -1] = H
+    after[:, :-1] = np.where(change[:, 1:], steps[1:], H)
+    after = np.minimum.accumulate(after[:, ::-1], axis=1)[:, ::-1]
+    ell = (after - start).astype(dtype)
+    exp_len = np.take_along_axis(expected, states, axis=1)  # (B, H): each step's state's clock
+    last = start == start[:, -1:]
+    ell = np.where(last, np.maximum(exp_len, ell), ell)  # the last run is cut by the horizon
+    first = (start == 0) & (elapsed >= 0)[:, None]  # a continued run: its clock and elapsed steps
+    ell = np.where(first, exp_len, ell)
+    offset = np.where(first, elapsed[:, None], 0).astype(dtype)
+    tau = steps.astype(dtype) - start.astype(dtype) + offset
+    phi = np.where(ell > 1, -1 + 2 * tau / np.maximum(ell - 1, 1), 0).astype(dtype, copy=False)
+    return np.clip(phi, -1.0, 1.0, out=phi)
+

@@ -33,7 +33,7 @@ from .gaussian import condition
 from ._checks import warn_at_caller
 from .lqt import LQTGains, LQTSolver, double_integrator, stacked_feedback, tracking_reference
 from .online import Filter, FilterBatch
-from .phase import PhaseModel, phase_schedule_numpy
+from .phase import PhaseModel, phase_schedule_batch_numpy, phase_schedule_numpy
 
 __all__ = ["Plan", "ReplanningPolicy", "PointMass", "Rollout", "rollout", "POLICY_MODES"]
 
@@ -563,10 +563,9 @@ class ReplanningPolicy:
         probs = filt.predict_from(factor, self.horizon)  # (B, H, K)
         states = probs.argmax(-1)
         # 3. φ per element (its own model's clock), then targets and gains for all at once
-        planned, now, elapsed = states.numpy(), current.numpy(), self.elapsed.numpy()
-        phi = torch.from_numpy(np.stack([
-            phase_schedule_numpy(planned[i], bt["expected"][i], int(elapsed[i]) + 1 if planned[i, 0] == now[i] else None)
-            for i in range(B)]))
+        continues = states[:, 0] == current
+        phi = torch.from_numpy(phase_schedule_batch_numpy(
+            states.numpy(), bt["expected"], torch.where(continues, self.elapsed + 1, -1).numpy()))
         plan = self._plan_from_batch(states, phi, A, b, step.probs, probs)
         if self.mode == "time-only" or self._max_missing_ticks is None:
             return plan
