@@ -28,8 +28,8 @@ from torchhsmm.skill import default_max_duration as duration_bound  # Dmax from 
 from ._common import fit_collecting_notes
 
 __all__ = ["Fitted", "Settings", "clearance_cm", "demo_spread_cm", "duration_bound", "fit_skill", "leave_one_out",
-           "path_error_cm", "relative_rmse", "reproduce", "reproduce_oracle", "rmse_cm", "stats", "timing_path",
-           "waiting_displacement_cm"]
+           "path_error_cm", "relative_rmse", "reproduce", "reproduce_batch", "reproduce_oracle", "reproduce_oracle_batch",
+           "rmse_cm", "stats", "timing_path", "waiting_displacement_cm"]
 
 
 @dataclass
@@ -151,6 +151,64 @@ def reproduce(model, phase, demos: Demos, n: int, *, mode: str, observe: str, cf
     return _roll(policy, demos, n, n_ticks, substeps, sensory)
 
 
+def _fits_for(fits, ns: Sequence[int], who: str) -> List[tuple]:
+    """One (model, phase) pair for every demo of ``ns``: ``fits`` is one pair, or one per demo."""
+    if isinstance(fits, tuple) and len(fits) == 2 and not isinstance(fits[0], tuple):
+        return [fits] * len(ns)
+    fits = list(fits)
+    if len(fits) != len(ns):
+        raise ValueError(f"{who}: fits has {len(fits)} (model, phase) pairs; expected one, or one per demo of ns "
+                         f"({len(ns)})")
+    return [tuple(f) for f in fits]
+
+
+def _roll_batch(policy: ReplanningPolicy, demos: Demos, ns: Sequence[int], n_ticks: Optional[int],
+                substeps: int) -> List[Tuple[Rollout, torch.Tensor]]:
+    """:func:`_roll` for the situations of every demo of ``ns`` in one batched rollout (each element
+    its own length: the demo's, or ``n_ticks``)."""
+    members = [demos.demo(n) for n in ns]
+    plant = PointMass(torch.stack([demo.x[0] for demo in members]), dt=demos.dt / substeps)
+    s0 = torch.stack([demo.s[0] for demo in members]) if policy.model.sensory_dim else None
+    lengths = [demo.x.shape[0] if n_ticks is None else n_ticks for demo in members]
+    if not demos.moving_frames:
+        A, b = torch.stack([demo.A for demo in members]), torch.stack([demo.b for demo in members])
+
+        def frames(t):
+            return A, b
+    else:  # each demo's frames, held after its end (padding with the last frame = the clamp of _roll)
+        T = max(len(demo.A) for demo in members)
+        A = torch.stack([torch.cat([demo.A, demo.A[-1:].expand(T - len(demo.A), *demo.A.shape[1:])]) for demo in members])
+        b = torch.stack([torch.cat([demo.b, demo.b[-1:].expand(T - len(demo.b), *demo.b.shape[1:])]) for demo in members])
+
+        def frames(t):
+            i = min(round(t / demos.dt), T - 1)
+            return A[:, i], b[:, i]
+
+    outs = rollout(policy, plant, lengths, lambda t: s0, frames, substeps=substeps)
+    return [(out, out.x[::substeps]) for out in outs]
+
+
+def reproduce_batch(fits, demos: Demos, ns: Sequence[int], *, mode: str, observe: str, cfg: Optional[Settings] = None,
+                    horizon: Optional[int] = None, control_weight: Optional[float] = None,
+                    n_ticks: Optional[int] = None, substeps: int = 5) -> List[Tuple[Rollout, torch.Tensor]]:
+    """:func:`reproduce` of every demo of ``ns`` in one batched rollout (issue 17 §1).
+
+    ``fits``: one (model, phase) pair for all (e.g. the training-set reproductions), or one pair
+    per demo of ``ns`` (e.g. the leave-one-out folds, each demo reproduced by the model fitted
+    without it: :meth:`ReplanningPolicy.stack`). Each demo runs for its own length (or
+    ``n_ticks``) in its own situation (start, frames, first reading held). Returns, per demo of
+    ``ns``, what :func:`reproduce` returns for it (the same numbers to rounding, ~1e-15).
+    """
+    horizon, control_weight = _policy_settings(cfg, horizon, control_weight, "reproduce_batch")
+    pairs = _fits_for(fits, ns, "reproduce_batch")
+    kwargs = dict(dt=demos.dt, horizon=horizon, mode=mode, control_weight=control_weight, observe=observe)
+    if all(p is pairs[0] or (p[0] is pairs[0][0] and p[1] is pairs[0][1]) for p in pairs):
+        policy = ReplanningPolicy(*pairs[0], **kwargs)
+    else:
+        policy = ReplanningPolicy.stack([ReplanningPolicy(m, ph, **kwargs) for m, ph in pairs])
+    return _roll_batch(policy, demos, ns, n_ticks, substeps)
+
+
 def timing_path(model, demos: Demos, n: int) -> torch.Tensor:
     """The Viterbi state path (T_n,) of demo ``n`` alone under ``model`` (its own observations, eq. 1).
 
@@ -189,6 +247,8 @@ class _TimingOraclePolicy(ReplanningPolicy):
 
     @torch.inference_mode()
     def replan(self, x, v, s, A, b, validate: bool = True) -> Plan:
+        if isinstance(x, torch.Tensor) and x.dim() == 2:
+            return self._replan_paths(x, v, s, A, b, validate)
         if validate:
             self._check(x, v, s, A, b)
         i, T = self._tick, self._path.shape[0]
@@ -197,6 +257,67 @@ class _TimingOraclePolicy(ReplanningPolicy):
         self.current = int(self._path[min(i, T - 1)])
         return self.plan_from(self._path[steps], self._phi[steps], A.to(self.dtype), b.to(self.dtype),
                               filtered=self._onehot[min(i, T - 1)], probs=self._onehot[steps])
+
+
+    def _replan_paths(self, x, v, s, A, b, validate: bool) -> Plan:
+        """:meth:`replan` for a batch: element i follows its own path (of the stacked policy i,
+        :meth:`ReplanningPolicy.stack`; the one path for all otherwise), held at its last step."""
+        if validate:
+            self._check(x, v, s, A, b)
+        B = x.shape[0]
+        self._batch_size = B
+        paths = self._paths_for(B)
+        i = self._tick
+        self._tick += 1
+        last = paths["last"]  # (B,) T_i − 1
+        steps = torch.minimum(torch.arange(i + 1, i + 1 + self.horizon).unsqueeze(0), last.unsqueeze(-1))  # (B, H)
+        now = torch.clamp(last, max=i)  # min(i, T_i − 1)
+        rows, row = paths["rows"], paths["rows"][:, 0]
+        self.current = paths["path"][row, now]
+        return self.plan_from(paths["path"][rows, steps], paths["phi"][rows, steps], A.to(self.dtype),
+                              b.to(self.dtype), filtered=paths["onehot"][row, now], probs=paths["onehot"][rows, steps])
+
+    def _paths_for(self, B: int) -> dict:
+        """The members' paths, φ and one-hot rows padded with their last step to one (B, T_max) table."""
+        cached = getattr(self, "_path_tables", None)
+        if cached is not None and cached["rows"].shape[0] == B:
+            return cached
+        members = self._members if self._members is not None else [self] * B
+
+        def pad(t, T):
+            return torch.cat([t, t[-1:].expand(T - t.shape[0], *t.shape[1:])])
+
+        T = max(m._path.shape[0] for m in members)
+        self._path_tables = {
+            "path": torch.stack([pad(m._path, T) for m in members]),
+            "phi": torch.stack([pad(m._phi, T) for m in members]),
+            "onehot": torch.stack([pad(m._onehot, T) for m in members]),
+            "last": torch.tensor([m._path.shape[0] - 1 for m in members]),
+            "rows": torch.arange(B).unsqueeze(-1),
+        }
+        return self._path_tables
+
+
+def reproduce_oracle_batch(fits, demos: Demos, ns: Sequence[int], *, paths: Optional[Sequence[torch.Tensor]] = None,
+                           cfg: Optional[Settings] = None, horizon: Optional[int] = None,
+                           control_weight: Optional[float] = None, n_ticks: Optional[int] = None, substeps: int = 5
+                           ) -> List[Tuple[Rollout, torch.Tensor]]:
+    """:func:`reproduce_oracle` of every demo of ``ns`` in one batched rollout.
+
+    ``fits``: one (model, phase) pair, or one per demo of ``ns`` (the fold models); ``paths``:
+    one state path per demo (default :func:`timing_path` of demo n under its model). Returns,
+    per demo, what :func:`reproduce_oracle` returns for it (the same numbers to rounding).
+    """
+    horizon, control_weight = _policy_settings(cfg, horizon, control_weight, "reproduce_oracle_batch")
+    pairs = _fits_for(fits, ns, "reproduce_oracle_batch")
+    if paths is None:
+        paths = [timing_path(m, demos, n) for (m, _), n in zip(pairs, ns)]
+    elif len(paths) != len(ns):
+        raise ValueError(f"reproduce_oracle_batch: paths has {len(paths)} paths; expected one per demo of ns ({len(ns)})")
+    policy = _TimingOraclePolicy.stack([_TimingOraclePolicy(m, ph, path, dt=demos.dt, horizon=horizon,
+                                                            control_weight=control_weight)
+                                        for (m, ph), path in zip(pairs, paths)])
+    return _roll_batch(policy, demos, ns, n_ticks, substeps)
 
 
 def reproduce_oracle(model, phase, demos: Demos, n: int, *, path: Optional[torch.Tensor] = None,

@@ -283,3 +283,33 @@ def test_batched_phase_schedule_is_the_single_one_row_by_row():
     for i in range(B):
         want = phase_schedule_numpy(states[i], expected[i], None if elapsed[i] < 0 else int(elapsed[i]))
         assert np.array_equal(got[i], want), i
+
+
+# ------------------------------------------------------------------------------ the experiments' harness
+
+
+@pytest.mark.parametrize("oracle", [False, True])
+def test_harness_batched_reproductions_equal_the_single_ones(data, folds, oracle, kernel_backend):
+    """experiments._harness: reproduce_batch / reproduce_oracle_batch of several demos (one model
+    for all, and one fold model per demo) against reproduce / reproduce_oracle one demo at a time."""
+    from experiments._harness import reproduce, reproduce_batch, reproduce_oracle, reproduce_oracle_batch
+
+    demos, ns = data.demos, [0, 3, 1]
+    kwargs = dict(horizon=30, control_weight=1e-3)
+    for fits, ticks in ((folds[1], None if not oracle else 40), ([folds[0], folds[1], folds[0]], 40)):
+        pairs = [fits] * len(ns) if isinstance(fits, tuple) else fits
+        kwargs["n_ticks"] = ticks  # None: each demo its own length (slow: the whole demos)
+        if oracle:
+            got = reproduce_oracle_batch(fits, demos, ns, **kwargs)
+            want = [reproduce_oracle(m, p, demos, n, **kwargs) for (m, p), n in zip(pairs, ns)]
+        else:
+            got = reproduce_batch(fits, demos, ns, mode="sensory-constant", observe="sensory", **kwargs)
+            want = [reproduce(m, p, demos, n, mode="sensory-constant", observe="sensory", **kwargs)
+                    for (m, p), n in zip(pairs, ns)]
+        for (g_out, g_x), (w_out, w_x), n in zip(got, want, ns):
+            assert g_x.shape == (demos.demo(n).x.shape[0] if ticks is None else ticks, 2)
+            assert_same_rollout(g_out, w_out)
+            torch.testing.assert_close(g_x, w_x, rtol=0, atol=1e-12 * float(w_x.abs().max()))
+    with pytest.raises(ValueError, match=r"fits has 2 \(model, phase\) pairs; expected one, or one per demo of ns \(3\)"):
+        reproduce_batch([folds[0], folds[1]], demos, ns, mode="time-only", observe="sensorimotor", horizon=30,
+                        control_weight=1e-3)
