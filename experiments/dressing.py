@@ -49,7 +49,8 @@ from torchhsmm.structure import analyse, format_route
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
 from ._harness import (Settings, duration_bound, fit_skill, leave_one_out, path_error_cm, reproduce,
-                       reproduce_oracle, rmse_cm, stats, waiting_displacement_cm)
+                       reproduce_batch, reproduce_oracle_batch, rmse_cm, stats,
+                       waiting_displacement_cm)
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
@@ -132,13 +133,16 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
     notes: List[str] = []  # EM's warnings over every fit of this evaluation
     results: Dict[str, dict] = {}
 
-    def oracle_cm(key, train, fitted_model, n):
-        """Timing-oracle RMSE of demo n (one per model, not per policy row: the oracle ignores the policy mode)."""
-        cache = (key, tuple(train), n)
-        if cache not in oracles:
-            oracles[cache] = rmse_cm(reproduce_oracle(fitted_model.model, fitted_model.phase, demos, n, cfg=cfg)[1],
-                                     demos.demo(n).x)
-        return oracles[cache]
+    def oracle_cms(key, trains, fits, ns):
+        """Timing-oracle RMSE of each demo of ns under its model (fits[i], fitted on trains[i]), one per
+        model, not per policy row (the oracle ignores the policy mode); the missing ones in one batched rollout."""
+        todo = [i for i, n in enumerate(ns) if (key, tuple(trains[i]), n) not in oracles]
+        if todo:
+            xs = reproduce_oracle_batch([(fits[i].model, fits[i].phase) for i in todo], demos, [ns[i] for i in todo],
+                                        cfg=cfg)
+            for i, (_, x) in zip(todo, xs):
+                oracles[(key, tuple(trains[i]), ns[i])] = rmse_cm(x, demos.demo(ns[i]).x)
+        return [oracles[(key, tuple(trains[i]), n)] for i, n in enumerate(ns)]
 
     bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: fits and reproductions", leave=False)
     for name, (sensory, mode, observe) in variants.items():
@@ -147,14 +151,13 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
             fitted[key] = fit_skill(demos, pool, cfg, seed=seed, sensory=sensory)
             notes.extend(fitted[key].notes)
         model, phase = fitted[key].model, fitted[key].phase
-        train_err, train_path, train_oracle = [], [], []
-        for n in dressing:
-            x = reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
-            train_err.append(rmse_cm(x, demos.demo(n).x))
-            train_path.append(path_error_cm(x, demos.demo(n).x))
-            train_oracle.append(oracle_cm(key, pool, fitted[key], n))
-        wait_disp = [waiting_displacement_cm(reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1])
-                     for n in waiting]
+        # every training situation (dressing and waiting) in one batched rollout
+        xs = [x for _, x in reproduce_batch((model, phase), demos, dressing + waiting, mode=mode, observe=observe,
+                                            cfg=cfg)]
+        train_err = [rmse_cm(x, demos.demo(n).x) for n, x in zip(dressing, xs)]
+        train_path = [path_error_cm(x, demos.demo(n).x) for n, x in zip(dressing, xs)]
+        train_oracle = oracle_cms(key, [pool] * len(dressing), [fitted[key]] * len(dressing), dressing)
+        wait_disp = [waiting_displacement_cm(x) for x in xs[len(dressing):]]
         bar.update(1)
 
         def fit(train, key=key, sensory=sensory):
@@ -164,15 +167,19 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
                 notes.extend(loo_fits[cache].notes)
             return loo_fits[cache]
 
-        def score(fitted_fold, n, key=key):
-            x = reproduce(fitted_fold.model, fitted_fold.phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
-            if labels[n] == "waiting":
-                return ("waiting", waiting_displacement_cm(x))
-            train = [m for m in pool if m != n]  # the fold's model: the left-out demo's path under it
-            return ("dressing", (rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x),
-                                 oracle_cm(key, train, fitted_fold, n)))
-
-        scores = leave_one_out(pool, loo, fit, score, progress=lambda: bar.update(1))
+        # every fold fitted first, then the left-out demos reproduced by their folds' models in one batched
+        # rollout (leave_one_out's order; the fold of demo n never saw it)
+        trains = [[m for m in pool if m != n] for n in loo]
+        folds = leave_one_out(pool, loo, fit, lambda fitted_fold, n: fitted_fold, progress=lambda: bar.update(1))
+        xs = [x for _, x in reproduce_batch([(f.model, f.phase) for f in folds], demos, loo, mode=mode,
+                                            observe=observe, cfg=cfg)]
+        left_dressing = [i for i, n in enumerate(loo) if labels[n] != "waiting"]
+        fold_oracle = dict(zip(left_dressing, oracle_cms(key, [trains[i] for i in left_dressing],
+                                                         [folds[i] for i in left_dressing],
+                                                         [loo[i] for i in left_dressing])))
+        scores = [("waiting", waiting_displacement_cm(x)) if labels[n] == "waiting" else
+                  ("dressing", (rmse_cm(x, demos.demo(n).x), path_error_cm(x, demos.demo(n).x), fold_oracle[i]))
+                  for i, (n, x) in enumerate(zip(loo, xs))]
         test_err = [v[0] for kind, v in scores if kind == "dressing"]
         test_path = [v[1] for kind, v in scores if kind == "dressing"]
         test_oracle = [v[2] for kind, v in scores if kind == "dressing"]
