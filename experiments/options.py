@@ -57,7 +57,7 @@ from torchhsmm.online import Filter
 from torchhsmm.plot import ellipse
 
 from ._common import ClaimCheck, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import Settings, fit_skill, path_error_cm, reproduce, reproduce_oracle, rmse_cm
+from ._harness import Settings, fit_skill, path_error_cm, reproduce_batch, reproduce_oracle_batch, rmse_cm
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
                             obstacle_demos, s_shape_demos, side_option)
 
@@ -164,10 +164,19 @@ def planned_messages(model, s0: torch.Tensor, horizon: int) -> torch.Tensor:
     return f.predict(horizon, mode="sensory-constant")
 
 
-def reproduce_one(setup: TaskSetup, model, phase, n: int, usage: Dict[str, List[int]]) -> dict:
-    """Reproduce demo n in its situation; the option, errors, clearance and eq. 13 masses."""
+def reproduce_many(setup: TaskSetup, fits, ns: List[int]) -> List[tuple]:
+    """Every demo of ns reproduced in its situation, and along its own timing (the oracle), in two
+    batched rollouts; fits: one (model, phase) pair, or one per demo (the folds). [((out, x), x_oracle)]."""
+    runs = reproduce_batch(fits, setup.demos, ns, mode="sensory-constant", observe="sensory", cfg=setup.cfg)
+    oracle = reproduce_oracle_batch(fits, setup.demos, ns, cfg=setup.cfg)
+    return [(run, xo) for run, (_, xo) in zip(runs, oracle)]
+
+
+def reproduce_one(setup: TaskSetup, model, phase, n: int, usage: Dict[str, List[int]], reproduced) -> dict:
+    """Demo n reproduced in its situation (``reproduced``: its entry of :func:`reproduce_many`); the
+    option, errors, clearance and eq. 13 masses."""
     demo = setup.demos.demo(n)
-    out, x = reproduce(model, phase, setup.demos, n, mode="sensory-constant", observe="sensory", cfg=setup.cfg)
+    (out, x), x_oracle = reproduced
     group = setup.situation[n]
     excl = exclusive_states(usage)
     others = sorted(set().union(*[set(v) for h, v in excl.items() if h != group]))
@@ -180,7 +189,7 @@ def reproduce_one(setup: TaskSetup, model, phase, n: int, usage: Dict[str, List[
         "final_distance_cm": 100 * float((x[-1] - demo.x[-1]).norm()),
         "rmse_cm": rmse_cm(x, demo.x), "path_error_cm": path_error_cm(x, demo.x),
         # the same model along the demo's own Viterbi timing (a left-out demo: its path under the fold's model)
-        "timing_oracle_rmse_cm": rmse_cm(reproduce_oracle(model, phase, setup.demos, n, cfg=setup.cfg)[1], demo.x),
+        "timing_oracle_rmse_cm": rmse_cm(x_oracle, demo.x),
         "other_states": others, "own_states": own,
         "other_mass_filtered": mass(out.filtered, others), "other_mass_plan": mass(plan, others),
         "own_mass_filtered": mass(out.filtered, own) if own else None,
@@ -203,16 +212,19 @@ def evaluate(setup: TaskSetup, seed: int, loo: Optional[List[int]] = None) -> di
     usage = state_usage(model, ys, setup.situation)
     bar.update(1)
     train = []
-    for n in everyone:
-        train.append(reproduce_one(setup, model, phase, n, usage))
+    for n, reproduced in zip(everyone, reproduce_many(setup, (model, phase), everyone)):  # one batched rollout
+        train.append(reproduce_one(setup, model, phase, n, usage, reproduced))
         bar.update(1)
-    test = []
+    folds = []  # every fold fitted first, then the left-out demos reproduced together by their folds' models
     for n in loo:
         held = [m for m in everyone if m != n]
         m_loo, ph_loo, ys_loo, fold_notes = fit(setup, held, seed)
         notes.extend(fold_notes)
+        folds.append((m_loo, ph_loo, state_usage(m_loo, ys_loo, [setup.situation[m] for m in held])))
         bar.update(1)
-        test.append(reproduce_one(setup, m_loo, ph_loo, n, state_usage(m_loo, ys_loo, [setup.situation[m] for m in held])))
+    test = []
+    for n, (m_loo, ph_loo, usage_loo), reproduced in zip(loo, folds, reproduce_many(setup, [f[:2] for f in folds], loo)):
+        test.append(reproduce_one(setup, m_loo, ph_loo, n, usage_loo, reproduced))
         bar.update(1)
     bar.close()
     return {"model": (model, phase), "usage": usage, "train": train, "test": test, "notes": notes}

@@ -56,7 +56,8 @@ from tqdm.auto import tqdm
 from torchhsmm.data import Demos, stack_demos
 
 from ._common import ClaimCheck, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import Settings, duration_bound, fit_skill, leave_one_out, reproduce, reproduce_oracle, rmse_cm, stats
+from ._harness import (Settings, duration_bound, fit_skill, leave_one_out, reproduce_batch, reproduce_oracle_batch,
+                       rmse_cm, stats)
 from .dressing import synthetic_task
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
@@ -126,24 +127,33 @@ def measure(out, x: torch.Tensor, demo_x: torch.Tensor, dt: float, substeps: int
     }
 
 
-def reproduce_all(fitted: dict, demos: Demos, n: int, cfg: Settings, weights: Sequence[float], keep: bool = False):
-    """Every variant at every control weight for demo ``n``: {R: {variant: measures}} (and the rollouts at R_ref)."""
-    scores: Dict[float, Dict[str, dict]] = {}
-    kept = {}
-    demo_x = demos.demo(n).x
+def reproduce_all(fitted, demos: Demos, ns: List[int], cfg: Settings, weights: Sequence[float], keep: bool = False):
+    """Every variant at every control weight for every demo of ``ns``, each variant and R one batched
+    rollout of all of them: per demo {R: {variant: measures}} (and the rollouts at R_ref).
+
+    ``fitted``: the models of :func:`fit_models`, or one such dict per demo of ``ns`` (the folds)."""
+    per_demo = fitted if isinstance(fitted, list) else [fitted] * len(ns)
+    scores: List[Dict[float, Dict[str, dict]]] = [{} for _ in ns]
+    kept: List[dict] = [{} for _ in ns]
     for R in weights:
-        scores[R] = {}
+        for i in range(len(ns)):
+            scores[i][R] = {}
         for v in VARIANTS:
-            model, phase = variant_policy(fitted, v)
-            out, x = reproduce(model, phase, demos, n, mode="time-only", observe="sensorimotor", horizon=cfg.horizon,
-                               control_weight=R, substeps=cfg.substeps)
-            scores[R][v] = measure(out, x, demo_x, demos.dt, cfg.substeps)
+            pairs = [variant_policy(f, v) for f in per_demo]
+            fits = pairs[0] if not isinstance(fitted, list) else pairs
+            runs = reproduce_batch(fits, demos, ns, mode="time-only", observe="sensorimotor", horizon=cfg.horizon,
+                                   control_weight=R, substeps=cfg.substeps)
+            oracle = None
             if R == cfg.control_weight:  # the timing oracle at the reference R only (the sweep is about R)
-                xo = reproduce_oracle(model, phase, demos, n, horizon=cfg.horizon, control_weight=R,
-                                      substeps=cfg.substeps)[1]
-                scores[R][v]["timing_oracle_rmse_cm"] = rmse_cm(xo, demo_x)
-            if keep and R == cfg.control_weight:
-                kept[v] = out
+                oracle = reproduce_oracle_batch(fits, demos, ns, horizon=cfg.horizon, control_weight=R,
+                                                substeps=cfg.substeps)
+            for i, (n, (out, x)) in enumerate(zip(ns, runs)):
+                demo_x = demos.demo(n).x
+                scores[i][R][v] = measure(out, x, demo_x, demos.dt, cfg.substeps)
+                if oracle is not None:
+                    scores[i][R][v]["timing_oracle_rmse_cm"] = rmse_cm(oracle[i][1], demo_x)
+                if keep and R == cfg.control_weight:
+                    kept[i][v] = out
     return (scores, kept) if keep else scores
 
 
@@ -167,14 +177,12 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, label: str) -> dict:
         notes.extend(fold_notes)
         return fold
 
-    train, rollouts = [], {}
-    for n in shown:
-        scores, kept = reproduce_all(fitted, demos, n, cfg, cfg.r_sweep, keep=True)
-        train.append(scores)
-        rollouts[n] = kept
-        bar.update(1)
-    test = leave_one_out(everyone, loo, fit_fold,
-                         lambda f, n: reproduce_all(f, demos, n, cfg, cfg.r_sweep), progress=lambda: bar.update(1))
+    train, kept = reproduce_all(fitted, demos, shown, cfg, cfg.r_sweep, keep=True)  # all demos at once
+    rollouts = dict(zip(shown, kept))
+    bar.update(len(shown))
+    # every fold fitted first, then the left-out demos reproduced together by their folds' models
+    folds = leave_one_out(everyone, loo, fit_fold, lambda f, n: f, progress=lambda: bar.update(1))
+    test = reproduce_all(folds, demos, loo, cfg, cfg.r_sweep)
     bar.close()
     return {"train": summarise(train, cfg.r_sweep), "test": summarise(test, cfg.r_sweep),
             "fitted": fitted, "rollouts": rollouts, "train_demos": shown, "leave_one_out_demos": loo, "notes": notes}
