@@ -162,14 +162,19 @@ def _fits_for(fits, ns: Sequence[int], who: str) -> List[tuple]:
     return [tuple(f) for f in fits]
 
 
-def _roll_batch(policy: ReplanningPolicy, demos: Demos, ns: Sequence[int], n_ticks: Optional[int],
-                substeps: int) -> List[Tuple[Rollout, torch.Tensor]]:
+def _roll_batch(policy: ReplanningPolicy, demos: Demos, ns: Sequence[int], n_ticks, substeps: int
+                ) -> List[Tuple[Rollout, torch.Tensor]]:
     """:func:`_roll` for the situations of every demo of ``ns`` in one batched rollout (each element
-    its own length: the demo's, or ``n_ticks``)."""
+    its own length: the demo's, ``n_ticks`` if an int, ``n_ticks[i]`` if a list)."""
     members = [demos.demo(n) for n in ns]
     plant = PointMass(torch.stack([demo.x[0] for demo in members]), dt=demos.dt / substeps)
     s0 = torch.stack([demo.s[0] for demo in members]) if policy.model.sensory_dim else None
-    lengths = [demo.x.shape[0] if n_ticks is None else n_ticks for demo in members]
+    if isinstance(n_ticks, (list, tuple)):
+        if len(n_ticks) != len(ns):
+            raise ValueError(f"n_ticks has {len(n_ticks)} lengths; expected one per demo of ns ({len(ns)})")
+        lengths = list(n_ticks)
+    else:
+        lengths = [demo.x.shape[0] if n_ticks is None else n_ticks for demo in members]
     if not demos.moving_frames:
         A, b = torch.stack([demo.A for demo in members]), torch.stack([demo.b for demo in members])
 
@@ -190,13 +195,14 @@ def _roll_batch(policy: ReplanningPolicy, demos: Demos, ns: Sequence[int], n_tic
 
 def reproduce_batch(fits, demos: Demos, ns: Sequence[int], *, mode: str, observe: str, cfg: Optional[Settings] = None,
                     horizon: Optional[int] = None, control_weight: Optional[float] = None,
-                    n_ticks: Optional[int] = None, substeps: int = 5) -> List[Tuple[Rollout, torch.Tensor]]:
+                    n_ticks=None, substeps: int = 5) -> List[Tuple[Rollout, torch.Tensor]]:
     """:func:`reproduce` of every demo of ``ns`` in one batched rollout (issue 17 §1).
 
     ``fits``: one (model, phase) pair for all (e.g. the training-set reproductions), or one pair
     per demo of ``ns`` (e.g. the leave-one-out folds, each demo reproduced by the model fitted
-    without it: :meth:`ReplanningPolicy.stack`). Each demo runs for its own length (or
-    ``n_ticks``) in its own situation (start, frames, first reading held). Returns, per demo of
+    without it: :meth:`ReplanningPolicy.stack`). Each demo runs for its own length (``n_ticks``:
+    None, one int for all, or one per demo) in its own situation (start, frames, first reading
+    held). Returns, per demo of
     ``ns``, what :func:`reproduce` returns for it (the same numbers to rounding, ~1e-15).
     """
     horizon, control_weight = _policy_settings(cfg, horizon, control_weight, "reproduce_batch")

@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from ._common import ClaimCheck, markdown_table, parser, write_outputs
 from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
-from ._harness import Settings, duration_bound, fit_skill, reproduce, reproduce_oracle
+from ._harness import Settings, duration_bound, fit_skill, reproduce_batch, reproduce_oracle_batch
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
 
 NAME = "shoe"
@@ -77,12 +77,20 @@ CONTROL_WEIGHT, HORIZON = 1e-3, 100
 # ------------------------------------------------------------------ evaluation
 
 
-def _reproduce_situation(fitted, demos, members, spec, cfg):
-    """One rollout in the situation of ``members`` (they share start, foot and obstacle), as long as the longest."""
-    model, phase = fitted.model, fitted.phase
-    _, mode, observe = spec[1], spec[2], spec[3]
-    T = max(int(demos.lengths[n]) for n in members)
-    return reproduce(model, phase, demos, members[0], mode=mode, observe=observe, cfg=cfg, n_ticks=T)[1]
+def _reproduce_situations(fits, demos, groups, spec, cfg):
+    """One rollout in the situation of each group of ``groups`` (its members share start, foot and
+    obstacle), as long as its longest member, all in one batched rollout; ``fits``: one Fitted, or
+    one per group (the folds). Returns the paths at the planning steps."""
+    mode, observe = spec[2], spec[3]
+    if not groups:
+        return []
+    fits = fits if isinstance(fits, list) else [fits] * len(groups)
+    pairs = [(f.model, f.phase) for f in fits]
+    one = all(f is fits[0] for f in fits)
+    T = [max(int(demos.lengths[n]) for n in members) for members in groups]
+    runs = reproduce_batch(pairs[0] if one else pairs, demos, [members[0] for members in groups], mode=mode,
+                           observe=observe, cfg=cfg, n_ticks=T)
+    return [x for _, x in runs]
 
 
 def _settings(demos, K, init, quick):
@@ -109,11 +117,16 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
             notes.extend(fits[key].notes)
         return fits[key]
 
-    def oracle(spec, cfg, train, fitted, n):
-        key = (spec[0], spec[1], tuple(train), n)
-        if key not in oracles:
-            oracles[key] = reproduce_oracle(fitted.model, fitted.phase, demos, n, cfg=cfg)[1]
-        return oracles[key]
+    def oracle_paths(spec, cfg, trains, fitted, ns):
+        """Demo ns[j]'s reproduction along its own timing under fitted[j] (fitted on trains[j]); the
+        missing ones in one batched rollout."""
+        keys = [(spec[0], spec[1], tuple(train), n) for train, n in zip(trains, ns)]
+        todo = [j for j, key in enumerate(keys) if key not in oracles]
+        if todo:
+            runs = reproduce_oracle_batch([(fitted[j].model, fitted[j].phase) for j in todo], demos,
+                                          [ns[j] for j in todo], cfg=cfg)
+            for j, (_, x) in zip(todo, runs):
+                oracles[keys[j]] = x
 
     everyone = list(range(demos.n_demos))
     for name, spec in MODELS_B.items():
@@ -125,14 +138,26 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
         rmse_oracle = {"train": [], "test": []}
         pull = {"train": [], "test": []}
         paths[name] = {"train": {}, "test": {}}
+        # the full model's reproductions of every situation in one batched rollout, then the tested
+        # situations' folds (fitted first, in the same order) stacked in another; the timing oracles likewise
+        held = {i: [n for n in everyone if n not in members[i]] for i in situations}
+        folds = [fit(spec, cfg, held[i]) for i in tested]
+        reproduced = {"train": dict(zip(situations, _reproduce_situations(full, demos, [members[i] for i in situations],
+                                                                          spec, cfg))),
+                      "test": dict(zip(tested, _reproduce_situations(folds, demos, [members[i] for i in tested],
+                                                                     spec, cfg)))}
+        oracle_paths(spec, cfg, [everyone] * len(everyone), [full] * len(everyone), everyone)
+        fold_of = dict(zip(tested, folds))
+        test_ns = [n for i in tested for n in members[i]]
+        oracle_paths(spec, cfg, [held[int(data.situation[n])] for n in test_ns],
+                     [fold_of[int(data.situation[n])] for n in test_ns], test_ns)
         for i in situations:
-            held_out = [n for n in everyone if n not in members[i]]
+            held_out = held[i]
             splits = [("train", everyone)]
             if i in tested:
                 splits.append(("test", held_out))
             for split, train in splits:
-                fitted = fit(spec, cfg, train)
-                x = _reproduce_situation(fitted, demos, members[i], spec, cfg)
+                x = reproduced[split][i]
                 paths[name][split][i] = x
                 obstacle = data.obstacle[members[i][0]]
                 for n in members[i]:
@@ -140,7 +165,7 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
                     same = [demos.demo(m).x for m in members[i]]
                     rmse[split].append(rmse_cm(x[: ref.shape[0]], ref))
                     rel[split].append(relative_rmse(x, ref, same))
-                    xo = oracle(spec, cfg, train, fitted, n)  # demo n's own timing under the same model
+                    xo = oracles[(spec[0], spec[1], tuple(train), n)]  # demo n's own timing under the same model
                     rmse_oracle[split].append(rmse_cm(xo, ref))
                     rel_oracle[split].append(relative_rmse(xo, ref, same))
                     if i in far:  # how much closer than the demo the reproduction comes to the obstacle
@@ -171,14 +196,14 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     loo = everyone[:1] + everyone[-1:] if quick else everyone
     obstacle = data.obstacle[0]
     out = {"train": {}, "test": {}}
+    folds = []  # every fold fitted first, then the left-out demos reproduced together by their folds' models
+    for n in loo:
+        folds.append(fit_skill(demos, [m for m in everyone if m != n], cfg, seed=seed))
+        notes.extend(folds[-1].notes)
+    reproduced = {"train": _reproduce_situations(full, demos, [[n] for n in everyone], spec, cfg),
+                  "test": _reproduce_situations(folds, demos, [[n] for n in loo], spec, cfg)}
     for split in ("train", "test"):
-        for n in (loo if split == "test" else everyone):
-            if split == "train":
-                fitted = full
-            else:
-                fitted = fit_skill(demos, [m for m in everyone if m != n], cfg, seed=seed)
-                notes.extend(fitted.notes)
-            x = _reproduce_situation(fitted, demos, [n], spec, cfg)
+        for n, x in zip(loo if split == "test" else everyone, reproduced[split]):
             side = int(data.side[n])
             row = {"demo_side": side, "path": x}
             if side == 0:
