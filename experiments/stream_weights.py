@@ -33,7 +33,7 @@ import torch
 from torchhsmm.em import Anneal
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import (Settings, duration_bound, fit_skill, reproduce, reproduce_oracle, rmse_cm, stats,
+from ._harness import (Settings, duration_bound, fit_skill, reproduce_batch, reproduce_oracle_batch, rmse_cm, stats,
                        waiting_displacement_cm)
 from ._sweep import add_arguments, run_sweep
 
@@ -103,15 +103,18 @@ def cell(s: dict) -> dict:
            "objective": res.objective, "fit_warnings": list(notes), "dressing": {}, "waiting": {},
            "oracle": {}, "heldout_nats_per_point": None}
     targets = pool if fold < 0 else [fold]
-    for n in targets:
+    reproduced = reproduce_batch((model, phase), demos, targets, mode=mode, observe=observe, cfg=cfg)  # all at once
+    dressing = [n for n in targets if demos.labels[n] != "waiting"]
+    oracles = reproduce_oracle_batch((model, phase), demos, dressing, cfg=cfg) if s["model"] == "sm" and dressing else []
+    oracle_x = {n: x for n, (_, x) in zip(dressing, oracles)}
+    for n, (_, x) in zip(targets, reproduced):
         demo = demos.demo(n)
-        x = reproduce(model, phase, demos, n, mode=mode, observe=observe, cfg=cfg)[1]
         if demos.labels[n] == "waiting":
             out["waiting"][str(n)] = waiting_displacement_cm(x)
             continue
         out["dressing"][str(n)] = rmse_cm(x, demo.x)
         if s["model"] == "sm":
-            out["oracle"][str(n)] = rmse_cm(reproduce_oracle(model, phase, demos, n, cfg=cfg)[1], demo.x)
+            out["oracle"][str(n)] = rmse_cm(oracle_x[n], demo.x)
     if fold >= 0:
         y = model.demo_observations(demos)[fold]
         out["heldout_nats_per_point"] = float(model.log_prob(y)) / y.shape[0]
