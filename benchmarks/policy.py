@@ -33,7 +33,12 @@ Batch of situations (issue 17 §1): ``replan_batch16_ms`` is the median of one b
 16 situations at once (the same model; the 9 demos' starts, frames and readings, cycled, each
 start moved by a few mm so that no two are equal), 16 batched point masses following the plans;
 its peer in the same run, ``replan_16_singles_ms``, is the median over ticks of the sum of 16
-single ticks, one policy per situation (what a loop over the situations costs).
+single ticks, one policy per situation (what a loop over the situations costs). Measured on the
+2-core machine shared with other jobs (load ≈ 3.5), 2026-12-17: batched 3.1 ms for all 16 against
+26.8 ms for the 16 single ticks in a loop (the single tick alone: 0.73 ms median; interleaving 16
+policies costs each about 1.7 ms, not measured further) — per tick of the batch: 16 compiled
+predictions ≈ 1.1 ms, one compiled Riccati sweep over 16 plans ≈ 0.85 ms, the rest (filter step,
+frame targets, φ, reference) ≈ 1 ms.
 
 Prints a markdown table and writes ``benchmarks/results/policy.json`` (times in ms / µs as named).
 Run: ``python benchmarks/policy.py [--ticks N]``.
@@ -309,7 +314,9 @@ def main(argv=None):
         ("replanning tick for a batch of 16 situations (one batched tick), median",
          f"{out['replan_batch16_ms']:.3f} ms", f"target ≤ 4 ms for all 16; p99 {out['replan_batch16_p99_ms']:.3f} ms"),
         ("peer: 16 single ticks (one policy per situation), median of their sum",
-         f"{out['replan_16_singles_ms']:.3f} ms", f"{out['ratio_16_singles']:.2f}× the batched tick"),
+         f"{out['replan_16_singles_ms']:.3f} ms",
+         f"{out['ratio_16_singles']:.2f}× the batched tick; 16 × the single tick's median: "
+         f"{16 * out['replan_median_ms']:.3f} ms"),
         ("replanning tick with input validation, median", f"{out['replan_validated_median_ms']:.3f} ms",
          f"{out['ratio_validated']:.2f}× the unvalidated tick"),
         ("peer: tick with the torch one-step Riccati (block_size=1), median",
