@@ -163,6 +163,25 @@ def test_a_shorter_element_is_masked_not_padded(data, folds):
         assert torch.equal(getattr(short[1], name), getattr(full[1], name)), name
 
 
+def test_a_velocity_model_in_a_batch_with_a_hold_equals_single_rollouts(data, kernel_backend):
+    """A velocity model (full-state targets [x̂^P, x̂^V], D = 2d): batch against singles, one
+    element in the safe hold (its target is [x, 0])."""
+    model = SensorimotorHSMM(3, 2, 2, 2, 80, velocity=True)
+    ys = model.demo_observations(data.demos)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        model.fit(ys, reg=model.regularisation(0.01, 0.02, velocity=0.05), n_restarts=1, max_iter=8,
+                  generator=torch.Generator().manual_seed(0), verbose=False)
+    phase = fit_phase(model, ys, reg_velocity=0.05)
+    kwargs = dict(horizon=25, max_missing_s=0.02)
+    ns, dropouts = [1, 0], [None, (0.03, 0.12)]
+    got = _batched(ReplanningPolicy(model, phase, **kwargs), data, ns, 18, dropouts)
+    for g, n, dr in zip(got, ns, dropouts):
+        assert g.targets.shape[-1] == 4
+        assert_same_rollout(g, _single(model, phase, data, n, 18, dr, **kwargs))
+    assert bool(got[1].hold.any()) and not bool(got[0].hold.any())
+
+
 def test_a_batch_of_one_equals_the_single_rollout(data, folds, kernel_backend):
     model, phase = folds[1]
     (got,) = _batched(ReplanningPolicy(model, phase, horizon=40), data, [2], 20)
@@ -195,30 +214,34 @@ def test_filter_batch_steps_and_predictions_equal_single_filters(folds, kernel_b
         torch.testing.assert_close(predicted[i], f.predict_from(factor[i], 50), rtol=0, atol=1e-12)
 
 
-def test_batched_kernels_equal_per_stream_calls(kernel_backend):
-    """kernels.filter_step and predict_steps with a leading batch against one call per stream."""
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_batched_kernels_equal_per_stream_calls(kernel_backend, dtype):
+    """kernels.filter_step and predict_steps with a leading batch against one call per stream
+    (float32 too: the compiled path's per-stream offsets depend on the element size)."""
     gen = torch.Generator().manual_seed(1)
     B, K, D, H = 3, 4, 9, 6
-    trans = torch.rand(B, K, K, generator=gen, dtype=F64)
+    trans = torch.rand(B, K, K, generator=gen, dtype=F64).to(dtype)
     trans /= trans.sum(-1, keepdim=True)
-    dur = torch.rand(B, K, D, generator=gen, dtype=F64)
+    dur = torch.rand(B, K, D, generator=gen, dtype=F64).to(dtype)
     dur /= dur.sum(-1, keepdim=True)
-    init = torch.rand(B, K, generator=gen, dtype=F64)
+    init = torch.rand(B, K, generator=gen, dtype=F64).to(dtype)
     init /= init.sum(-1, keepdim=True)
     table = None
+    tol = 1e-14 if dtype == torch.float64 else 1e-6
     for t in range(5):
-        le = torch.randn(B, K, generator=gen, dtype=F64)
+        le = torch.randn(B, K, generator=gen, dtype=F64).to(dtype)
         singles = [kernels.filter_step(None if table is None else table[i], init[i], trans[i], dur[i], le[i])
                    for i in range(B)]
         table, probs, inc = kernels.filter_step(table, init, trans, dur, le)
         for i, (tab, p, c) in enumerate(singles):
-            torch.testing.assert_close(table[i], tab, rtol=0, atol=1e-14)
-            torch.testing.assert_close(probs[i], p, rtol=0, atol=1e-14)
-            assert abs(float(inc[i]) - c) <= 1e-12
+            torch.testing.assert_close(table[i], tab, rtol=0, atol=tol)
+            torch.testing.assert_close(probs[i], p, rtol=0, atol=tol)
+            assert abs(float(inc[i]) - c) <= 100 * tol
+    assert table.dtype == probs.dtype == inc.dtype == dtype
     got = kernels.predict_steps(table, trans, dur, le, H)
-    assert got.shape == (B, H, K)
+    assert got.shape == (B, H, K) and got.dtype == dtype
     for i in range(B):
-        torch.testing.assert_close(got[i], kernels.predict_steps(table[i], trans[i], dur[i], le[i], H), rtol=0, atol=1e-14)
+        torch.testing.assert_close(got[i], kernels.predict_steps(table[i], trans[i], dur[i], le[i], H), rtol=0, atol=tol)
     with pytest.raises(ValueError, match=r"init has shape \(4,\); expected \(3, 4\)"):
         kernels.filter_step(table, init[0], trans, dur, le)
 
