@@ -15,6 +15,10 @@ Every replanning tick (the HSMM's time step, 100 Hz by default):
 A controller at a higher rate (500 Hz by default) applies the first step's feedback,
 ``u = K^P (x̂^P − x^P) + K^V (x̂^V − x^V)`` (eq. 16), to a plant: the :class:`PointMass` here, or
 any object with ``position``, ``velocity`` and ``step(u, f_ext)`` (the Baxter arm in ``robots``).
+
+A batch of B situations (starts, frames, readings, plants; one model, or one per element with
+:meth:`ReplanningPolicy.stack`) runs through the same steps once per tick for all B: see
+:class:`ReplanningPolicy` and :func:`rollout`.
 """
 
 from __future__ import annotations
@@ -678,6 +682,7 @@ class Rollout(NamedTuple):
     phi (M, H); targets (M, H, D); target_cov (M, H, D, D) (D = 2d with velocity blocks); K_P, K_V (M, d, d) first-step gains;
     reference (M, 2d) first-step eq. 16 reference; extra: plant-specific records (dict of lists);
     missing_ticks (M,) and hold (M,) bool: :attr:`Plan.missing_ticks` and :attr:`Plan.hold` per plan.
+    A batched :func:`rollout` returns one Rollout per element, each with its own N and M.
     """
 
     t: Tensor
