@@ -285,10 +285,11 @@ class _TimingOraclePolicy(ReplanningPolicy):
 
     def _paths_for(self, B: int) -> dict:
         """The members' paths, φ and one-hot rows padded with their last step to one (B, T_max) table."""
-        cached = getattr(self, "_path_tables", None)
-        if cached is not None and cached["rows"].shape[0] == B:
-            return cached
         members = self._members if self._members is not None else [self] * B
+        key = (B, tuple(map(id, members)))  # a stacked copy must not reuse the tables of the policy it copied
+        cached = getattr(self, "_path_tables", None)
+        if cached is not None and cached["key"] == key:
+            return cached
 
         def pad(t, T):
             return torch.cat([t, t[-1:].expand(T - t.shape[0], *t.shape[1:])])
@@ -299,7 +300,7 @@ class _TimingOraclePolicy(ReplanningPolicy):
             "phi": torch.stack([pad(m._phi, T) for m in members]),
             "onehot": torch.stack([pad(m._onehot, T) for m in members]),
             "last": torch.tensor([m._path.shape[0] - 1 for m in members]),
-            "rows": torch.arange(B).unsqueeze(-1),
+            "rows": torch.arange(B).unsqueeze(-1), "key": key,
         }
         return self._path_tables
 
