@@ -63,7 +63,7 @@ def test_demos_shorter_than_the_number_of_states_are_warned_about():
 def test_a_list_for_point_mass_or_a_reading_is_named(fitted):
     data, model, phase = fitted
     demo = data.demos.demo(0)
-    with pytest.raises(TypeError, match=r"position must be a floating \(d,\) torch.Tensor in metres; got a list"):
+    with pytest.raises(TypeError, match=r"position must be a floating \(d,\) or \(B, d\) torch.Tensor in metres; got a list"):
         PointMass([0.1, 0.2])
     with pytest.raises(TypeError, match=r"velocity must be a torch.Tensor of shape \(2,\) like position; got a list"):
         PointMass(demo.x[0], [0.0, 0.0])
