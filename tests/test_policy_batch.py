@@ -89,7 +89,8 @@ def assert_same_rollout(got, want, tol=1e-12):
 @pytest.mark.parametrize("backend", ["torch", "cpp"])
 def test_single_rollout_is_bit_for_bit_the_one_recorded_before_batching(backend):
     """The unbatched call (1-D x) keeps its code path: torch.equal against a rollout recorded with
-    the policy as it was before the batched path (model, phase and situation stored with it)."""
+    the policy as it was before the batched path (model, phase and situation stored with it;
+    tools/record_policy_rollout.py wrote it)."""
     if backend == "cpp" and kernels.get_backend() != "cpp":
         pytest.skip("the compiled kernels could not be built on this machine")
     rec = torch.load(RECORDED)
