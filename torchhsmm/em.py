@@ -535,14 +535,17 @@ class Stats(NamedTuple):
 
 
 def _posterior(packed: PackedDemos, params: Params, max_duration: int, censored: bool,
-               weights: Optional[Tensor] = None, groups: Optional[Dict[str, List[int]]] = None):
-    """Forward-backward of every restart; ``weights`` (R, G) temper the emissions (E-step only)."""
+               weights: Optional[Tensor] = None, groups: Optional[Dict[str, List[int]]] = None,
+               duration_tol: Optional[float] = None):
+    """Forward-backward of every restart; ``weights`` (R, G) temper the emissions (E-step only);
+    ``duration_tol``: the duration band of :func:`~torchhsmm.messages.forward_backward`."""
     log_emit = _weighted_emissions(packed, params.means, params.scale_tril, weights, groups)
     log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
     R = params.log_init.shape[0]
     log_end = None if params.log_end is None else params.log_end[:, None]
     return forward_backward(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
-                            lengths=packed.lengths.expand(R, -1), censored=censored, log_end=log_end)
+                            lengths=packed.lengths.expand(R, -1), censored=censored, log_end=log_end,
+                            duration_tol=duration_tol)
 
 
 def summarise(packed: PackedDemos, post) -> Stats:
@@ -555,9 +558,12 @@ def summarise(packed: PackedDemos, post) -> Stats:
                  post.expected_transitions.sum(1), None if durations is None else durations.sum(1), ends)
 
 
-def e_step(packed: PackedDemos, params: Params, max_duration: int, censored: bool = True) -> Stats:
-    """E-step of HSMM EM for every restart of ``params`` (leading dimension R): one forward-backward."""
-    return summarise(packed, _posterior(packed, params, max_duration, censored))
+def e_step(packed: PackedDemos, params: Params, max_duration: int, censored: bool = True,
+           duration_tol: Optional[float] = None) -> Stats:
+    """E-step of HSMM EM for every restart of ``params`` (leading dimension R): one forward-backward,
+    on each state's duration band (``duration_tol`` as in :func:`~torchhsmm.messages.forward_backward`;
+    the default is exact to the dtype, 0 the full Dmax table)."""
+    return summarise(packed, _posterior(packed, params, max_duration, censored, duration_tol=duration_tol))
 
 
 def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_mask: Optional[Tensor] = None,
@@ -596,7 +602,7 @@ def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_m
 def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Optional[Tensor], block_mask, max_iter: int,
            tol: float, generator: torch.Generator, procedure: str = "hsmm", min_dur_std: float = 1.0,
            censored: bool = True, verbose: bool = False, prior=None,
-           emission_weights: Optional[EmissionWeights] = None) -> FitResult:
+           emission_weights: Optional[EmissionWeights] = None, duration_tol: Optional[float] = None) -> FitResult:
     """EM over all restarts at once; converged restarts leave the batch.
 
     With ``prior`` (HSMM procedure only) this is MAP-EM: the M-step is the prior's MAP update, no
@@ -615,6 +621,9 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     schedules move a restart to its next level when it converges (or after ``max_iter``
     iterations at a level); the last level is w = 1. ``FitResult.log_likelihood`` is always the
     untempered log-likelihood of the final parameters.
+
+    ``duration_tol`` (HSMM procedure): the E-step's duration band
+    (:func:`~torchhsmm.messages.forward_backward`); None, the default, is exact to the dtype.
     """
     from tqdm.auto import tqdm
 
@@ -673,7 +682,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
             post = hmm_forward_backward(cur.log_init[:, None], cur.log_trans[:, None], log_emit,
                                         lengths=lengths_b.expand(len(active), -1))
         else:
-            post = _posterior(packed, cur, max_duration, censored, w_cur, w_groups if tempered else None)
+            post = _posterior(packed, cur, max_duration, censored, w_cur, w_groups if tempered else None, duration_tol)
         ll = post.log_likelihood.sum(-1)  # tempered when tempered
         finite = torch.isfinite(ll)
         if not finite.all():

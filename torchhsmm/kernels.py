@@ -68,6 +68,8 @@ __all__ = [
     "propagate",
     "backward_step",
     "viterbi_step",
+    "DurationBand",
+    "duration_band",
     "ForwardPass",
     "forward_pass",
     "backward_pass",
@@ -475,6 +477,57 @@ def viterbi_step(delta: Tensor, log_exit: Tensor, log_cont: Tensor, log_trans: T
     enter, arg_k = (exit_score.unsqueeze(-1) + log_trans).max(-2)  # over "from"
     new_delta = torch.cat([enter.unsqueeze(-1), delta[..., :-1] + log_cont], -1) + log_emit_t.unsqueeze(-1)
     return new_delta, arg_k, exit_e.gather(-1, arg_k)
+
+
+# ------------------------------------------------------------------------------ duration band
+
+
+class DurationBand(NamedTuple):
+    """Output of :func:`duration_band`.
+
+    log_dur (..., K, W) the duration table cut to the common width W = max widths, ``-inf``
+    beyond each state's own width; widths (..., K) int64 in 1..W, each state's band.
+    """
+
+    log_dur: Tensor
+    widths: Tensor
+
+
+def duration_band(log_dur: Tensor, tol: Optional[float] = None) -> DurationBand:
+    """Each state's band of durations with non-negligible probability, and the table cut to it.
+
+    State k keeps the durations up to its width ``W_k``, the longest ``d`` with
+    ``p_k(d) ≥ tol · max_d p_k(d)``; longer durations get probability zero, and the table (so the
+    residual-time table of the recursions) is cut to the largest width, common to all states and
+    batch elements: the loops stay dense and vectorised, and the Gaussian durations of one model
+    have similar widths. Only the upper end is cut: a residual-time table must hold every
+    ``r ≤ W_k`` whatever the shortest duration, so a lower bound would save nothing.
+
+    ``tol=None`` is ``finfo(log_dur.dtype).tiny`` (``log tol = -``:func:`exp_bound`): the dropped
+    probabilities lie below the dtype's normal range relative to the state's peak, where the
+    compiled kernels flush them to zero anyway, so the band is exact to the dtype (for a Gaussian
+    duration of standard deviation σ, ±37.6σ around the mean in float64). ``tol=0`` keeps the
+    full table (widths Dmax). Shapes: log_dur (..., K, Dmax) → :class:`DurationBand`.
+    """
+    if tol is None:
+        log_tol = -exp_bound(log_dur.dtype)
+    elif isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 <= tol < 1:
+        raise ValueError(f"duration_tol must be None or a number in [0, 1); got {tol!r}")
+    else:
+        log_tol = math.log(tol) if tol > 0 else -math.inf
+    D = log_dur.shape[-1]
+    if log_tol == -math.inf:
+        return DurationBand(log_dur, torch.full(log_dur.shape[:-1], D, dtype=torch.long, device=log_dur.device))
+    peak = log_dur.amax(-1, keepdim=True)
+    # a state without any finite entry keeps its table (it is never entered anyway)
+    keep = (log_dur >= peak + log_tol) | ~torch.isfinite(peak)
+    d = torch.arange(1, D + 1, device=log_dur.device)
+    widths = torch.where(keep, d, 0).amax(-1)
+    W = int(widths.max()) if widths.numel() else D
+    cut = log_dur[..., :W]
+    if bool((widths < W).any()):
+        cut = torch.where(d[:W] <= widths.unsqueeze(-1), cut, torch.full_like(cut, -math.inf))
+    return DurationBand(cut, widths)
 
 
 # ------------------------------------------------------------------------------ loops over time

@@ -216,10 +216,14 @@ def _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end
     return fold_end(log_trans, log_end), False, log_end
 
 
-def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
+def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate, duration_tol=0.0):
+    """Checked, upcast, broadcast probabilities; the duration table cut to its band
+    (:func:`~torchhsmm.kernels.duration_band` in the working dtype; ``duration_tol=0``: the full
+    table). Returns (batch, lengths, init, trans, dur (..., K, W), log_emit)."""
     batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
     log_init, log_trans, log_dur, log_emit = _upcast(log_init, log_trans, log_dur, log_emit)
     T, K = log_emit.shape[-2:]
+    log_dur, widths = kernels.duration_band(log_dur, duration_tol)
     D = log_dur.shape[-1]
     init = log_init.exp().expand(*batch, K)
     trans = log_trans.exp().expand(*batch, K, K)
@@ -248,7 +252,8 @@ def _prepare_end(log_end, batch, K, work):
     return log_end.to(work).exp().expand(*batch, K)
 
 
-def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False, log_end=None):
+def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False, log_end=None,
+                    duration_tol=None):
     """HSMM forward messages: filtered state probabilities and the log-likelihood (paper eq. 10, 14).
 
     Shapes:
@@ -261,10 +266,11 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     at the last step; the filtered probabilities (which only look at the past) do not depend on it.
     With ``log_end`` (..., K) the end event of the module docstring: the filtered probabilities
     are then those of a skill that has not ended yet, and the log-likelihood includes the end in
-    the last segment's state.
+    the last segment's state. ``duration_tol``: the duration band, as in :func:`forward_backward`.
     """
     log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
-    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate,
+                                                            duration_tol)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
     fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
@@ -283,7 +289,7 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
 
 
 def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False,
-                     log_end=None):
+                     log_end=None, duration_tol=None):
     """Explicit-duration forward-backward: posteriors and expected sufficient statistics.
 
     Implements the HSMM forward recursion (paper eq. 14) with the matching backward pass in
@@ -304,19 +310,46 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
     The outputs carry no autograd graph: they are themselves the gradients of log p(y)
     (∂/∂log_emit, ∂/∂log_trans, ∂/∂log_dur); differentiate
     ``filter_messages(...).log_likelihood`` to get them, or to train through the likelihood.
+
+    Duration band (``duration_tol``). The residual-time table of state k stops at its width
+    ``W_k``, the longest duration with ``p_k(d) ≥ duration_tol · max_d p_k(d)``
+    (:func:`~torchhsmm.kernels.duration_band`, computed in the working dtype), and the tables
+    are cut to the largest width: the cost is O(T·K·max W) instead of O(T·K·Dmax).
+
+    * ``None`` (default): ``finfo(float64).tiny``, exact to the dtype. The dropped probabilities
+      are below e⁻⁷⁰⁸ relative to the state's most probable duration (a Gaussian's beyond
+      mean + 37.6σ), where the scaled recursions and the compiled kernels hold zeros anyway.
+    * ``0``: the full Dmax table, the plain reference the band is tested against.
+    * ``duration_tol ∈ (0, 1)``: the results are exactly those of the model whose durations
+      beyond each width have probability zero (not renormalised). Writing ``P`` for the
+      posterior probability, under the full model, that some segment outlasts its state's width
+      (a censored last segment by its full duration), log p(y) is lower by ``−log(1 − P)``, the
+      posteriors are the full model's conditioned on no such segment, so state marginals move by
+      at most ``P``; and ``P`` is at most the full model's expected number of segments longer
+      than the widths, ``Σ_k Σ_{d > W_k} expected_durations[k, d-1]``.
+
+    ``expected_durations`` keeps its Dmax columns (zero beyond the widths).
     """
     with torch.no_grad():
         log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
-        return _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
+        return _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end,
+                                 duration_tol)
 
 
-def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end=None):
+def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end=None,
+                      duration_tol=None):
     """forward_backward with the end already folded into log_trans (``log_end`` gives the end weights)."""
-    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate,
+                                                            duration_tol)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
     end = _prepare_end(log_end, batch, init.shape[-1], init.dtype)
-    return Posterior(*(x.to(dtype) for x in _posterior(init, trans, dur, log_emit, lengths, censored, end)))
+    post = _posterior(init, trans, dur, log_emit, lengths, censored, end)
+    D = log_dur.shape[-1]
+    durations = post.expected_durations
+    if durations.shape[-1] < D:  # back to the Dmax columns of the input
+        durations = torch.nn.functional.pad(durations, (0, D - durations.shape[-1]))
+    return Posterior(*(x.to(dtype) for x in post._replace(expected_durations=durations)))
 
 
 def last_marginals(state_marginals: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
@@ -434,10 +467,11 @@ class _LogLikelihood(torch.autograd.Function):
     """log p(y) whose backward is the E-step: one forward-backward, no stored graph."""
 
     @staticmethod
-    def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end):
+    def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end, duration_tol):
         # log_trans has the end folded in (autograd carries log(1 − p_end) back to log_end);
         # log_end here is the last segment's end factor, whose gradient is the last marginal
-        post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
+        post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end,
+                                 duration_tol)
         ctx.shapes = (log_init.shape, log_trans.shape, log_dur.shape, log_emit.shape)
         ctx.dtypes = (log_init.dtype, log_trans.dtype, log_dur.dtype, log_emit.dtype)
         ctx.end = None if log_end is None else (log_end.shape, log_end.dtype)
@@ -462,11 +496,11 @@ class _LogLikelihood(torch.autograd.Function):
             _sum_to(g2 * gamma, s_emit) if ctx.needs_input_grad[3] else None,
         )
         grads = [None if gr is None else gr.to(dt) for gr, dt in zip(grads, ctx.dtypes)]
-        return (*grads, None, None, None, g_end)
+        return (*grads, None, None, None, g_end, None)
 
 
 def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False,
-                   log_end=None):
+                   log_end=None, duration_tol=None):
     """Differentiable ``log p(y)`` of an explicit-duration HSMM at the cost of one forward-backward.
 
     log p(y) = log Σ_paths Π (initial, transition, duration and emission factors) is multilinear
@@ -484,10 +518,12 @@ def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censore
     weighted by ``p_end / (1 − p_end)`` through the folded transitions.
 
     Shapes: as :func:`forward_backward`; returns (...,). A sequence with ``p(y) = 0`` gives
-    ``-inf`` and a zero gradient.
+    ``-inf`` and a zero gradient. ``duration_tol``: the duration band of :func:`forward_backward`
+    (the gradient for durations beyond the band is zero).
     """
     log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
-    return _LogLikelihood.apply(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
+    return _LogLikelihood.apply(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end,
+                                duration_tol)
 
 
 # ------------------------------------------------------------------ plain HMM (baseline procedure)
