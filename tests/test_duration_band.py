@@ -198,3 +198,38 @@ def test_e_step_and_em_with_the_exact_band_equal_the_full_table(kernel_backend):
     assert fits[0].n_iter.tolist() == fits[1].n_iter.tolist()
     close(fits[0].params, fits[1].params, 1e-10)
     close([fits[0].log_likelihood], [fits[1].log_likelihood], 1e-10)
+
+
+@pytest.mark.parametrize("dtype", [F64, F32])
+def test_per_state_loop_bounds_equal_the_dense_loops(dtype):
+    """The compiled loops that stop at each state's width against the same loops over the whole
+    table (and the torch reference), forward with tables, fast and masked backward."""
+    if kernels._library() is None:
+        pytest.skip("no compiled kernels on this machine")
+    from torchhsmm.messages import _band_widths, _end_weights, _prepare
+
+    tol = dict(rtol=1e-12, atol=1e-14) if dtype == F64 else dict(rtol=1e-5, atol=1e-6)
+    log_init, log_trans, _, log_emit, lengths = gaussian_case(D=150, T=50)
+    mean = torch.tensor([[5.0, 8.0, 12.0, 6.0], [7.0, 5.0, 9.0, 4.0], [3.0, 3.0, 20.0, 10.0]], dtype=F64)
+    std = torch.tensor([[0.5, 1.0, 3.0, 0.7], [1.0, 0.6, 0.8, 0.5], [0.5, 0.5, 2.0, 1.0]], dtype=F64)
+    log_dur = gaussian_log_durations(mean, std, 150)[:, None]  # (3, 1, K, D): three models
+    batch, lengths, init, trans, dur, emit, widths = _prepare(log_init, log_trans, log_dur, log_emit,
+                                                             lengths.expand(3, 3), False, None, band=True)
+    assert widths is not None and int(widths.min()) < int(widths.max()) == dur.shape[-1]  # ragged widths
+    assert _band_widths(torch.full((2, 4), 7), (2,), 4) is None  # nothing to skip: the common cut
+    init, trans, dur, emit = (x.to(dtype) for x in (init, trans, dur, emit))
+    out = {}
+    for name, w, backend in (("dense", None, "cpp"), ("band", widths, "cpp"), ("torch", None, "torch")):
+        with kernels.use_backend(backend):
+            fw = kernels.forward_pass(init, trans, dur, emit, lengths, tables=True, widths=w)
+            beta_end = _end_weights(fw.last, True) / fw.last.sum((-2, -1))[..., None, None]
+            fast = kernels.backward_pass(fw, emit, init, trans, dur, beta_end, lengths, False, w)
+            masked = kernels.backward_pass(fw, emit, init, trans, dur, beta_end, lengths, True, w)
+        live = (torch.arange(50) < lengths.unsqueeze(-1)).unsqueeze(-1)
+        out[name] = [fw.alpha * live.unsqueeze(-1), fw.alpha0 * live, fw.probs * live, fw.log_c, fw.last,
+                     fast[0] * live, fast[1] * live, fast[2] * dur, masked[0] * live, masked[1] * live,
+                     masked[2] * dur]
+    close(out["band"], out["dense"], tol["rtol"])
+    close(out["band"], out["torch"], 1e-10 if dtype == F64 else 1e-4)
+    with pytest.raises(ValueError, match=rf"widths must lie in 1..D = {dur.shape[-1]}; got values from 0 to 0"):
+        kernels.forward_pass(init, trans, dur, emit, lengths, widths=widths * 0)

@@ -357,9 +357,9 @@ def _build_and_load(source: Path, cache_dir: Path, timeout: float):
 def _declare(lib) -> None:
     i64, dbl, ptr, i32 = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p, ctypes.c_int
     for suffix in ("f64", "f32"):
-        getattr(lib, f"forward_{suffix}").argtypes = [i64] * 4 + [ptr] * 5 + [dbl] + [ptr] * 6
+        getattr(lib, f"forward_{suffix}").argtypes = [i64] * 4 + [ptr] * 6 + [dbl] + [ptr] * 6
         getattr(lib, f"forward_{suffix}").restype = None
-        getattr(lib, f"backward_{suffix}").argtypes = [i64] * 4 + [ptr] * 10 + [dbl] + [ptr] * 3
+        getattr(lib, f"backward_{suffix}").argtypes = [i64] * 4 + [ptr] * 11 + [dbl] + [ptr] * 3
         getattr(lib, f"backward_{suffix}").restype = i32
         getattr(lib, f"viterbi_{suffix}").argtypes = [i64] * 4 + [ptr] * 9
         getattr(lib, f"viterbi_{suffix}").restype = None
@@ -497,11 +497,10 @@ def duration_band(log_dur: Tensor, tol: Optional[float] = None) -> DurationBand:
     """Each state's band of durations with non-negligible probability, and the table cut to it.
 
     State k keeps the durations up to its width ``W_k``, the longest ``d`` with
-    ``p_k(d) ≥ tol · max_d p_k(d)``; longer durations get probability zero, and the table (so the
-    residual-time table of the recursions) is cut to the largest width, common to all states and
-    batch elements: the loops stay dense and vectorised, and the Gaussian durations of one model
-    have similar widths. Only the upper end is cut: a residual-time table must hold every
-    ``r ≤ W_k`` whatever the shortest duration, so a lower bound would save nothing.
+    ``p_k(d) ≥ tol · max_d p_k(d)``; longer durations get probability zero, and the table is cut
+    to the largest width (the compiled loops can also stop at each state's own width, see
+    :func:`forward_pass`). Only the upper end is cut: a residual-time table must hold every
+    ``r ≤ W_k`` whatever the shortest duration, so a lower bound would save little.
 
     ``tol=None`` is ``finfo(log_dur.dtype).tiny`` (``log tol = -``:func:`exp_bound`): the dropped
     probabilities lie below the dtype's normal range relative to the state's peak, where the
@@ -552,16 +551,18 @@ class ForwardPass(NamedTuple):
 
 
 def forward_pass(init: Tensor, trans: Tensor, dur: Tensor, log_emit: Tensor, lengths: Optional[Tensor],
-                 tables: bool = True) -> ForwardPass:
+                 tables: bool = True, widths: Optional[Tensor] = None) -> ForwardPass:
     """Scaled forward pass over the (K, D) residual-time table (:func:`emit_step` then
     :func:`propagate` per step).
 
     Shapes: init (..., K), trans (..., K, K), dur (..., K, D) probabilities and log_emit (..., T, K),
     all with the full batch shape; lengths (...,) or None. ``tables=False`` lets the compiled path
-    skip the (..., T, K, D) tables (the torch path always returns them).
+    skip the (..., T, K, D) tables (the torch path always returns them). ``widths`` (..., K) int64
+    in 1..D (:func:`duration_band`), or None: ``dur`` must be zero beyond each state's width;
+    the compiled loops then stop there (the torch path needs no hint: the zeros are exact).
     """
     if uses_cpp(init, trans, dur, log_emit):
-        return _forward_cpp(init, trans, dur, log_emit, lengths, tables)
+        return _forward_cpp(init, trans, dur, log_emit, lengths, tables, widths)
     return _forward_torch(init, trans, dur, log_emit, lengths)
 
 
@@ -613,7 +614,17 @@ def _lengths_flat(lengths, batch, T, device):
     return lengths.reshape(-1).to(torch.long).contiguous()
 
 
-def _forward_cpp(init, trans, dur, log_emit, lengths, tables):
+def _widths_flat(widths, batch, K, D):
+    """(B, K) contiguous int64 widths for the compiled loops, or None for the full table."""
+    if widths is None:
+        return None
+    w = widths.expand(*batch, K).reshape(-1, K).to(torch.long).contiguous()
+    if w.numel() and (int(w.min()) < 1 or int(w.max()) > D):
+        raise ValueError(f"widths must lie in 1..D = {D}; got values from {int(w.min())} to {int(w.max())}")
+    return w
+
+
+def _forward_cpp(init, trans, dur, log_emit, lengths, tables, widths=None):
     T, K = log_emit.shape[-2:]
     D = dur.shape[-1]
     batch = log_emit.shape[:-2]
@@ -623,19 +634,20 @@ def _forward_cpp(init, trans, dur, log_emit, lengths, tables):
     dur_f = _flat(dur, (*batch, K, D)).reshape(B, K, D)
     emit_f = _flat(log_emit, (*batch, T, K)).reshape(B, T, K)
     lens = _lengths_flat(lengths, batch, T, log_emit.device)
+    wid = _widths_flat(widths, batch, K, D)
     new = log_emit.new_empty
     alpha = new(B, T, K, D) if tables else None
     alpha0, probs, entry, log_c, last = new(B, T, K), new(B, T, K), new(B, T, K), new(B, T), new(B, K, D)
     _fn("forward", log_emit.dtype)(B, T, K, D, _ptr(init_f), _ptr(trans_f), _ptr(dur_f), _ptr(emit_f), _ptr(lens),
-                                   exp_bound(log_emit.dtype), _ptr(alpha), _ptr(alpha0), _ptr(probs), _ptr(entry),
-                                   _ptr(log_c), _ptr(last))
+                                   _ptr(wid), exp_bound(log_emit.dtype), _ptr(alpha), _ptr(alpha0), _ptr(probs),
+                                   _ptr(entry), _ptr(log_c), _ptr(last))
     shape = lambda x, *tail: x.view(*batch, *tail)  # noqa: E731
     return ForwardPass(None if alpha is None else shape(alpha, T, K, D), shape(alpha0, T, K), shape(probs, T, K),
                        shape(entry, T, K), shape(log_c, T), shape(last, K, D))
 
 
 def backward_pass(fw: ForwardPass, log_emit: Tensor, init: Tensor, trans: Tensor, dur: Tensor, beta_end: Tensor,
-                  lengths: Optional[Tensor], masked: bool):
+                  lengths: Optional[Tensor], masked: bool, widths: Optional[Tensor] = None):
     """Backward pass matching :func:`forward_pass` (:func:`backward_step` per step).
 
     Returns ``gamma`` (..., T, K) state marginals (not yet masked at padding), ``exit_next``
@@ -646,12 +658,13 @@ def backward_pass(fw: ForwardPass, log_emit: Tensor, init: Tensor, trans: Tensor
     ``γ_t = Σ_{s≤t} start_s − Σ_{s<t} end_s``, and only the tables' first column is read. Masked
     (the exact fallback, needs ``fw.alpha``), every backward entry facing a zero forward entry is
     zeroed (unreachable entries may carry backward weights that overflow) and γ is summed from the
-    tables.
+    tables. ``widths``: as in :func:`forward_pass` (the compiled path leaves ``dur_acc`` zero
+    beyond each width, the torch path fills it; times ``dur`` both give zero there).
     """
     if masked and fw.alpha is None:
         raise ValueError("the masked backward pass needs the forward tables (forward_pass(..., tables=True))")
     if uses_cpp(log_emit, init, trans, dur, beta_end):
-        return _backward_cpp(fw, log_emit, init, trans, dur, beta_end, lengths, masked)
+        return _backward_cpp(fw, log_emit, init, trans, dur, beta_end, lengths, masked, widths)
     return _backward_torch(fw, log_emit, init, trans, dur, beta_end, lengths, masked)
 
 
@@ -695,7 +708,7 @@ def _backward_torch(fw, log_emit, init, trans, dur, beta_end, lengths, masked):
     return gamma, exit_next, dur_acc
 
 
-def _backward_cpp(fw, log_emit, init, trans, dur, beta_end, lengths, masked):
+def _backward_cpp(fw, log_emit, init, trans, dur, beta_end, lengths, masked, widths=None):
     T, K = log_emit.shape[-2:]
     D = dur.shape[-1]
     batch = log_emit.shape[:-2]
@@ -706,7 +719,8 @@ def _backward_cpp(fw, log_emit, init, trans, dur, beta_end, lengths, masked):
     new = log_emit.new_empty
     gamma, exit_next, dur_acc = new(B, T, K), new(B, T, K), new(B, K, D)
     keep = [alpha, flat(fw.alpha0, T, K), flat(fw.entry, T, K), flat(fw.log_c, T), flat(log_emit, T, K), flat(init, K),
-            flat(trans, K, K), flat(dur, K, D), flat(beta_end, K, D), lens]  # alive until the call returns
+            flat(trans, K, K), flat(dur, K, D), flat(beta_end, K, D), lens,
+            _widths_flat(widths, batch, K, D)]  # alive until the call returns
     _fn("backward", log_emit.dtype)(B, T, K, D, *map(_ptr, keep), exp_bound(log_emit.dtype), _ptr(gamma),
                                     _ptr(exit_next), _ptr(dur_acc))
     return gamma.view(*batch, T, K), exit_next.view(*batch, T, K), dur_acc.view(*batch, K, D)

@@ -216,10 +216,25 @@ def _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end
     return fold_end(log_trans, log_end), False, log_end
 
 
-def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate, duration_tol=0.0):
+#: per-state loop bounds are handed to the compiled kernels when they skip at least this share of
+#: the (common-cut) table; below it the dense loops of the common cut are as fast
+PER_STATE_BAND_SAVING = 0.25
+
+
+def _band_widths(widths: Tensor, batch, K: int) -> Optional[Tensor]:
+    """The per-state widths (batch..., K) for the kernels, or None when the common cut is what pays."""
+    widths = widths.expand(*batch, K)
+    W = int(widths.max()) if widths.numel() else 1
+    if float(widths.sum()) > (1 - PER_STATE_BAND_SAVING) * widths.numel() * W:
+        return None
+    return widths
+
+
+def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate, duration_tol=0.0, band=False):
     """Checked, upcast, broadcast probabilities; the duration table cut to its band
     (:func:`~torchhsmm.kernels.duration_band` in the working dtype; ``duration_tol=0``: the full
-    table). Returns (batch, lengths, init, trans, dur (..., K, W), log_emit)."""
+    table). Returns (batch, lengths, init, trans, dur (..., K, W), log_emit), and with ``band``
+    also the per-state widths for the kernels (or None, :func:`_band_widths`)."""
     batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
     log_init, log_trans, log_dur, log_emit = _upcast(log_init, log_trans, log_dur, log_emit)
     T, K = log_emit.shape[-2:]
@@ -229,6 +244,8 @@ def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate, duration
     trans = log_trans.exp().expand(*batch, K, K)
     dur = log_dur.exp().expand(*batch, K, D)
     log_emit = log_emit.expand(*batch, T, K)
+    if band:
+        return batch, lengths, init, trans, dur, log_emit, _band_widths(widths, batch, K)
     return batch, lengths, init, trans, dur, log_emit
 
 
@@ -269,11 +286,11 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     the last segment's state. ``duration_tol``: the duration band, as in :func:`forward_backward`.
     """
     log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
-    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate,
-                                                            duration_tol)
+    batch, lengths, init, trans, dur, log_emit_w, widths = _prepare(log_init, log_trans, log_dur, log_emit, lengths,
+                                                                    validate, duration_tol, band=True)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
-    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
+    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False, widths=widths)
     log_c, last = fw.log_c, fw.last
     ll = log_c.sum(-1)
     if log_end is not None:
@@ -314,7 +331,9 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
     Duration band (``duration_tol``). The residual-time table of state k stops at its width
     ``W_k``, the longest duration with ``p_k(d) ≥ duration_tol · max_d p_k(d)``
     (:func:`~torchhsmm.kernels.duration_band`, computed in the working dtype), and the tables
-    are cut to the largest width: the cost is O(T·K·max W) instead of O(T·K·Dmax).
+    are cut to the largest width: the cost is O(T·K·max W) instead of O(T·K·Dmax). The compiled
+    kernels stop at each state's own width when that skips at least a quarter of the table
+    (``PER_STATE_BAND_SAVING``): O(T·Σ_k W_k).
 
     * ``None`` (default): ``finfo(float64).tiny``, exact to the dtype. The dropped probabilities
       are below e⁻⁷⁰⁸ relative to the state's most probable duration (a Gaussian's beyond
@@ -339,12 +358,12 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
 def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end=None,
                       duration_tol=None):
     """forward_backward with the end already folded into log_trans (``log_end`` gives the end weights)."""
-    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate,
-                                                            duration_tol)
+    batch, lengths, init, trans, dur, log_emit_w, widths = _prepare(log_init, log_trans, log_dur, log_emit, lengths,
+                                                                    validate, duration_tol, band=True)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
     end = _prepare_end(log_end, batch, init.shape[-1], init.dtype)
-    post = _posterior(init, trans, dur, log_emit, lengths, censored, end)
+    post = _posterior(init, trans, dur, log_emit, lengths, censored, end, widths)
     D = log_dur.shape[-1]
     durations = post.expected_durations
     if durations.shape[-1] < D:  # back to the Dmax columns of the input
@@ -364,11 +383,12 @@ def last_marginals(state_marginals: Tensor, lengths: Optional[Tensor] = None) ->
     return state_marginals.gather(-2, idx).squeeze(-2)
 
 
-def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None):
+def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None, widths=None):
     """forward_backward on prepared probabilities (full batch shape), any (K, K) transitions;
-    ``end_prob`` (..., K) the end probabilities (the end event already folded into ``trans``)."""
+    ``end_prob`` (..., K) the end probabilities (the end event already folded into ``trans``);
+    ``widths`` (..., K) per-state loop bounds for the compiled kernels, or None."""
     T, K = log_emit.shape[-2:]
-    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
+    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False, widths=widths)
     last = fw.last
     end = _end_weights(last, censored, end_prob)
     z_end = (last * end).sum((-2, -1))
@@ -378,12 +398,13 @@ def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None):
 
     # fast pass first; if an unreachable entry's backward weight overflowed into the statistics,
     # redo it with those entries masked at every step (exact, two more passes per step)
-    gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, False)
+    gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, False, widths)
     if not (torch.isfinite(gamma).all() and torch.isfinite(exit_next).all() and torch.isfinite(dur_acc).all()):
         kernels.counters["masked_backward"] += 1
         if fw.alpha is None:
-            fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=True)
-        gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, True)
+            fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=True, widths=widths)
+        gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, True,
+                                                          widths)
 
     expected_durations = dur_acc * dur
     expected_transitions = trans * (fw.alpha0[..., :-1, :].transpose(-1, -2) @ exit_next[..., 1:, :])

@@ -8,6 +8,9 @@
 //
 // Shapes (row-major): init (B,K); trans (B,K,K) from,to; dur (B,K,D); log_emit (B,T,K);
 // lengths (B,) int64 in 1..T. The bound `cap` on exponents is kernels.exp_bound(dtype).
+// widths (B,K) int64 in 1..D, or nullptr for D: the duration band of each state
+// (kernels.duration_widths). Durations and residual times beyond a state's width have zero
+// probability, so the forward and backward loops stop there (entries beyond stay zero).
 
 #include <algorithm>
 #include <cmath>
@@ -99,12 +102,16 @@ void propagate(const S* table, const S* trans, const S* dur, int64_t K, int64_t 
   }
 }
 
+// Width of state k's band: widths[k] (at most D), or D without a band.
+inline int64_t width(const int64_t* widths, int64_t k, int64_t D) { return widths ? widths[k] : D; }
+
 template <typename S>
-void start_table(const S* init, const S* dur, int64_t K, int64_t D, S* pred, S* mass) {
+void start_table(const S* init, const S* dur, const int64_t* widths, int64_t K, int64_t D, S* pred, S* mass) {
   for (int64_t k = 0; k < K; ++k) {
     S m = 0;
+    const int64_t W = width(widths, k, D);
 #pragma omp simd reduction(+ : m)
-    for (int64_t d = 0; d < D; ++d) {
+    for (int64_t d = 0; d < W; ++d) {
       pred[k * D + d] = init[k] * dur[k * D + d];
       m += pred[k * D + d];
     }
@@ -117,7 +124,8 @@ void start_table(const S* init, const S* dur, int64_t K, int64_t D, S* pred, S* 
 // whole tables alpha (B,T,K,D) when alpha != nullptr. Steps t >= length are zero.
 template <typename S>
 void forward(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S* trans, const S* dur, const S* log_emit,
-             const int64_t* lengths, S cap, S* alpha, S* alpha0, S* probs, S* entry, S* log_c, S* last) {
+             const int64_t* lengths, const int64_t* widths, S cap, S* alpha, S* alpha0, S* probs, S* entry, S* log_c,
+             S* last) {
   std::vector<S> pred(K * D), next(K * D), mass(K), factor(K);
   std::memset(alpha0, 0, sizeof(S) * B * T * K);
   std::memset(probs, 0, sizeof(S) * B * T * K);
@@ -129,7 +137,11 @@ void forward(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S*
     const S* du = dur + b * K * D;
     const S* le = log_emit + b * T * K;
     const int64_t L = lengths[b];
-    start_table(init + b * K, du, K, D, pred.data(), mass.data());
+    const int64_t* wb = widths ? widths + b * K : nullptr;
+    // entries beyond a state's width are never written for this sequence: they must read zero
+    std::fill(pred.begin(), pred.end(), S(0));
+    std::fill(next.begin(), next.end(), S(0));
+    start_table(init + b * K, du, wb, K, D, pred.data(), mass.data());
     std::memcpy(entry + b * T * K, init + b * K, sizeof(S) * K);
     for (int64_t t = 0; t < L; ++t) {
       S* tab = alpha ? alpha + ((b * T + t) * K) * D : nullptr;
@@ -154,19 +166,20 @@ void forward(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S*
         const S* dk = du + k * D;
         S* q = next.data() + k * D;
         const S f = factor[k], e = ent[k];
+        const int64_t W = width(wb, k, D);
         S m = 0;
         if (tab) {
           S* a = tab + k * D;
           a[0] = a0[k];
-          for (int64_t d = 0; d < D - 1; ++d) a[d + 1] = p[d + 1] * f;
+          for (int64_t d = 0; d < W - 1; ++d) a[d + 1] = p[d + 1] * f;
         }
 #pragma omp simd reduction(+ : m)
-        for (int64_t d = 0; d < D - 1; ++d) {
+        for (int64_t d = 0; d < W - 1; ++d) {
           q[d] = p[d + 1] * f + e * dk[d];
           m += q[d];
         }
-        q[D - 1] = e * dk[D - 1];
-        mass[k] = m + q[D - 1];
+        q[W - 1] = e * dk[W - 1];
+        mass[k] = m + q[W - 1];
       }
       pred.swap(next);
     }
@@ -181,7 +194,7 @@ void forward(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S*
 template <typename S>
 int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S* alpha0, const S* entry, const S* log_c,
              const S* log_emit, const S* init, const S* trans, const S* dur, const S* beta_end, const int64_t* lengths,
-             S cap, S* gamma, S* exit_next, S* dur_acc) {
+             const int64_t* widths, S cap, S* gamma, S* exit_next, S* dur_acc) {
   std::vector<S> beta(K * D), nb(K * D), scale(K), starts(T * K), ends(T * K);
   const bool direct = alpha != nullptr || D == 1;
   std::memset(gamma, 0, sizeof(S) * B * T * K);
@@ -199,6 +212,7 @@ int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S
     S* ex = exit_next + b * T * K;
     S* acc = dur_acc + b * K * D;
     const int64_t L = lengths[b];
+    const int64_t* wb = widths ? widths + b * K : nullptr;  // beta beyond a width is never read
     std::memcpy(beta.data(), beta_end + b * K * D, sizeof(S) * K * D);
     std::memset(ends.data(), 0, sizeof(S) * T * K);
     std::memset(starts.data(), 0, sizeof(S) * T * K);
@@ -215,15 +229,16 @@ int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S
           S* aj = acc + j * D;
           S* nj = nb.data() + j * D;
           const S w = en[(t + 1) * K + j] * scale[j], sc = scale[j];
+          const int64_t W = width(wb, j, D);
           S s = 0;
 #pragma omp simd reduction(+ : s)
-          for (int64_t d = 0; d < D - 1; ++d) {
+          for (int64_t d = 0; d < W - 1; ++d) {
             s += bj[d] * pj[d];
             aj[d] += w * bj[d];
             nj[d + 1] = bj[d] * sc;
           }
-          s += bj[D - 1] * pj[D - 1];
-          aj[D - 1] += w * bj[D - 1];
+          s += bj[W - 1] * pj[W - 1];
+          aj[W - 1] += w * bj[W - 1];
           ex[(t + 1) * K + j] = sc * s;
         }
         for (int64_t k = 0; k < K; ++k) {
@@ -237,7 +252,8 @@ int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S
         const S* at = alpha + ((b * T + t) * K) * D;
         for (int64_t k = 0; k < K; ++k) {
           S s = 0;
-          for (int64_t d = 0; d < D; ++d) {
+          const int64_t W = width(wb, k, D);
+          for (int64_t d = 0; d < W; ++d) {
             S& v = beta[k * D + d];
             if (at[k * D + d] == 0) v = 0;
             s += at[k * D + d] * v;
@@ -257,7 +273,8 @@ int backward(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S
       S e = le[k] - lc[0];
       S sc = std::exp(e < cap ? e : cap);
       S s = 0;
-      for (int64_t d = 0; d < D; ++d) {
+      const int64_t W = width(wb, k, D);
+      for (int64_t d = 0; d < W; ++d) {
         S w = beta[k * D + d] * sc;
         acc[k * D + d] += init[b * K + k] * w;
         s += w * du[k * D + d];
@@ -340,7 +357,7 @@ S filter_step(S* table, const S* init, const S* trans, const S* dur, const S* le
               S* probs) {
   std::vector<S> pred(K * D), mass(K), entry(K), factor(K);
   if (first)
-    start_table(init, dur, K, D, pred.data(), mass.data());
+    start_table(init, dur, static_cast<const int64_t*>(nullptr), K, D, pred.data(), mass.data());
   else
     propagate(table, trans, dur, K, D, pred.data(), entry.data(), mass.data());
   return emit(pred.data(), mass.data(), le, cap, K, D, table, probs, factor.data());
@@ -528,18 +545,19 @@ int riccati(int64_t B, int64_t T, int64_t n, int64_t m, int64_t r, const S* targ
 
 #define TORCHHSMM_EXPORT(S, SUFFIX)                                                                                     \
   extern "C" void forward_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* init, const S* trans,         \
-                                   const S* dur, const S* log_emit, const int64_t* lengths, double cap, S* alpha,      \
-                                   S* alpha0, S* probs, S* entry, S* log_c, S* last) {                                 \
+                                   const S* dur, const S* log_emit, const int64_t* lengths, const int64_t* widths,     \
+                                   double cap, S* alpha, S* alpha0, S* probs, S* entry, S* log_c, S* last) {           \
     FlushSubnormals guard;                                                                                             \
-    forward<S>(B, T, K, D, init, trans, dur, log_emit, lengths, S(cap), alpha, alpha0, probs, entry, log_c, last);    \
+    forward<S>(B, T, K, D, init, trans, dur, log_emit, lengths, widths, S(cap), alpha, alpha0, probs, entry, log_c,    \
+               last);                                                                                                  \
   }                                                                                                                    \
   extern "C" int backward_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* alpha, const S* alpha0,       \
                                    const S* entry, const S* log_c, const S* log_emit, const S* init, const S* trans,   \
-                                   const S* dur, const S* beta_end, const int64_t* lengths, double cap, S* gamma,      \
-                                   S* exit_next, S* dur_acc) {                                                         \
+                                   const S* dur, const S* beta_end, const int64_t* lengths, const int64_t* widths,     \
+                                   double cap, S* gamma, S* exit_next, S* dur_acc) {                                   \
     FlushSubnormals guard;                                                                                             \
-    return backward<S>(B, T, K, D, alpha, alpha0, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, S(cap), \
-                       gamma, exit_next, dur_acc);                                                                     \
+    return backward<S>(B, T, K, D, alpha, alpha0, entry, log_c, log_emit, init, trans, dur, beta_end, lengths, widths, \
+                       S(cap), gamma, exit_next, dur_acc);                                                             \
   }                                                                                                                    \
   extern "C" void viterbi_##SUFFIX(int64_t B, int64_t T, int64_t K, int64_t D, const S* log_init_surv,                \
                                    const S* log_trans, const S* log_exit, const S* log_cont, const S* log_emit,        \
