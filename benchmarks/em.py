@@ -9,6 +9,11 @@ no iteration cap below convergence, the same covariance floor) and in its defaul
 our own pure-torch kernels (``kernels.set_backend("torch")``) against the compiled ones; and, for
 the differentiable log-likelihood, the unrolled autograd of ``filter_messages``.
 
+Duration band rows (issue 17): the same 20-restart EM iterations at Dmax = 100 and 300 with the
+E-step on each state's duration band (the default, exact to the dtype) and on the full Dmax table
+(``duration_tol=0``), interleaved round by round, with the band/full ratio of the same run; and a
+user tolerance (``duration_tol=1e-12``) for comparison.
+
 Online rows: "all dims" filters the 15-D workload with every dimension as the prediction reading;
 "policy setting" is the filter of ``ReplanningPolicy(observe="sensory")`` on the fitted model of
 benchmarks/policy.py (K = 8, Dmax = 300, the 3-D sensory reading for filtering and prediction).
@@ -35,6 +40,7 @@ import torch
 from _report import report  # benchmarks/ is on sys.path when a script runs
 
 from torchhsmm import kernels
+from torchhsmm.duration import gaussian_log_durations
 from torchhsmm.em import pack_demos, params_from_labels, run_em
 from torchhsmm.hsmm import HSMM
 from torchhsmm.init import initial_labels
@@ -75,17 +81,46 @@ def timed(fn, repeats):
     return statistics.median(times), out
 
 
-def em_iterations(demos, n_restarts, n_iter, procedure="hsmm"):
+def em_iterations(demos, n_restarts, n_iter, procedure="hsmm", max_duration=DMAX, duration_tol=None):
     """Seconds per EM iteration (fixed iteration count, no early stop), initialisation excluded."""
-    model = HSMM(K, N_DIMS, DMAX)
+    model = HSMM(K, N_DIMS, max_duration)
     packed = pack_demos(demos)
     g = torch.Generator().manual_seed(0)
     labels = initial_labels("kmeans", packed.X, packed.lengths.tolist(), K, n_restarts, g)
     reg = model._reg_variance(1e-3)
     start = params_from_labels(packed, labels, K, reg, None, 1.0)
     t0 = time.perf_counter()
-    run_em(packed, start, DMAX, reg, None, n_iter, 1e-300, g, procedure=procedure, verbose=False)
+    run_em(packed, start, max_duration, reg, None, n_iter, 1e-300, g, procedure=procedure, verbose=False,
+           duration_tol=duration_tol)
     return (time.perf_counter() - t0) / n_iter
+
+
+def start_widths(demos, n_restarts, max_duration):
+    """Mean and largest per-state band width of the k-means start of em_iterations."""
+    packed = pack_demos(demos)
+    g = torch.Generator().manual_seed(0)
+    labels = initial_labels("kmeans", packed.X, packed.lengths.tolist(), K, n_restarts, g)
+    start = params_from_labels(packed, labels, K, HSMM(K, N_DIMS, max_duration)._reg_variance(1e-3), None, 1.0)
+    widths = kernels.duration_band(gaussian_log_durations(start.dur_mean, start.dur_std, max_duration)).widths
+    return float(widths.double().mean()), int(widths.max())
+
+
+def band_rows(demos, rounds, n_iter=3):
+    """ms per 20-restart EM iteration at Dmax 100 and 300: band (default), full table, tolerance 1e-12."""
+    out = {}
+    for D in (100, 300):
+        times = {"band": [], "full": [], "tol": []}
+        for _ in range(rounds):  # interleaved: the machine's load drifts
+            times["band"].append(em_iterations(demos, 20, n_iter, max_duration=D))
+            times["full"].append(em_iterations(demos, 20, n_iter, max_duration=D, duration_tol=0))
+            times["tol"].append(em_iterations(demos, 20, n_iter, max_duration=D, duration_tol=1e-12))
+        band, full, tol = (statistics.median(times[k]) * 1e3 for k in ("band", "full", "tol"))
+        mean_w, max_w = start_widths(demos, 20, D)
+        out.update({f"em_iter_ms_20_dmax{D}_band": band, f"em_iter_ms_20_dmax{D}_full": full,
+                    f"band_ratio_dmax{D}": band / full, f"em_iter_ms_20_dmax{D}_tol1e-12": tol,
+                    f"band_tol1e-12_ratio_dmax{D}": tol / full,
+                    f"band_start_width_mean_dmax{D}": mean_w, f"band_start_width_max_dmax{D}": max_w})
+    return out
 
 
 def percentile(values, q):
@@ -210,6 +245,8 @@ def main(argv=None):
     with kernels.use_backend("torch"):
         lat_policy_torch = online_latency(policy_filter()[0], pstream)
 
+    band = band_rows(demos, R)
+
     # value and gradient of log p(y): one forward-backward against the unrolled filter
     packed = pack_demos(demos)
     log_emit = model.log_emissions(packed.X)  # (N, K) flat
@@ -266,6 +303,7 @@ def main(argv=None):
         "loglik_grad_max_abs_difference": grad_gap,
         "loglik_grad_nan_entries": grad_nan_ours,
         "loglik_grad_unrolled_nan_entries": grad_nan_unrolled,
+        **band,
         "load_average": os.getloadavg()[0],
         "python": platform.python_version(),
         "torch": torch.__version__,
@@ -281,13 +319,19 @@ def main(argv=None):
         ("hmmlearn 20 fits, scaling, same relative tol, same floor", f"{hl_conv_s:.2f} s", "",
          f"iterations {min(hl_conv_iters)}-{max(hl_conv_iters)}; implementation='log' {hl_conv_log_s:.2f} s"),
         ("ratio 20 restarts / hmmlearn 20 fits (scaling, same tol)", f"{out['ratio_20_vs_hmmlearn_same_tol']:.2f}",
-         "≤ 0.5", ""),
+         "≤ 0.25", ""),
         ("hmmlearn 20 fits, defaults (n_iter = 10, tol = 1e-2, log)", f"{hl_20_s:.2f} s", "",
          f"ratio {out['ratio_20_vs_hmmlearn']:.2f} (not converged: {max(hl_iters20)} iterations)"),
         ("HMM-mode Baum-Welch iteration (ours)", f"{out['hmm_mode_iter_ms']:.2f} ms", "",
          f"torch kernels {out['hmm_mode_iter_torch_kernels_ms']:.2f} ms"),
         ("hmmlearn iteration (scaling)", f"{out['hmmlearn_iter_ms']:.2f} ms", "", f"log {out['hmmlearn_iter_log_ms']:.2f} ms"),
         ("ratio HMM-mode iteration / hmmlearn (scaling)", f"{out['hmm_mode_iter_ratio_vs_hmmlearn']:.2f}", "≤ 0.5", ""),
+        *[(f"HSMM EM iteration, 20 restarts, Dmax = {D}: duration band / full table",
+           f"{out[f'em_iter_ms_20_dmax{D}_band']:.1f} / {out[f'em_iter_ms_20_dmax{D}_full']:.1f} ms", "",
+           f"ratio {out[f'band_ratio_dmax{D}']:.2f} (exact); duration_tol=1e-12 "
+           f"{out[f'em_iter_ms_20_dmax{D}_tol1e-12']:.1f} ms, ratio {out[f'band_tol1e-12_ratio_dmax{D}']:.2f}; "
+           f"start widths mean {out[f'band_start_width_mean_dmax{D}']:.0f}, max {out[f'band_start_width_max_dmax{D}']}")
+          for D in (100, 300)],
         ("online step + predict(100), all dims, median", f"{out['online_median_us']:.0f} µs", "≤ 150 µs",
          f"torch kernels {out['online_torch_kernels_median_us']:.0f} µs"),
         ("online step + predict(100), all dims, p99", f"{out['online_p99_us']:.0f} µs", "≤ 500 µs", ""),

@@ -279,15 +279,16 @@ def _duration_and_transition_counts(paths: Sequence[Tensor], K: int, dtype, coun
     """
     durs = [[] for _ in range(K)]
     cut = [[] for _ in range(K)]
-    trans = torch.zeros(K, K, dtype=dtype)
-    first = torch.zeros(K, dtype=dtype)
+    firsts, pairs = [], []  # counted with one bincount each: k-means labels have many runs
     for path in paths:
         states, lengths = _runs(path)
-        first[states[0]] += 1
-        for i, (k, L) in enumerate(zip(states.tolist(), lengths.tolist())):
+        states = states.tolist()
+        firsts.append(states[0])
+        for i, (k, L) in enumerate(zip(states, lengths.tolist())):
             (durs if (i + 1 < len(states) or count_last) else cut)[k].append(float(L))
-        for a, b in zip(states[:-1].tolist(), states[1:].tolist()):
-            trans[a, b] += 1
+        pairs.extend(a * K + b for a, b in zip(states[:-1], states[1:]))
+    trans = torch.bincount(torch.tensor(pairs, dtype=torch.long), minlength=K * K).view(K, K).to(dtype)
+    first = torch.bincount(torch.tensor(firsts, dtype=torch.long), minlength=K).to(dtype)
     return durs, cut, trans, first
 
 
