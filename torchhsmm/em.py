@@ -216,10 +216,21 @@ def gaussian_stats(X: Tensor, weights: Tensor):
     Nk = weights.sum(-1)
     safe = Nk.clamp_min(torch.finfo(X.dtype).tiny).unsqueeze(-1)
     means = (weights @ X) / safe
-    diff = X - means.unsqueeze(-2)  # (..., K, M, n)
-    cov = (diff * weights.unsqueeze(-1)).transpose(-1, -2) @ diff / safe.unsqueeze(-1)
+    # the (K, M, n) deviations a few batch elements at a time: they stay in cache (the same
+    # products, matrix by matrix, as one batched call)
+    batch, (K, M), n = weights.shape[:-2], weights.shape[-2:], X.shape[-1]
+    flat_w, flat_m = weights.reshape(-1, K, M), means.reshape(-1, K, n)
+    step = max(1, _STATS_CHUNK // max(1, K * M * n))
+    parts = []
+    for i in range(0, flat_w.shape[0], step):
+        diff = X - flat_m[i:i + step].unsqueeze(-2)  # (chunk, K, M, n)
+        parts.append((diff * flat_w[i:i + step].unsqueeze(-1)).transpose(-1, -2) @ diff)
+    cov = (torch.cat(parts) if parts else X.new_zeros(0, K, n, n)).view(*batch, K, n, n) / safe.unsqueeze(-1)
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     return Nk, means, cov
+
+
+_STATS_CHUNK = 1 << 18  # elements of the deviations per chunk in gaussian_stats (2 MB in float64)
 
 
 def tikhonov_covariance(cov: Tensor, reg_var: Tensor, block_mask: Optional[Tensor]) -> Tensor:
