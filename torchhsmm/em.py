@@ -389,8 +389,17 @@ def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Opt
 
 
 def _padded_emissions(packed: PackedDemos, means: Tensor, scale_tril: Tensor) -> Tensor:
-    """(R, N, Tmax, K) emission log-densities of every demo; padding is ignored through lengths."""
-    return emission_log_prob(packed.X, means, scale_tril)[..., packed.index, :]
+    """(R, N, Tmax, K) emission log-densities of every demo; padding is ignored through lengths.
+
+    A few restarts at a time (as :func:`gaussian_stats`): the (K, n, M) deviations of one chunk
+    stay in cache instead of a fresh (R, K, n, M) buffer per temporary; the same numbers."""
+    batch, (K, n), M = means.shape[:-2], means.shape[-2:], packed.X.shape[0]
+    flat_m, flat_l = means.reshape(-1, K, n), scale_tril.reshape(-1, K, n, n)
+    step = max(1, _STATS_CHUNK // max(1, K * M * n))
+    parts = [emission_log_prob(packed.X, flat_m[i:i + step], flat_l[i:i + step])[..., packed.index, :]
+             for i in range(0, flat_m.shape[0], step)]
+    out = torch.cat(parts) if len(parts) != 1 else parts[0]
+    return out.view(*batch, *packed.index.shape, K)
 
 
 def _flat_weights(packed: PackedDemos, gamma: Tensor) -> Tensor:
