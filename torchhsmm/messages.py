@@ -117,7 +117,8 @@ def check_inputs(log_init, log_trans, log_dur, log_emit, lengths=None, validate=
             raise TypeError(f"{name} must be a floating-point tensor; got dtype {value.dtype}")
         if value.ndim < ndim:
             raise ValueError(f"{name} must have at least {ndim} dimensions; got shape {tuple(value.shape)}")
-        if torch.isnan(value).any() or (value == float("inf")).any():
+        top = value.amax() if value.numel() else None  # one pass: amax propagates NaN and shows +inf
+        if top is not None and (torch.isnan(top) or top == float("inf")):
             raise ValueError(f"{name} contains NaN or +inf; log-probabilities must be finite or -inf")
     K = log_init.shape[-1]
     if log_trans.shape[-2:] != (K, K):
@@ -399,7 +400,9 @@ def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None, wid
     # fast pass first; if an unreachable entry's backward weight overflowed into the statistics,
     # redo it with those entries masked at every step (exact, two more passes per step)
     gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, False, widths)
-    if not (torch.isfinite(gamma).all() and torch.isfinite(exit_next).all() and torch.isfinite(dur_acc).all()):
+    # one sum per output (NaN or inf if any entry is; a finite sum that overflows only costs the
+    # exact pass): an elementwise isfinite is ~40x slower than the sum
+    if not torch.isfinite(gamma.sum() + exit_next.sum() + dur_acc.sum()):
         kernels.counters["masked_backward"] += 1
         if fw.alpha is None:
             fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=True, widths=widths)
