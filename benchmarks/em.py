@@ -9,6 +9,9 @@ no iteration cap below convergence, the same covariance floor) and in its defaul
 our own pure-torch kernels (``kernels.set_backend("torch")``) against the compiled ones; and, for
 the differentiable log-likelihood, the unrolled autograd of ``filter_messages``.
 
+The restarts row (20 EM restarts against hmmlearn's 20 fits to the same tolerance) and the
+HMM-mode iteration row run ours and hmmlearn's round by round, interleaved, and take medians.
+
 Duration band rows (issue 17): the same 20-restart EM iterations at Dmax = 100 and 300 with the
 E-step on each state's duration band (the default, exact to the dtype) and on the full Dmax table
 (``duration_tol=0``), interleaved round by round, with the band/full ratio of the same run; and a
@@ -193,7 +196,7 @@ def main(argv=None):
         return m.fit([d.to(dtype) for d in demos], n_restarts=20, reg=1e-3, tol=TOL,
                      generator=torch.Generator().manual_seed(0), verbose=False)
 
-    em_20_s, res = timed(fit20, R)
+    res = fit20()  # its log-likelihood sets hmmlearn's absolute tolerance below
     em_20_f32_s, res32 = timed(lambda: fit20(torch.float32), R)
     with kernels.use_backend("torch"):
         em_20_torch_s, _ = timed(fit20, 1)
@@ -212,7 +215,14 @@ def main(argv=None):
     strong = dict(implementation="scaling", n_iter=100000, tol=abs_tol, min_covar=1e-6)
     hl_1_s, hl_iters = timed(lambda: hmmlearn_fits(1), R)
     hl_20_s, hl_iters20 = timed(lambda: hmmlearn_fits(20), 1)
-    hl_conv_s, hl_conv_iters = timed(lambda: hmmlearn_fits(20, **strong), 1)
+    # the restarts row: ours and hmmlearn's 20 fits interleaved round by round (the machine's load drifts)
+    ours, theirs = [], []
+    for _ in range(R):
+        seconds, res = timed(fit20, 1)
+        ours.append(seconds)
+        seconds, hl_conv_iters = timed(lambda: hmmlearn_fits(20, **strong), 1)
+        theirs.append(seconds)
+    em_20_s, hl_conv_s = statistics.median(ours), statistics.median(theirs)
     hl_conv_log_s, _ = timed(lambda: hmmlearn_fits(20, **{**strong, "implementation": "log"}), 1)
 
     # one hmmlearn iteration: (30-iteration fit - 10-iteration fit) / 20, which cancels its initialisation
