@@ -502,10 +502,11 @@ def duration_band(log_dur: Tensor, tol: Optional[float] = None) -> DurationBand:
     :func:`forward_pass`). Only the upper end is cut: a residual-time table must hold every
     ``r ≤ W_k`` whatever the shortest duration, so a lower bound would save little.
 
-    ``tol=None`` is ``finfo(log_dur.dtype).tiny`` (``log tol = -``:func:`exp_bound`): the dropped
-    probabilities lie below the dtype's normal range relative to the state's peak, where the
-    compiled kernels flush them to zero anyway, so the band is exact to the dtype (for a Gaussian
-    duration of standard deviation σ, ±37.6σ around the mean in float64). ``tol=0`` keeps the
+    ``tol=None`` is ``finfo(log_dur.dtype).tiny`` (``log tol = −exp_bound(dtype)``, see
+    :func:`exp_bound`): the dropped probabilities lie below the dtype's normal range relative to
+    the state's peak, where the compiled kernels flush them to zero anyway, so the band is exact
+    to the dtype (for a Gaussian duration of standard deviation σ, ±37.6σ around the mean in
+    float64). ``tol=0`` keeps the
     full table (widths Dmax). Shapes: log_dur (..., K, Dmax) → :class:`DurationBand`.
     """
     if tol is None:
