@@ -219,10 +219,21 @@ def gaussian_stats(X: Tensor, weights: Tensor):
     Nk = weights.sum(-1)
     safe = Nk.clamp_min(torch.finfo(X.dtype).tiny).unsqueeze(-1)
     means = (weights @ X) / safe
-    diff = X - means.unsqueeze(-2)  # (..., K, M, n)
-    cov = (diff * weights.unsqueeze(-1)).transpose(-1, -2) @ diff / safe.unsqueeze(-1)
+    # the (K, M, n) deviations a few batch elements at a time: they stay in cache (the same
+    # products, matrix by matrix, as one batched call)
+    batch, (K, M), n = weights.shape[:-2], weights.shape[-2:], X.shape[-1]
+    flat_w, flat_m = weights.reshape(-1, K, M), means.reshape(-1, K, n)
+    step = max(1, _STATS_CHUNK // max(1, K * M * n))
+    parts = []
+    for i in range(0, flat_w.shape[0], step):
+        diff = X - flat_m[i:i + step].unsqueeze(-2)  # (chunk, K, M, n)
+        parts.append((diff * flat_w[i:i + step].unsqueeze(-1)).transpose(-1, -2) @ diff)
+    cov = (torch.cat(parts) if parts else X.new_zeros(0, K, n, n)).view(*batch, K, n, n) / safe.unsqueeze(-1)
     cov = 0.5 * (cov + cov.transpose(-1, -2))
     return Nk, means, cov
+
+
+_STATS_CHUNK = 1 << 18  # elements of the deviations per chunk in gaussian_stats (2 MB in float64)
 
 
 def tikhonov_covariance(cov: Tensor, reg_var: Tensor, block_mask: Optional[Tensor]) -> Tensor:
@@ -282,15 +293,16 @@ def _duration_and_transition_counts(paths: Sequence[Tensor], K: int, dtype, coun
     """
     durs = [[] for _ in range(K)]
     cut = [[] for _ in range(K)]
-    trans = torch.zeros(K, K, dtype=dtype)
-    first = torch.zeros(K, dtype=dtype)
+    firsts, pairs = [], []  # counted with one bincount each: k-means labels have many runs
     for path in paths:
         states, lengths = _runs(path)
-        first[states[0]] += 1
-        for i, (k, L) in enumerate(zip(states.tolist(), lengths.tolist())):
+        states = states.tolist()
+        firsts.append(states[0])
+        for i, (k, L) in enumerate(zip(states, lengths.tolist())):
             (durs if (i + 1 < len(states) or count_last) else cut)[k].append(float(L))
-        for a, b in zip(states[:-1].tolist(), states[1:].tolist()):
-            trans[a, b] += 1
+        pairs.extend(a * K + b for a, b in zip(states[:-1], states[1:]))
+    trans = torch.bincount(torch.tensor(pairs, dtype=torch.long), minlength=K * K).view(K, K).to(dtype)
+    first = torch.bincount(torch.tensor(firsts, dtype=torch.long), minlength=K).to(dtype)
     return durs, cut, trans, first
 
 
@@ -380,8 +392,17 @@ def params_from_labels(packed: PackedDemos, labels: Tensor, K: int, reg_var: Opt
 
 
 def _padded_emissions(packed: PackedDemos, means: Tensor, scale_tril: Tensor) -> Tensor:
-    """(R, N, Tmax, K) emission log-densities of every demo; padding is ignored through lengths."""
-    return emission_log_prob(packed.X, means, scale_tril)[..., packed.index, :]
+    """(R, N, Tmax, K) emission log-densities of every demo; padding is ignored through lengths.
+
+    A few restarts at a time (as :func:`gaussian_stats`): the (K, n, M) deviations of one chunk
+    stay in cache instead of a fresh (R, K, n, M) buffer per temporary; the same numbers."""
+    batch, (K, n), M = means.shape[:-2], means.shape[-2:], packed.X.shape[0]
+    flat_m, flat_l = means.reshape(-1, K, n), scale_tril.reshape(-1, K, n, n)
+    step = max(1, _STATS_CHUNK // max(1, K * M * n))
+    parts = [emission_log_prob(packed.X, flat_m[i:i + step], flat_l[i:i + step])[..., packed.index, :]
+             for i in range(0, flat_m.shape[0], step)]
+    out = torch.cat(parts) if len(parts) != 1 else parts[0]
+    return out.view(*batch, *packed.index.shape, K)
 
 
 def _flat_weights(packed: PackedDemos, gamma: Tensor) -> Tensor:
@@ -538,14 +559,17 @@ class Stats(NamedTuple):
 
 
 def _posterior(packed: PackedDemos, params: Params, max_duration: int, censored: bool,
-               weights: Optional[Tensor] = None, groups: Optional[Dict[str, List[int]]] = None):
-    """Forward-backward of every restart; ``weights`` (R, G) temper the emissions (E-step only)."""
+               weights: Optional[Tensor] = None, groups: Optional[Dict[str, List[int]]] = None,
+               duration_tol: Optional[float] = None):
+    """Forward-backward of every restart; ``weights`` (R, G) temper the emissions (E-step only);
+    ``duration_tol``: the duration band of :func:`~torchhsmm.messages.forward_backward`."""
     log_emit = _weighted_emissions(packed, params.means, params.scale_tril, weights, groups)
     log_dur = gaussian_log_durations(params.dur_mean, params.dur_std, max_duration)
     R = params.log_init.shape[0]
     log_end = None if params.log_end is None else params.log_end[:, None]
     return forward_backward(params.log_init[:, None], params.log_trans[:, None], log_dur[:, None], log_emit,
-                            lengths=packed.lengths.expand(R, -1), censored=censored, log_end=log_end)
+                            lengths=packed.lengths.expand(R, -1), censored=censored, log_end=log_end,
+                            duration_tol=duration_tol)
 
 
 def summarise(packed: PackedDemos, post) -> Stats:
@@ -558,9 +582,12 @@ def summarise(packed: PackedDemos, post) -> Stats:
                  post.expected_transitions.sum(1), None if durations is None else durations.sum(1), ends)
 
 
-def e_step(packed: PackedDemos, params: Params, max_duration: int, censored: bool = True) -> Stats:
-    """E-step of HSMM EM for every restart of ``params`` (leading dimension R): one forward-backward."""
-    return summarise(packed, _posterior(packed, params, max_duration, censored))
+def e_step(packed: PackedDemos, params: Params, max_duration: int, censored: bool = True,
+           duration_tol: Optional[float] = None) -> Stats:
+    """E-step of HSMM EM for every restart of ``params`` (leading dimension R): one forward-backward,
+    on each state's duration band (``duration_tol`` as in :func:`~torchhsmm.messages.forward_backward`;
+    the default is exact to the dtype, 0 the full Dmax table)."""
+    return summarise(packed, _posterior(packed, params, max_duration, censored, duration_tol=duration_tol))
 
 
 def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_mask: Optional[Tensor] = None,
@@ -599,7 +626,8 @@ def m_step(stats: Stats, prev: Params, reg_var: Optional[Tensor] = None, block_m
 def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Optional[Tensor], block_mask, max_iter: int,
            tol: float, generator: torch.Generator, procedure: str = "hsmm", min_dur_std: float = 1.0,
            censored: bool = True, verbose: bool = False, prior=None,
-           emission_weights: Optional[EmissionWeights] = None, accelerate: bool = False) -> FitResult:
+           emission_weights: Optional[EmissionWeights] = None, accelerate: bool = False,
+           duration_tol: Optional[float] = None) -> FitResult:
     """EM over all restarts at once; converged restarts leave the batch.
 
     With ``prior`` (HSMM procedure only) this is MAP-EM: the M-step is the prior's MAP update, no
@@ -625,6 +653,9 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
     schedules move a restart to its next level when it converges (or after ``max_iter``
     iterations at a level); the last level is w = 1. ``FitResult.log_likelihood`` is always the
     untempered log-likelihood of the final parameters.
+
+    ``duration_tol`` (HSMM procedure): the E-step's duration band
+    (:func:`~torchhsmm.messages.forward_backward`); None, the default, is exact to the dtype.
     """
     from tqdm.auto import tqdm
 
@@ -698,7 +729,7 @@ def run_em(packed: PackedDemos, params: Params, max_duration: int, reg_var: Opti
             post = hmm_forward_backward(cur.log_init[:, None], cur.log_trans[:, None], log_emit,
                                         lengths=lengths_b.expand(len(active), -1))
         else:
-            post = _posterior(packed, cur, max_duration, censored, w_cur, w_groups if tempered else None)
+            post = _posterior(packed, cur, max_duration, censored, w_cur, w_groups if tempered else None, duration_tol)
         ll = post.log_likelihood.sum(-1)  # tempered when tempered
         finite = torch.isfinite(ll)
         trial = (phase[active] == 2) if accelerate else torch.zeros(len(active), dtype=torch.bool)

@@ -117,7 +117,8 @@ def check_inputs(log_init, log_trans, log_dur, log_emit, lengths=None, validate=
             raise TypeError(f"{name} must be a floating-point tensor; got dtype {value.dtype}")
         if value.ndim < ndim:
             raise ValueError(f"{name} must have at least {ndim} dimensions; got shape {tuple(value.shape)}")
-        if torch.isnan(value).any() or (value == float("inf")).any():
+        top = value.amax() if value.numel() else None  # one pass: amax propagates NaN and shows +inf
+        if top is not None and (torch.isnan(top) or top == float("inf")):
             raise ValueError(f"{name} contains NaN or +inf; log-probabilities must be finite or -inf")
     K = log_init.shape[-1]
     if log_trans.shape[-2:] != (K, K):
@@ -216,15 +217,36 @@ def _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end
     return fold_end(log_trans, log_end), False, log_end
 
 
-def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate):
+#: per-state loop bounds are handed to the compiled kernels when they skip at least this share of
+#: the (common-cut) table; below it the dense loops of the common cut are as fast
+PER_STATE_BAND_SAVING = 0.25
+
+
+def _band_widths(widths: Tensor, batch, K: int) -> Optional[Tensor]:
+    """The per-state widths (batch..., K) for the kernels, or None when the common cut is what pays."""
+    widths = widths.expand(*batch, K)
+    W = int(widths.max()) if widths.numel() else 1
+    if float(widths.sum()) > (1 - PER_STATE_BAND_SAVING) * widths.numel() * W:
+        return None
+    return widths
+
+
+def _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate, duration_tol=0.0, band=False):
+    """Checked, upcast, broadcast probabilities; the duration table cut to its band
+    (:func:`~torchhsmm.kernels.duration_band` in the working dtype; ``duration_tol=0``: the full
+    table). Returns (batch, lengths, init, trans, dur (..., K, W), log_emit), and with ``band``
+    also the per-state widths for the kernels (or None, :func:`_band_widths`)."""
     batch, lengths = check_inputs(log_init, log_trans, log_dur, log_emit, lengths, validate)
     log_init, log_trans, log_dur, log_emit = _upcast(log_init, log_trans, log_dur, log_emit)
     T, K = log_emit.shape[-2:]
+    log_dur, widths = kernels.duration_band(log_dur, duration_tol)
     D = log_dur.shape[-1]
     init = log_init.exp().expand(*batch, K)
     trans = log_trans.exp().expand(*batch, K, K)
     dur = log_dur.exp().expand(*batch, K, D)
     log_emit = log_emit.expand(*batch, T, K)
+    if band:
+        return batch, lengths, init, trans, dur, log_emit, _band_widths(widths, batch, K)
     return batch, lengths, init, trans, dur, log_emit
 
 
@@ -248,7 +270,8 @@ def _prepare_end(log_end, batch, K, work):
     return log_end.to(work).exp().expand(*batch, K)
 
 
-def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False, log_end=None):
+def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False, log_end=None,
+                    duration_tol=None):
     """HSMM forward messages: filtered state probabilities and the log-likelihood (paper eq. 10, 14).
 
     Shapes:
@@ -261,13 +284,14 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
     at the last step; the filtered probabilities (which only look at the past) do not depend on it.
     With ``log_end`` (..., K) the end event of the module docstring: the filtered probabilities
     are then those of a skill that has not ended yet, and the log-likelihood includes the end in
-    the last segment's state.
+    the last segment's state. ``duration_tol``: the duration band, as in :func:`forward_backward`.
     """
     log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
-    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    batch, lengths, init, trans, dur, log_emit_w, widths = _prepare(log_init, log_trans, log_dur, log_emit, lengths,
+                                                                    validate, duration_tol, band=True)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
-    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
+    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False, widths=widths)
     log_c, last = fw.log_c, fw.last
     ll = log_c.sum(-1)
     if log_end is not None:
@@ -283,7 +307,7 @@ def filter_messages(log_init, log_trans, log_dur, log_emit, lengths=None, censor
 
 
 def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False,
-                     log_end=None):
+                     log_end=None, duration_tol=None):
     """Explicit-duration forward-backward: posteriors and expected sufficient statistics.
 
     Implements the HSMM forward recursion (paper eq. 14) with the matching backward pass in
@@ -304,19 +328,48 @@ def forward_backward(log_init, log_trans, log_dur, log_emit, lengths=None, censo
     The outputs carry no autograd graph: they are themselves the gradients of log p(y)
     (∂/∂log_emit, ∂/∂log_trans, ∂/∂log_dur); differentiate
     ``filter_messages(...).log_likelihood`` to get them, or to train through the likelihood.
+
+    Duration band (``duration_tol``). The residual-time table of state k stops at its width
+    ``W_k``, the longest duration with ``p_k(d) ≥ duration_tol · max_d p_k(d)``
+    (:func:`~torchhsmm.kernels.duration_band`, computed in the working dtype), and the tables
+    are cut to the largest width: the cost is O(T·K·max W) instead of O(T·K·Dmax). The compiled
+    kernels stop at each state's own width when that skips at least a quarter of the table
+    (``PER_STATE_BAND_SAVING``): O(T·Σ_k W_k).
+
+    * ``None`` (default): ``finfo(float64).tiny``, exact to the dtype. The dropped probabilities
+      are below e⁻⁷⁰⁸ relative to the state's most probable duration (a Gaussian's beyond
+      mean + 37.6σ), where the scaled recursions and the compiled kernels hold zeros anyway.
+    * ``0``: the full Dmax table, the plain reference the band is tested against.
+    * ``duration_tol ∈ (0, 1)``: the results are exactly those of the model whose durations
+      beyond each width have probability zero (not renormalised). Writing ``P`` for the
+      posterior probability, under the full model, that some segment outlasts its state's width
+      (a censored last segment by its full duration), log p(y) is lower by ``−log(1 − P)``, the
+      posteriors are the full model's conditioned on no such segment, so state marginals move by
+      at most ``P``; and ``P`` is at most the full model's expected number of segments longer
+      than the widths, ``Σ_k Σ_{d > W_k} expected_durations[k, d-1]``.
+
+    ``expected_durations`` keeps its Dmax columns (zero beyond the widths).
     """
     with torch.no_grad():
         log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
-        return _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
+        return _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end,
+                                 duration_tol)
 
 
-def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end=None):
+def _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end=None,
+                      duration_tol=None):
     """forward_backward with the end already folded into log_trans (``log_end`` gives the end weights)."""
-    batch, lengths, init, trans, dur, log_emit_w = _prepare(log_init, log_trans, log_dur, log_emit, lengths, validate)
+    batch, lengths, init, trans, dur, log_emit_w, widths = _prepare(log_init, log_trans, log_dur, log_emit, lengths,
+                                                                    validate, duration_tol, band=True)
     dtype = _out_dtype(log_init, log_trans, log_dur, log_emit)  # after the checks of _prepare
     log_emit = log_emit_w
     end = _prepare_end(log_end, batch, init.shape[-1], init.dtype)
-    return Posterior(*(x.to(dtype) for x in _posterior(init, trans, dur, log_emit, lengths, censored, end)))
+    post = _posterior(init, trans, dur, log_emit, lengths, censored, end, widths)
+    D = log_dur.shape[-1]
+    durations = post.expected_durations
+    if durations.shape[-1] < D:  # back to the Dmax columns of the input
+        durations = torch.nn.functional.pad(durations, (0, D - durations.shape[-1]))
+    return Posterior(*(x.to(dtype) for x in post._replace(expected_durations=durations)))
 
 
 def last_marginals(state_marginals: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
@@ -331,11 +384,12 @@ def last_marginals(state_marginals: Tensor, lengths: Optional[Tensor] = None) ->
     return state_marginals.gather(-2, idx).squeeze(-2)
 
 
-def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None):
+def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None, widths=None):
     """forward_backward on prepared probabilities (full batch shape), any (K, K) transitions;
-    ``end_prob`` (..., K) the end probabilities (the end event already folded into ``trans``)."""
+    ``end_prob`` (..., K) the end probabilities (the end event already folded into ``trans``);
+    ``widths`` (..., K) per-state loop bounds for the compiled kernels, or None."""
     T, K = log_emit.shape[-2:]
-    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False)
+    fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=False, widths=widths)
     last = fw.last
     end = _end_weights(last, censored, end_prob)
     z_end = (last * end).sum((-2, -1))
@@ -345,12 +399,15 @@ def _posterior(init, trans, dur, log_emit, lengths, censored, end_prob=None):
 
     # fast pass first; if an unreachable entry's backward weight overflowed into the statistics,
     # redo it with those entries masked at every step (exact, two more passes per step)
-    gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, False)
-    if not (torch.isfinite(gamma).all() and torch.isfinite(exit_next).all() and torch.isfinite(dur_acc).all()):
+    gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, False, widths)
+    # one sum per output (NaN or inf if any entry is; a finite sum that overflows only costs the
+    # exact pass): an elementwise isfinite is ~40x slower than the sum
+    if not torch.isfinite(gamma.sum() + exit_next.sum() + dur_acc.sum()):
         kernels.counters["masked_backward"] += 1
         if fw.alpha is None:
-            fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=True)
-        gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, True)
+            fw = kernels.forward_pass(init, trans, dur, log_emit, lengths, tables=True, widths=widths)
+        gamma, exit_next, dur_acc = kernels.backward_pass(fw, log_emit, init, trans, dur, beta_end, lengths, True,
+                                                          widths)
 
     expected_durations = dur_acc * dur
     expected_transitions = trans * (fw.alpha0[..., :-1, :].transpose(-1, -2) @ exit_next[..., 1:, :])
@@ -434,10 +491,11 @@ class _LogLikelihood(torch.autograd.Function):
     """log p(y) whose backward is the E-step: one forward-backward, no stored graph."""
 
     @staticmethod
-    def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end):
+    def forward(ctx, log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end, duration_tol):
         # log_trans has the end folded in (autograd carries log(1 − p_end) back to log_end);
         # log_end here is the last segment's end factor, whose gradient is the last marginal
-        post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
+        post = _forward_backward(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end,
+                                 duration_tol)
         ctx.shapes = (log_init.shape, log_trans.shape, log_dur.shape, log_emit.shape)
         ctx.dtypes = (log_init.dtype, log_trans.dtype, log_dur.dtype, log_emit.dtype)
         ctx.end = None if log_end is None else (log_end.shape, log_end.dtype)
@@ -462,11 +520,11 @@ class _LogLikelihood(torch.autograd.Function):
             _sum_to(g2 * gamma, s_emit) if ctx.needs_input_grad[3] else None,
         )
         grads = [None if gr is None else gr.to(dt) for gr, dt in zip(grads, ctx.dtypes)]
-        return (*grads, None, None, None, g_end)
+        return (*grads, None, None, None, g_end, None)
 
 
 def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censored=True, validate=False,
-                   log_end=None):
+                   log_end=None, duration_tol=None):
     """Differentiable ``log p(y)`` of an explicit-duration HSMM at the cost of one forward-backward.
 
     log p(y) = log Σ_paths Π (initial, transition, duration and emission factors) is multilinear
@@ -484,10 +542,12 @@ def log_likelihood(log_init, log_trans, log_dur, log_emit, lengths=None, censore
     weighted by ``p_end / (1 − p_end)`` through the folded transitions.
 
     Shapes: as :func:`forward_backward`; returns (...,). A sequence with ``p(y) = 0`` gives
-    ``-inf`` and a zero gradient.
+    ``-inf`` and a zero gradient. ``duration_tol``: the duration band of :func:`forward_backward`
+    (the gradient for durations beyond the band is zero).
     """
     log_trans, validate, log_end = _with_end(log_init, log_trans, log_dur, log_emit, lengths, validate, log_end)
-    return _LogLikelihood.apply(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end)
+    return _LogLikelihood.apply(log_init, log_trans, log_dur, log_emit, lengths, censored, validate, log_end,
+                                duration_tol)
 
 
 # ------------------------------------------------------------------ plain HMM (baseline procedure)
