@@ -200,6 +200,28 @@ def test_e_step_and_em_with_the_exact_band_equal_the_full_table(kernel_backend):
     close([fits[0].log_likelihood], [fits[1].log_likelihood], 1e-10)
 
 
+def test_fit_takes_the_duration_band_from_its_config(kernel_backend):
+    """HSMM.fit(duration_tol=...) reaches the E-step: the exact default equals the full table, a
+    loose tolerance changes the fit, a bad value is named."""
+    g = torch.Generator().manual_seed(3)
+    true = HSMM(3, 2, 200)
+    true.means.copy_(torch.tensor([[0.0, 0.0], [3.0, 1.0], [6.0, -1.0]], dtype=F64))
+    true.dur_mean.copy_(torch.tensor([8.0, 12.0, 6.0], dtype=F64))
+    true.dur_std.copy_(torch.tensor([1.0, 2.0, 1.0], dtype=F64))
+    demos = [true.sample(T, generator=g).x for T in (30, 41, 36)]
+
+    def fit(**kw):
+        model = HSMM(3, 2, 200)
+        res = model.fit(demos, n_restarts=2, max_iter=6, reg=1e-4, generator=torch.Generator().manual_seed(0), **kw)
+        return res.log_likelihood
+
+    exact, full, loose = fit(), fit(duration_tol=0), fit(duration_tol=0.5)
+    assert torch.allclose(exact, full, rtol=1e-10, atol=0)
+    assert not torch.allclose(exact, loose, rtol=1e-6, atol=0)
+    with pytest.raises(ValueError, match="duration_tol must be None or a number in"):
+        fit(duration_tol=1.5)
+
+
 @pytest.mark.parametrize("dtype", [F64, F32])
 def test_per_state_loop_bounds_equal_the_dense_loops(dtype):
     """The compiled loops that stop at each state's width against the same loops over the whole

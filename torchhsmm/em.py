@@ -98,6 +98,7 @@ class EMConfig:
     end: bool = True
     emission_weight: object = 1.0
     accelerate: Optional[bool] = None
+    duration_tol: Optional[float] = None
 
     def updated(self, **overrides) -> "EMConfig":
         """This config with ``overrides`` (field names) replaced; a TypeError names an unknown one."""

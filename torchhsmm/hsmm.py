@@ -420,6 +420,12 @@ class HSMM(nn.Module):
                 convergence criterion are EM's; it pays where EM crawls (several times fewer
                 E-steps at tight ``tol``), and a restart that converges in a few steps may take
                 one or two more.
+            duration_tol: the E-step's duration band (:func:`~torchhsmm.messages.forward_backward`):
+                each state's residual-time table stops after its last duration whose probability
+                is at least ``duration_tol`` times the state's peak. None (default): the
+                smallest normal number of the dtype (``finfo.tiny``), exact to the dtype; 0: the
+                full Dmax table; a tolerance in (0, 1) trades the stated bound on the likelihood
+                and the marginals for speed.
             select: which restart the model keeps. "likelihood": the best training
                 log-likelihood. "heldout": the best held-out predictive log-likelihood, each
                 restart's initialisation refitted by EM on each fold's training demos and scored
@@ -462,7 +468,7 @@ class HSMM(nn.Module):
             raise TypeError(f"config must be a torchhsmm.em.EMConfig or None; got {type(config).__name__}")
         cfg = (EMConfig() if config is None else config).updated(**overrides)
         (n_restarts, init, reg, prior, max_iter, tol, procedure, min_duration_std, censored, select, folds, missing,
-         end, emission_weight, accelerate) = (getattr(cfg, f.name) for f in dataclasses.fields(cfg))
+         end, emission_weight, accelerate, duration_tol) = (getattr(cfg, f.name) for f in dataclasses.fields(cfg))
         if missing != "error":
             raise ValueError(f"fit takes missing='error' only; got missing={missing!r}: training on data with gaps "
                              "would need EM for Gaussians with missing values (not implemented); "
@@ -531,12 +537,13 @@ class HSMM(nn.Module):
                              for p in start))
         result = run_em(packed, start, self.max_duration, reg_var, self.block_mask(), max_iter, tol, generator,
                         procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=verbose,
-                        prior=prior, emission_weights=weights, accelerate=accelerate)
+                        prior=prior, emission_weights=weights, accelerate=accelerate, duration_tol=duration_tol)
         if fold_sets is not None:
             scores = heldout_log_likelihood(demos, labels, self.n_states, self.max_duration, reg_var, self.block_mask(),
                                             fold_sets, max_iter, tol, generator, procedure=procedure,
                                             min_duration_std=min_duration_std, censored=censored, prior=prior,
-                                            end=end, emission_weights=weights, accelerate=accelerate)
+                                            end=end, emission_weights=weights, accelerate=accelerate,
+                                            duration_tol=duration_tol)
             total = scores.total.masked_fill(result.dropped, float("-inf"))  # a dropped restart is never kept
             result = result._replace(best=int(total.argmax()), heldout=scores)
         self.set_params(result.params.index(result.best))

@@ -78,7 +78,8 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
                            reg_var: Tensor, block_mask: Optional[Tensor], folds: List[List[int]], max_iter: int,
                            tol: float, generator: torch.Generator, procedure: str = "hsmm",
                            min_duration_std: float = 1.0, censored: bool = True, prior=None,
-                           end: bool = False, emission_weights=None, accelerate: bool = False) -> HeldoutScores:
+                           end: bool = False, emission_weights=None, accelerate: bool = False,
+                           duration_tol: Optional[float] = None) -> HeldoutScores:
     """Score every restart's initialisation by held-out predictive log-likelihood (module docstring).
 
     Args:
@@ -118,7 +119,8 @@ def heldout_log_likelihood(demos: Sequence[Tensor], labels: Tensor, n_states: in
             start = Params(*(None if p is None else p.repeat(repeats, *[1] * (p.ndim - 1)) for p in start))
             fitted = run_em(packed, start, max_duration, reg_var, block_mask, max_iter, tol, generator,
                             procedure=procedure, min_dur_std=min_duration_std, censored=censored, verbose=False,
-                            prior=prior, emission_weights=emission_weights, accelerate=accelerate)
+                            prior=prior, emission_weights=emission_weights, accelerate=accelerate,
+                            duration_tol=duration_tol)
         ll = _predictive_log_prob(fitted.params, [demos[n] for n in held], max_duration, censored)
         ll = ll.masked_fill(fitted.dropped.unsqueeze(-1), float("-inf"))  # EM dropped it in this fold
         per_demo[:, held] = torch.nan_to_num(ll, nan=float("-inf"))  # a demo the fold fit cannot explain at all
