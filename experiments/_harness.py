@@ -14,8 +14,13 @@ spatial part of the error; the gap to the normal RMSE is the timing the model ge
 
 from __future__ import annotations
 
+import os
+import signal
+import warnings
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Callable, Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
+from multiprocessing import get_context
+from typing import Callable, Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import torch
 
@@ -27,7 +32,8 @@ from torchhsmm.skill import default_max_duration as duration_bound  # Dmax from 
 
 from ._common import fit_collecting_notes
 
-__all__ = ["Fitted", "Settings", "clearance_cm", "demo_spread_cm", "duration_bound", "fit_skill", "leave_one_out",
+__all__ = ["Fitted", "Settings", "clearance_cm", "demo_spread_cm", "default_workers", "duration_bound", "fit_skill", "fit_skills",
+           "leave_one_out",
            "path_error_cm", "relative_rmse", "reproduce", "reproduce_oracle", "rmse_cm", "stats", "timing_path",
            "waiting_displacement_cm"]
 
@@ -104,6 +110,125 @@ def fit_skill(demos: Demos, train: List[int], cfg: Settings, *, seed: Optional[i
                                          emission_weight=cfg.emission_weight)
     phase = fit_phase(model, ys, reg=cfg.reg_motor, reg_velocity=cfg.reg_velocity)
     return Fitted(model, phase, notes, result)
+
+
+def default_workers() -> int:
+    """Worker processes for :func:`fit_skills`: the CPUs this process may use, at most 2.
+
+    Measured on the 2-core machine of the README: 2 workers, one torch thread each, pay; a fit is
+    one batched EM (restarts batched) that one thread keeps busy, so more processes than cores
+    only share them.
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(2, cpus))
+
+
+# ---- fit_skills' pool: spawned once per process and number of workers, kept for the next call
+_POOLS: Dict[int, ProcessPoolExecutor] = {}
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it ends the workers
+    torch.set_num_threads(1)  # one core per worker
+
+
+def _worker_fit(demos: Demos, train: List[int], cfg: "Settings", seed: int, sensory: bool):
+    """One fit in a worker; warnings other than EM's notes are recorded for the parent to re-issue."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fitted = fit_skill(demos, train, cfg, seed=seed, sensory=sensory)
+    return fitted, [(str(w.message), w.category, w.filename, w.lineno) for w in caught]
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    if workers not in _POOLS:
+        # spawn, not fork: a forked copy of a process that has run torch's thread pools can hang
+        _POOLS[workers] = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                              initializer=_worker_init)
+    return _POOLS[workers]
+
+
+def _end_workers(workers: int) -> None:
+    """Stop a pool now: queued fits are cancelled and running workers terminated (no orphans)."""
+    pool = _POOLS.pop(workers, None)
+    if pool is None:
+        return
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # before shutdown forgets them
+    pool.shutdown(wait=False, cancel_futures=True)
+    terminate = getattr(pool, "terminate_workers", None)  # public from Python 3.14
+    if terminate is not None:
+        terminate()
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in processes:
+        proc.join(5)
+
+
+def fit_skills(demos: Demos, trains: Sequence[Sequence[int]], cfg: Union["Settings", Sequence["Settings"]], *,
+               seed: int, sensory: Union[bool, Sequence[bool]] = True, workers: Optional[int] = None,
+               progress: Optional[Callable[[], None]] = None) -> List[Fitted]:
+    """:func:`fit_skill` of every training set of ``trains``, in a pool of ``workers`` processes.
+
+    ``cfg`` and ``sensory`` are one value for all fits or one per training set. Every fit draws
+    from its own generator seeded with ``seed``, so the results are those of the serial loop
+    ``[fit_skill(demos, t, c, seed=seed, sensory=s) ...]`` bit for bit, in the order of ``trains``,
+    whatever the order the workers finish in. ``workers``: None is :func:`default_workers`; 1 fits
+    in this process (no pool). Workers are spawned (about 3 s each to import torch), run one torch
+    thread each and are kept for the next call of this process; the larger fits are handed out
+    first, so that no worker idles at the end on a long one.
+
+    A fit that raises in a worker raises here, the same exception type and message, with a note
+    naming the fit; Ctrl-C (or any error) cancels the queued fits and terminates the workers.
+    EM's RuntimeWarnings come back in each :class:`Fitted`'s ``notes`` as with :func:`fit_skill`;
+    other warnings of a worker are re-issued here. ``progress()`` is called after each fit.
+    """
+    n = len(trains)
+    cfgs = list(cfg) if isinstance(cfg, (list, tuple)) else [cfg] * n
+    flags = list(sensory) if isinstance(sensory, (list, tuple)) else [sensory] * n
+    if len(cfgs) != n or len(flags) != n:
+        raise ValueError(f"cfg and sensory must be one value or one per training set ({n}); got {len(cfgs)} "
+                         f"settings and {len(flags)} sensory flags")
+    workers = default_workers() if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1 (1: fit in this process); got {workers!r}")
+    jobs = [(list(t), c, seed, bool(s)) for t, c, s in zip(trains, cfgs, flags)]
+    if workers == 1 or n <= 1:
+        out = []
+        for job in jobs:
+            out.append(fit_skill(demos, job[0], job[1], seed=job[2], sensory=job[3]))
+            if progress is not None:
+                progress()
+        return out
+    # longest first (EM's cost grows with the training frames); ties keep the given order
+    order = sorted(range(n), key=lambda i: -sum(int(demos.lengths[m]) for m in jobs[i][0]))
+    results: List[Optional[Fitted]] = [None] * n
+    try:
+        pool = _pool(workers)
+        futures = {pool.submit(_worker_fit, demos, *jobs[i]): i for i in order}
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                i = futures[fut]
+                try:
+                    fitted, caught = fut.result()
+                except Exception as e:
+                    e.add_note(f"(in fit_skills: fit {i} of {n}, train={jobs[i][0]}, sensory={jobs[i][3]}, "
+                               "computed in a worker process)")
+                    raise
+                for message, category, filename, lineno in caught:
+                    warnings.warn_explicit(message, category, filename, lineno)
+                results[i] = fitted
+                if progress is not None:
+                    progress()
+    except BaseException:
+        _end_workers(workers)
+        raise
+    return results
 
 
 def _policy_settings(cfg: Optional[Settings], horizon: Optional[int], control_weight: Optional[float], who: str):

@@ -28,8 +28,12 @@ far the robot travels from its start. Beside each RMSE, the timing oracle
 demo's own Viterbi states and φ (by leave-one-out, the left-out demo's path under the fold's
 model), so that the table separates timing from spatial error.
 
-Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz]``
-(``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`).
+Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz] [--workers N]``
+(``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`; ``--workers``: processes for the fits,
+default :func:`experiments._harness.default_workers`, 1 = in this process; the numbers do not
+depend on it). metrics.json holds the run's wall time as ``seconds``, and for the main job
+(``make run``: full settings, the built-in data) also as ``main_job_s``, which
+``benchmarks/main_job.py`` reads.
 """
 
 from __future__ import annotations
@@ -48,8 +52,8 @@ from torchhsmm.plot import ellipse, state_colors, state_key
 from torchhsmm.structure import analyse, format_route
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import (Settings, duration_bound, fit_skill, leave_one_out, path_error_cm, reproduce,
-                       reproduce_oracle, rmse_cm, stats, waiting_displacement_cm)
+from ._harness import (Settings, default_workers, duration_bound, fit_skills, leave_one_out, path_error_cm,
+                       reproduce, reproduce_oracle, rmse_cm, stats, waiting_displacement_cm)
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
@@ -109,7 +113,7 @@ def structure_summary(model, res, ys: List[Tensor], train: List[int]) -> dict:
     }
 
 def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos", loo: Optional[List[int]] = None,
-             label: str = "", variants=VARIANTS) -> dict:
+             label: str = "", variants=VARIANTS, workers: Optional[int] = None) -> dict:
     """Table 1 numbers for one data set under one protocol (:data:`PROTOCOLS`).
 
     Training set: every dressing demo reproduced by the models fitted on the protocol's pool;
@@ -117,6 +121,11 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
     ``loo`` (default: the whole pool, waiting demos included) left out in turn; a dressing demo is
     scored by RMSE, a waiting one by the displacement. The leave-one-out fits are shared by the
     rows that use the same model.
+
+    Every fit (both models on the pool and on each leave-one-out fold) is computed first, in
+    :func:`~experiments._harness.fit_skills`'s pool of ``workers`` processes (None: the default,
+    1: in this process); the reproductions follow. Each fit has its own seeded generator, so the
+    numbers do not depend on ``workers``.
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {list(PROTOCOLS)}; got {protocol!r}")
@@ -140,11 +149,21 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
                                      demos.demo(n).x)
         return oracles[cache]
 
-    bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: fits and reproductions", leave=False)
+    # every fit first, in a pool: (model key, training set) -> Fitted, looked up by the loops below
+    jobs = list(dict.fromkeys((("sm" if sensory else "mo"), sensory, tuple(train))
+                              for sensory in dict.fromkeys(v[0] for v in variants.values())
+                              for train in [pool] + [[m for m in pool if m != n] for n in loo]))
+    fit_bar = tqdm(total=len(jobs), desc=f"{label} {protocol}: fits", leave=False)
+    fits = fit_skills(demos, [t for _, _, t in jobs], cfg, seed=seed, sensory=[s for _, s, _ in jobs], workers=workers,
+                      progress=lambda: fit_bar.update(1))
+    fit_bar.close()
+    computed = {(key, train): f for (key, _, train), f in zip(jobs, fits)}
+
+    bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: reproductions", leave=False)
     for name, (sensory, mode, observe) in variants.items():
         key = "sm" if sensory else "mo"
         if key not in fitted:
-            fitted[key] = fit_skill(demos, pool, cfg, seed=seed, sensory=sensory)
+            fitted[key] = computed[(key, tuple(pool))]
             notes.extend(fitted[key].notes)
         model, phase = fitted[key].model, fitted[key].phase
         train_err, train_path, train_oracle = [], [], []
@@ -160,7 +179,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         def fit(train, key=key, sensory=sensory):
             cache = (key, tuple(train))
             if cache not in loo_fits:
-                loo_fits[cache] = fit_skill(demos, train, cfg, seed=seed, sensory=sensory)
+                loo_fits[cache] = computed[cache]
                 notes.extend(loo_fits[cache].notes)
             return loo_fits[cache]
 
@@ -285,7 +304,11 @@ def main(argv=None) -> dict:
     p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.data.npz)")
     p.add_argument("--select", choices=("likelihood", "heldout"), default=DEFAULT_SELECT,
                    help=f"how EM's restarts are chosen (HSMM.fit select=; default {DEFAULT_SELECT})")
+    p.add_argument("--workers", type=int, default=None,
+                   help=f"processes for the fits (default {default_workers()} here: the CPUs, at most 2; 1 = in this process)")
     args = p.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        p.error(f"--workers must be >= 1; got {args.workers}")
     t0 = time.time()
     fit_warnings: List[str] = []
     torch.set_num_threads(1)  # many small ops: one thread is faster on a shared 2-core machine
@@ -311,7 +334,7 @@ def main(argv=None) -> dict:
     by_protocol, texts, models = {}, [], None
     for protocol in protocols:
         res = evaluate(demos, cfg, args.seed, protocol=protocol, loo=quick_loo if quick else None,
-                       label="synthetic" if args.demos is None else "npz")
+                       label="synthetic" if args.demos is None else "npz", workers=args.workers)
         fitted = res.pop("models")
         fit_warnings.extend(res.pop("notes"))
         models = fitted if protocol == "all_demos" else models
@@ -344,7 +367,7 @@ def main(argv=None) -> dict:
                                restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
                                folds=folds, emission_weight=EMISSION_WEIGHT)
             rec_res = evaluate(rec, rec_cfg, args.seed, protocol="all_demos", loo=[0, 4] if quick else None,
-                               label="pbdlib")
+                               label="pbdlib", workers=args.workers)
             rec_models = rec_res.pop("models")
             fit_warnings.extend(rec_res.pop("notes"))
             rec_text = table(rec_res, paper=False)
@@ -356,6 +379,8 @@ def main(argv=None) -> dict:
                                  title="pbdlib HMR/test_wait")
     metrics["fit_warnings"] = sorted(set(fit_warnings))
     metrics["seconds"] = time.time() - t0
+    if not quick and args.demos is None:  # the main job (`make run`): its own wall time, for benchmarks/main_job.py
+        metrics["main_job_s"] = metrics["seconds"]
     write_outputs(args.out, metrics, "\n\n".join(f"## {t}\n\n{s}" for t, s in sections),
                   "Dressing: RMSE between demonstrations and reproductions (Table 1)")
     print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")

@@ -1,6 +1,7 @@
 """experiments._harness: eq. 20 (relative RMSE) and the obstacle clearance, on cases worked by hand."""
 
 import math
+import os
 
 import pytest
 import torch
@@ -207,3 +208,154 @@ def test_timing_oracle_checks_its_path():
         reproduce_oracle(model, phase, demos, 0, cfg=cfg, path=torch.zeros(5))
     with pytest.raises(ValueError, match="reproduce_oracle needs horizon and control_weight, or cfg"):
         reproduce_oracle(model, phase, demos, 0, path=torch.tensor([0, 1]))
+
+
+# ---------------------------------------------------------------- fit_skills: the fits of an experiment in a pool
+
+
+def _same_fit(a, b):
+    """Bit-for-bit the same Fitted: every buffer of the model, the phase model, notes and restart chosen."""
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    assert a.model.config() == b.model.config()
+    for x, y in zip(a.phase, b.phase):
+        assert (x is None and y is None) or torch.equal(x, y)
+    assert a.notes == b.notes
+    assert a.fit_result.best == b.fit_result.best
+    assert torch.equal(a.fit_result.log_likelihood, b.fit_result.log_likelihood)
+
+
+def test_fit_skills_in_two_workers_equals_the_serial_loop_bit_for_bit():
+    """Each fit draws from its own seeded generator, so a pool (which finishes in any order and
+    returns the models pickled) gives the serial loop's fits, in the order asked; the models that
+    come back work (same Viterbi path and log-likelihood as the serial ones); notes come back."""
+    from experiments._harness import Settings, fit_skill, fit_skills
+
+    torch.set_num_threads(1)
+    demos = _four_demos()
+    cfg = Settings(n_states=2, max_duration=40, reg_motor=1e-3, reg_sensory=1e-3, restarts=2, control_weight=1e-4,
+                   horizon=10)
+    warn = Settings(n_states=2, max_duration=3, reg_motor=1e-3, reg_sensory=1e-3, restarts=1, control_weight=1e-4,
+                    horizon=10)  # Dmax far below the demos' length: EM's notes
+    trains = [[0, 1, 2, 3], [1, 2, 3], [0, 2], [0, 1, 2, 3]]
+    cfgs, sensory = [cfg, cfg, cfg, warn], [True, False, True, True]
+    serial = [fit_skill(demos, t, c, seed=5, sensory=s) for t, c, s in zip(trains, cfgs, sensory)]
+    calls = []
+    pooled = fit_skills(demos, trains, cfgs, seed=5, sensory=sensory, workers=2, progress=lambda: calls.append(1))
+    in_process = fit_skills(demos, trains, cfgs, seed=5, sensory=sensory, workers=1)
+    assert len(calls) == len(trains) and len(pooled) == len(trains)
+    assert pooled[3].notes, "EM's notes must come back from the worker"
+    for a, b, c in zip(serial, pooled, in_process):
+        _same_fit(a, b)
+        _same_fit(a, c)
+    y = pooled[0].model.demo_observations(demos)[0]
+    assert torch.equal(pooled[0].model.viterbi(y).path, serial[0].model.viterbi(y).path)
+    assert torch.equal(pooled[0].model.log_prob(y), serial[0].model.log_prob(y))
+    assert pooled[1].model.sensory_dim == 0 and pooled[0].model.sensory_dim == 1
+
+
+def test_fit_skills_raises_a_workers_error_in_the_caller_with_its_message():
+    from experiments._harness import Settings, fit_skills
+
+    good = Settings(n_states=2, max_duration=40, restarts=1, control_weight=1e-4, horizon=10)
+    bad = Settings(n_states=0, max_duration=40, restarts=1, control_weight=1e-4, horizon=10)
+    with pytest.raises(ValueError, match="n_states must be >= 1; got 0") as info:
+        fit_skills(_four_demos(), [[0, 1], [2, 3]], [good, bad], seed=0, workers=2)
+    assert any("fit 1 of 2" in note for note in getattr(info.value, "__notes__", []))
+    # the next call starts a fresh pool and works
+    assert len(fit_skills(_four_demos(), [[0, 1], [2, 3]], good, seed=0, workers=2)) == 2
+
+
+def test_fit_skills_checks_its_arguments():
+    from experiments._harness import Settings, fit_skills
+
+    cfg = Settings(n_states=2, max_duration=40, restarts=1, control_weight=1e-4, horizon=10)
+    with pytest.raises(ValueError, match="workers must be an int >= 1 .*; got 0"):
+        fit_skills(_four_demos(), [[0, 1]], cfg, seed=0, workers=0)
+    with pytest.raises(ValueError, match=r"one per training set \(2\); got 1 settings and 2 sensory flags"):
+        fit_skills(_four_demos(), [[0, 1], [2]], [cfg], seed=0)
+
+
+def _children(pid):
+    """Process ids whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+def _cmdline(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline") as f:
+            return f.read()
+    except OSError:
+        return ""
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+CHILD = """
+import torch
+from experiments._harness import Settings, fit_skills
+from torchhsmm.data import Demos
+N, T = 4, 600
+t = torch.linspace(0, 1, T, dtype=torch.float64)
+x = torch.stack([torch.stack([t, 0.1 * n + 0.2 * t ** 2], -1) for n in range(N)])
+s = torch.stack([torch.full((T, 1), 0.3 + 0.05 * n, dtype=torch.float64) for n in range(N)])
+demos = Demos(x, s, torch.full((N,), T), torch.eye(2, dtype=torch.float64).expand(N, 1, 2, 2).clone(),
+              torch.zeros(N, 1, 2, dtype=torch.float64), None, 0.01)
+cfg = Settings(n_states=6, max_duration=200, restarts=40, control_weight=1e-4, horizon=10)
+fit_skills(demos, [[0, 1, 2, 3]] * 20, cfg, seed=0, workers=2)
+"""
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads the process table from /proc")
+def test_ctrl_c_ends_the_workers_of_fit_skills():
+    """SIGINT to the experiment while its fits run in the pool: it stops at once, and no worker is left behind."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    repo = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([repo] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
+    child = subprocess.Popen([sys.executable, "-c", CHILD], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        workers, deadline = [], time.monotonic() + 120
+        while time.monotonic() < deadline and child.poll() is None:
+            # the pool's workers (a resource tracker may be there too, and ends with its parent)
+            workers = [p for p in _children(child.pid) if "spawn_main" in _cmdline(p)]
+            if len(workers) == 2:
+                break
+            time.sleep(0.2)
+        assert len(workers) == 2, f"the pool did not start; stderr: {child.stderr.read() if child.poll() is not None else ''}"
+        time.sleep(1.0)  # let the workers start fitting
+        child.send_signal(signal.SIGINT)
+        interrupted = time.monotonic()
+        _, err = child.communicate(timeout=120)
+        # at once: a worker left to finish its fit (tens of seconds here) would keep the experiment waiting
+        assert time.monotonic() - interrupted < 10, "the interrupted experiment waited for its workers' fits"
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode != 0 and "KeyboardInterrupt" in err
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(p) for p in workers):
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in workers), "a worker outlived the interrupted experiment"
