@@ -19,7 +19,12 @@ index. An experiment whose module is not there is
 reported as missing; one that fails is reported with its exit code and the tail of its log
 (``<out>/<name>/log.txt``); neither stops the others.
 
-Run: ``python -m experiments.paper [--quick] [--only a,b] [--seed N] [--out DIR]`` (``make paper``).
+Run time: ``index.json`` holds ``paper_s`` (the whole run) and each experiment's seconds; a full
+run of every experiment (``make paper``) also writes them, with the machine and its load average,
+to ``benchmarks/results/paper.json`` (or ``--timing-out FILE`` for any run).
+
+Run: ``python -m experiments.paper [--quick] [--only a,b] [--seed N] [--out DIR] [--timing-out FILE]``
+(``make paper``).
 """
 
 from __future__ import annotations
@@ -292,7 +297,7 @@ def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: f
     root.mkdir(parents=True, exist_ok=True)
     (root / "index.md").write_text(text)
     (root / "index.json").write_text(json.dumps(
-        {"quick": quick, "seconds": seconds, "machine": machine,
+        {"quick": quick, "seconds": seconds, "paper_s": seconds, "machine": machine,
          "claims": {"total": len(claims), "true": sum(c.holds for c in claims),
                     "false": [{"experiment": c.experiment, "claim": c.key, "name": c.name, "why": c.reason}
                               for c in claims if not c.holds]},
@@ -300,6 +305,23 @@ def write_index(outcomes: Sequence[Outcome], root: Path, quick: bool, seconds: f
                                   "claims": (metrics.get(o.name) or {}).get("claims")} for o in outcomes}},
         indent=2))
     return text
+
+
+#: where a full ``make paper`` records its run time (:func:`write_timing`)
+TIMING_OUT = REPO / "benchmarks" / "results" / "paper.json"
+
+
+def write_timing(path: Path, outcomes: Sequence[Outcome], seconds: float, quick: bool, load_before: float) -> dict:
+    """``paper_s`` (the whole run, seconds) and each experiment's seconds and status, with the
+    machine and its load average before and after (the machine may be shared), as JSON in ``path``."""
+    out = {"paper_s": seconds, "quick": quick,
+           "experiments_s": {o.name: o.seconds for o in outcomes},
+           "status": {o.name: o.status for o in outcomes},
+           "load_before": load_before, "load_after": os.getloadavg()[0], "machine": _machine()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    return out
 
 
 def main(argv=None) -> List[Outcome]:
@@ -310,6 +332,9 @@ def main(argv=None) -> List[Outcome]:
     p.add_argument("--out", type=Path, default=Path("results"), help="results root (default results/)")
     p.add_argument("--index-only", action="store_true",
                    help="run nothing: rebuild index.md from the results already in --out (run times from metrics.json)")
+    p.add_argument("--timing-out", type=Path, default=None,
+                   help=f"write paper_s and the experiments' seconds here (default: {TIMING_OUT.relative_to(REPO)} "
+                        "for a full run of every experiment, nothing otherwise)")
     args = p.parse_args(argv)
     names = [n for n, _ in EXPERIMENTS]
     if args.only:
@@ -317,7 +342,7 @@ def main(argv=None) -> List[Outcome]:
         unknown = [n for n in names if n not in dict(EXPERIMENTS)]
         if unknown:
             raise SystemExit(f"--only: unknown experiment(s) {unknown}; expected some of {[n for n, _ in EXPERIMENTS]}")
-    start = time.perf_counter()
+    start, load_before = time.perf_counter(), os.getloadavg()[0]
     if args.index_only:
         outcomes = [existing(name, args.out / name) for name in names]
         text = write_index(outcomes, args.out, args.quick, sum(o.seconds or 0.0 for o in outcomes))
@@ -330,9 +355,14 @@ def main(argv=None) -> List[Outcome]:
         outcome = run_one(name, args.out / name, args.quick, args.seed)
         outcomes.append(outcome)
         tqdm.write(f"{name}: {outcome.status}" + ("" if outcome.seconds is None else f" ({outcome.seconds:.0f} s)"))
-    text = write_index(outcomes, args.out, args.quick, time.perf_counter() - start)
+    seconds = time.perf_counter() - start
+    text = write_index(outcomes, args.out, args.quick, seconds)
     print(text)
     print(f"\nwrote {args.out / 'index.md'}")
+    timing = args.timing_out or (TIMING_OUT if not args.quick and not args.only else None)
+    if timing is not None:
+        write_timing(timing, outcomes, seconds, args.quick, load_before)
+        print(f"wrote {timing} (paper_s = {seconds:.0f} s)")
     return outcomes
 
 

@@ -26,3 +26,41 @@ def test_policy_benchmark_runs_and_writes_every_part(tmp_path):
                           "rest"}
     # every clocked part was reached on every tick (a part that is never called would have no median)
     assert all(isinstance(v, float) for v in parts.values())
+
+
+FAKE_DRESSING = """
+import argparse, json, pathlib, sys
+p = argparse.ArgumentParser(); p.add_argument("--out", type=pathlib.Path); args = p.parse_args()
+args.out.mkdir(parents=True, exist_ok=True)
+(args.out / "metrics.json").write_text(json.dumps({{"seconds": {seconds}, {extra}}}))
+"""
+
+
+def _fake_checkout(root: Path, seconds: float, main_job_s=None) -> Path:
+    """A checkout whose experiments.dressing only writes its metrics.json (the clock's keys)."""
+    (root / "experiments").mkdir(parents=True)
+    (root / "experiments" / "__init__.py").write_text("")
+    extra = f'"main_job_s": {main_job_s}' if main_job_s is not None else '"x": 0'
+    (root / "experiments" / "dressing.py").write_text(FAKE_DRESSING.format(seconds=seconds, extra=extra))
+    return root
+
+
+def test_main_job_benchmark_times_ours_and_the_peer_from_their_metrics(tmp_path, monkeypatch, capsys):
+    """The main job's own time is its metrics.json main_job_s, the peer's (code without that key) its
+    seconds; the peer is today's tree exported by git archive; the ratio and target are printed."""
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    import main_job
+
+    peer = main_job.export("HEAD", tmp_path / "exported")
+    shown = subprocess.run(["git", "show", "HEAD:benchmarks/main_job.py"], cwd=REPO, capture_output=True, text=True)
+    assert (peer / "benchmarks" / "main_job.py").read_text() == shown.stdout
+    ours = _fake_checkout(tmp_path / "ours", seconds=9.0, main_job_s=3.0)
+    today = _fake_checkout(tmp_path / "today", seconds=12.0)
+    monkeypatch.setattr(main_job, "REPO", ours)
+    monkeypatch.setattr(main_job, "export", lambda commit, into: today)
+    out = main_job.main(["--backends", "torch", "--peer", "abc1234", "--out", str(tmp_path / "main_job.json")])
+    assert out["main_job_s"] == 3.0 and out["main_job_peer_s"] == 12.0 and out["main_job_over_peer"] == 0.25
+    assert out["peer"]["commit"] == "abc1234" and out["runs"]["torch"]["wall_s"] > 0
+    assert json.loads((tmp_path / "main_job.json").read_text()) == out
+    printed = capsys.readouterr().out
+    assert "| main job / peer | 0.25x | target ≤ 0.3x: met |" in printed

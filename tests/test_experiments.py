@@ -2,6 +2,7 @@
 
 import importlib
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -202,7 +203,7 @@ def test_paper_driver_runs_reports_missing_and_writes_the_index(tmp_path, monkey
     from experiments import paper
 
     monkeypatch.setattr(paper, "EXPERIMENTS", [("hsmm_recovery", "recovery"), ("not_an_experiment", "absent")])
-    outcomes = paper.main(["--quick", "--out", str(tmp_path)])
+    outcomes = paper.main(["--quick", "--out", str(tmp_path), "--timing-out", str(tmp_path / "bench" / "paper.json")])
     status = {o.name: o.status for o in outcomes}
     assert status == {"hsmm_recovery": "ok", "not_an_experiment": "missing"}
     assert outcomes[0].seconds > 0
@@ -213,6 +214,11 @@ def test_paper_driver_runs_reports_missing_and_writes_the_index(tmp_path, monkey
     assert "torch" in index and "Total run time" in index
     saved = json.loads((tmp_path / "index.json").read_text())
     assert saved["experiments"]["hsmm_recovery"]["status"] == "ok"
+    # the run time of the whole run (paper_s) and of each experiment, in the index and the benchmark file
+    timing = json.loads((tmp_path / "bench" / "paper.json").read_text())
+    assert timing["paper_s"] == saved["paper_s"] >= outcomes[0].seconds > 0
+    assert timing["experiments_s"] == {"hsmm_recovery": outcomes[0].seconds, "not_an_experiment": None}
+    assert timing["quick"] is True and timing["machine"]["cpus"] == os.cpu_count()
 
 
 def test_paper_index_puts_the_paper_beside_ours_and_checks_claims(tmp_path):
