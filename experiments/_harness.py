@@ -32,10 +32,9 @@ from torchhsmm.skill import default_max_duration as duration_bound  # Dmax from 
 
 from ._common import fit_collecting_notes
 
-__all__ = ["Fitted", "Settings", "clearance_cm", "demo_spread_cm", "default_workers", "duration_bound", "fit_skill", "fit_skills",
-           "leave_one_out",
-           "path_error_cm", "relative_rmse", "reproduce", "reproduce_oracle", "rmse_cm", "stats", "timing_path",
-           "waiting_displacement_cm"]
+__all__ = ["Fitted", "Settings", "add_workers_option", "clearance_cm", "default_workers", "demo_spread_cm",
+           "duration_bound", "fit_skill", "fit_skills", "leave_one_out", "path_error_cm", "relative_rmse", "reproduce",
+           "reproduce_oracle", "rmse_cm", "stats", "timing_path", "waiting_displacement_cm", "workers_of"]
 
 
 @dataclass
@@ -124,6 +123,28 @@ def default_workers() -> int:
     except AttributeError:  # not on Linux
         cpus = os.cpu_count() or 1
     return max(1, min(2, cpus))
+
+
+def add_workers_option(p) -> None:
+    """``--workers N`` of an experiment's command line; :func:`workers_of` reads it."""
+    def workers(text: str) -> int:
+        value = int(text)
+        if value < 1:
+            raise ValueError(text)
+        return value
+
+    workers.__name__ = "an int >= 1"  # argparse's error: "invalid an int >= 1 value: '0'"
+    p.add_argument("--workers", type=workers, default=None,
+                   help=f"processes for the fits (default {default_workers()} here: the CPUs, at most 2; with --quick "
+                        "1 = in this process); the numbers do not depend on it")
+
+
+def workers_of(args) -> int:
+    """The ``--workers`` of ``args``, by default :func:`default_workers`, or 1 for ``--quick``: a smoke
+    run's few small fits take less time than the workers take to start (about 3 s each)."""
+    if args.workers is not None:
+        return args.workers
+    return 1 if getattr(args, "quick", False) else default_workers()
 
 
 # ---- fit_skills' pool: spawned once per process and number of workers, kept for the next call

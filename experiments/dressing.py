@@ -30,8 +30,8 @@ model), so that the table separates timing from spatial error.
 
 Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz] [--workers N]``
 (``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`; ``--workers``: processes for the fits,
-default :func:`experiments._harness.default_workers`, 1 = in this process; the numbers do not
-depend on it). metrics.json holds the run's wall time as ``seconds``, and for the main job
+default :func:`experiments._harness.workers_of`: the CPUs, at most 2, and 1 (in this process)
+for ``--quick``; the numbers do not depend on it). metrics.json holds the run's wall time as ``seconds``, and for the main job
 (``make run``: full settings, the built-in data) also as ``main_job_s``, which
 ``benchmarks/main_job.py`` reads.
 """
@@ -52,8 +52,8 @@ from torchhsmm.plot import ellipse, state_colors, state_key
 from torchhsmm.structure import analyse, format_route
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import (Settings, default_workers, duration_bound, fit_skills, leave_one_out, path_error_cm,
-                       reproduce, reproduce_oracle, rmse_cm, stats, waiting_displacement_cm)
+from ._harness import (Settings, add_workers_option, duration_bound, fit_skills, leave_one_out, path_error_cm,
+                       reproduce, reproduce_oracle, rmse_cm, stats, waiting_displacement_cm, workers_of)
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
@@ -304,11 +304,9 @@ def main(argv=None) -> dict:
     p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.data.npz)")
     p.add_argument("--select", choices=("likelihood", "heldout"), default=DEFAULT_SELECT,
                    help=f"how EM's restarts are chosen (HSMM.fit select=; default {DEFAULT_SELECT})")
-    p.add_argument("--workers", type=int, default=None,
-                   help=f"processes for the fits (default {default_workers()} here: the CPUs, at most 2; 1 = in this process)")
+    add_workers_option(p)
     args = p.parse_args(argv)
-    if args.workers is not None and args.workers < 1:
-        p.error(f"--workers must be >= 1; got {args.workers}")
+    workers = workers_of(args)
     t0 = time.time()
     fit_warnings: List[str] = []
     torch.set_num_threads(1)  # many small ops: one thread is faster on a shared 2-core machine
@@ -334,7 +332,7 @@ def main(argv=None) -> dict:
     by_protocol, texts, models = {}, [], None
     for protocol in protocols:
         res = evaluate(demos, cfg, args.seed, protocol=protocol, loo=quick_loo if quick else None,
-                       label="synthetic" if args.demos is None else "npz", workers=args.workers)
+                       label="synthetic" if args.demos is None else "npz", workers=workers)
         fitted = res.pop("models")
         fit_warnings.extend(res.pop("notes"))
         models = fitted if protocol == "all_demos" else models
@@ -367,7 +365,7 @@ def main(argv=None) -> dict:
                                restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
                                folds=folds, emission_weight=EMISSION_WEIGHT)
             rec_res = evaluate(rec, rec_cfg, args.seed, protocol="all_demos", loo=[0, 4] if quick else None,
-                               label="pbdlib", workers=args.workers)
+                               label="pbdlib", workers=workers)
             rec_models = rec_res.pop("models")
             fit_warnings.extend(rec_res.pop("notes"))
             rec_text = table(rec_res, paper=False)

@@ -57,7 +57,8 @@ from torchhsmm.online import Filter
 from torchhsmm.plot import ellipse
 
 from ._common import ClaimCheck, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import Settings, fit_skill, path_error_cm, reproduce, reproduce_oracle, rmse_cm
+from ._harness import (Settings, add_workers_option, fit_skill, fit_skills, path_error_cm, reproduce, reproduce_oracle,
+                       rmse_cm, workers_of)
 from .tasks.options import (ObstacleTask, SShapeTask, clearance, count_lobes, detour_option, load_hmr_series,
                             obstacle_demos, s_shape_demos, side_option)
 
@@ -135,7 +136,11 @@ def fit(setup: TaskSetup, train: List[int], seed: int):
 
     Returns (model, phase, the training demos' observations, EM's warnings named by the data set).
     """
-    fitted = fit_skill(setup.demos, train, setup.cfg, seed=seed)
+    return _unpack(setup, fit_skill(setup.demos, train, setup.cfg, seed=seed), train)
+
+
+def _unpack(setup: TaskSetup, fitted, train: List[int]):
+    """:func:`fit`'s tuple from a :class:`~experiments._harness.Fitted` on demos ``train``."""
     observations = fitted.model.demo_observations(setup.demos)
     ys = [observations[n] for n in train]
     return fitted.model, fitted.phase, ys, [f"{setup.name}: {m}" for m in fitted.notes]
@@ -193,13 +198,17 @@ def reproduce_one(setup: TaskSetup, model, phase, n: int, usage: Dict[str, List[
     return row
 
 
-def evaluate(setup: TaskSetup, seed: int, loo: Optional[List[int]] = None) -> dict:
-    """Training-set and leave-one-out reproductions of every demo (``loo``: which demos to leave out)."""
+def evaluate(setup: TaskSetup, seed: int, loo: Optional[List[int]] = None, workers: Optional[int] = None) -> dict:
+    """Training-set and leave-one-out reproductions of every demo (``loo``: which demos to leave out).
+
+    Every fit is computed first, in :func:`~experiments._harness.fit_skills`'s pool of ``workers``."""
     N = setup.demos.n_demos
     loo = list(range(N)) if loo is None else loo
     everyone = list(range(N))
+    trains = [everyone] + [[m for m in everyone if m != n] for n in loo]
+    all_fits = fit_skills(setup.demos, trains, setup.cfg, seed=seed, workers=workers)
     bar = tqdm(total=1 + N + 2 * len(loo), desc=f"{setup.name}: fits and reproductions", leave=False)
-    model, phase, ys, notes = fit(setup, everyone, seed)
+    model, phase, ys, notes = _unpack(setup, all_fits[0], everyone)
     usage = state_usage(model, ys, setup.situation)
     bar.update(1)
     train = []
@@ -207,9 +216,9 @@ def evaluate(setup: TaskSetup, seed: int, loo: Optional[List[int]] = None) -> di
         train.append(reproduce_one(setup, model, phase, n, usage))
         bar.update(1)
     test = []
-    for n in loo:
+    for n, fold in zip(loo, all_fits[1:]):
         held = [m for m in everyone if m != n]
-        m_loo, ph_loo, ys_loo, fold_notes = fit(setup, held, seed)
+        m_loo, ph_loo, ys_loo, fold_notes = _unpack(setup, fold, held)
         notes.extend(fold_notes)
         bar.update(1)
         test.append(reproduce_one(setup, m_loo, ph_loo, n, state_usage(m_loo, ys_loo, [setup.situation[m] for m in held])))
@@ -335,10 +344,10 @@ def _public(rows: List[dict]) -> List[dict]:
     return [{k: v for k, v in r.items() if k not in ("filtered", "plan", "x")} for r in rows]
 
 
-def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = None):
+def run_task(setup: TaskSetup, seed: int, out: Path, loo: Optional[List[int]] = None, workers: Optional[int] = None):
     """Evaluate one data set, print its tables, draw its figure; returns (metrics, markdown, EM's warnings)."""
     t0 = time.time()
-    res = evaluate(setup, seed, loo)
+    res = evaluate(setup, seed, loo, workers)
     res["train_summary"] = summarise(res["train"], setup)
     res["test_summary"] = summarise(res["test"], setup)
     usage = res["usage"]
@@ -379,7 +388,10 @@ CRITERIA = (f"Criteria: a state is *used* in a situation when it covers ≥ {USE
 
 
 def main(argv=None) -> dict:
-    args = parser(__doc__.splitlines()[0], NAME).parse_args(argv)
+    p = parser(__doc__.splitlines()[0], NAME)
+    add_workers_option(p)
+    args = p.parse_args(argv)
+    workers = workers_of(args)
     t0 = time.time()
     fit_warnings: List[str] = []
     torch.set_num_threads(1)
@@ -391,7 +403,7 @@ def main(argv=None) -> dict:
     for make in (s_shape_setup, obstacle_setup):
         setup = make(quick, args.seed)
         loo = _quick_loo(setup) if quick else None
-        m, text, notes = run_task(setup, args.seed, args.out, loo)
+        m, text, notes = run_task(setup, args.seed, args.out, loo, workers)
         fit_warnings.extend(notes)
         metrics[setup.name] = m
         claims_all[setup.name] = m["claims"]
@@ -404,7 +416,8 @@ def main(argv=None) -> dict:
     else:
         for name in (["test_HMR"] if quick else ["test_HMR", "test_options"]):
             setup = pbdlib_setup(name, quick)
-            m, text, notes = run_task(setup, args.seed, args.out, [0] if quick else None)  # quick: one left out
+            # quick: one left out
+            m, text, notes = run_task(setup, args.seed, args.out, [0] if quick else None, workers)
             fit_warnings.extend(notes)
             metrics[setup.name] = m
             claims_all[setup.name] = m["claims"]

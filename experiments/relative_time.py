@@ -47,7 +47,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -56,7 +56,8 @@ from tqdm.auto import tqdm
 from torchhsmm.data import Demos, stack_demos
 
 from ._common import ClaimCheck, markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import Settings, duration_bound, fit_skill, leave_one_out, reproduce, reproduce_oracle, rmse_cm, stats
+from ._harness import (Settings, add_workers_option, duration_bound, fit_skill, fit_skills, leave_one_out, reproduce,
+                       reproduce_oracle, rmse_cm, stats, workers_of)
 from .dressing import synthetic_task
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
@@ -84,6 +85,21 @@ def fit_models(demos: Demos, train: List[int], cfg: Settings, seed: int) -> Tupl
         notes.extend(fit.notes)
         fitted[velocity] = (fit.model, fit.phase if velocity else None)
     return fitted, notes
+
+
+def fit_all_models(demos: Demos, trains: List[List[int]], cfg: Settings, seed: int, workers: Optional[int] = None
+                   ) -> List[Tuple[dict, List[str]]]:
+    """:func:`fit_models` of every training set of ``trains``, all fits in one pool
+    (:func:`~experiments._harness.fit_skills`; ``workers`` as there): the same fits, in that order."""
+    cfgs = [replace(cfg, velocity=velocity) for _ in trains for velocity in (False, True)]
+    fits = fit_skills(demos, [t for t in trains for _ in (False, True)], cfgs, seed=seed, sensory=False,
+                      workers=workers)
+    out = []
+    for i in range(len(trains)):
+        position, velocity = fits[2 * i], fits[2 * i + 1]
+        out.append(({False: (position.model, None), True: (velocity.model, velocity.phase)},
+                    position.notes + velocity.notes))
+    return out
 
 
 def variant_policy(fitted: dict, variant: str):
@@ -153,17 +169,23 @@ def summarise(per_demo: List[dict], weights: Sequence[float]) -> Dict[float, Dic
             for R in weights}
 
 
-def evaluate(demos: Demos, cfg: Settings, seed: int, label: str) -> dict:
-    """Training-set and leave-one-out measures of (a), (b), (c) at every R of the sweep."""
+def evaluate(demos: Demos, cfg: Settings, seed: int, label: str, workers: Optional[int] = None) -> dict:
+    """Training-set and leave-one-out measures of (a), (b), (c) at every R of the sweep.
+
+    Every fit (the whole set and each fold) is computed first, in one pool of ``workers``
+    processes (:func:`fit_all_models`), then the reproductions."""
     everyone = list(range(demos.n_demos))
     loo = everyone if cfg.loo is None else cfg.loo
     shown = everyone if cfg.reproduce_train is None else cfg.reproduce_train
+    trains = [everyone] + [[m for m in everyone if m != n] for n in loo]
+    all_fits = fit_all_models(demos, trains, cfg, seed, workers)
+    fold_fits = {tuple(t): f for t, f in zip(trains[1:], all_fits[1:])}
     bar = tqdm(total=len(shown) + len(loo), desc=f"{label}: reproductions (train, then leave-one-out)",
                leave=False)
-    fitted, notes = fit_models(demos, everyone, cfg, seed)
+    fitted, notes = all_fits[0]
 
     def fit_fold(idx):
-        fold, fold_notes = fit_models(demos, idx, cfg, seed)
+        fold, fold_notes = fold_fits[tuple(idx)]
         notes.extend(fold_notes)
         return fold
 
@@ -387,8 +409,8 @@ def _strip(res: dict) -> dict:
     return {split: {f"{R:g}": res[split][R] for R in res[split]} for split in ("train", "test")}
 
 
-def run_dataset(demos: Demos, cfg: Settings, seed: int, label: str):
-    res = evaluate(demos, cfg, seed, label)
+def run_dataset(demos: Demos, cfg: Settings, seed: int, label: str, workers: Optional[int] = None):
+    res = evaluate(demos, cfg, seed, label, workers)
     out: dict = {}
     for group, split in (("claims", "train"), ("claims_leave_one_out", "test")):
         values, checked = claims(res, cfg, split)
@@ -415,7 +437,9 @@ def run_dataset(demos: Demos, cfg: Settings, seed: int, label: str):
 def main(argv=None) -> dict:
     p = parser(__doc__.splitlines()[0], NAME)
     p.add_argument("--control-weight", type=float, default=1e-3, help="R of eq. 15 for the main comparison")
+    add_workers_option(p)
     args = p.parse_args(argv)
+    workers = workers_of(args)
     t0 = time.time()
     fit_warnings: List[str] = []
     torch.set_num_threads(1)
@@ -436,7 +460,7 @@ def main(argv=None) -> dict:
                    horizon=50 if quick else 100, control_weight=args.control_weight, r_sweep=sweep,
                    reproduce_train=[0, 1] if quick else None, loo=[0] if quick else None)
     print(f"synthetic 3-D dressing: {demos.n_demos} demonstrations, dt = {demos.dt} s, K = {cfg.n_states}")
-    out, text, res = run_dataset(demos, cfg, args.seed, "synthetic")
+    out, text, res = run_dataset(demos, cfg, args.seed, "synthetic", workers)
     fit_warnings.extend(res["notes"])
     floor = reference_floor(demos, task, demos.dt)
     out["noise_free_reference"] = floor
@@ -463,7 +487,7 @@ def main(argv=None) -> dict:
         rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), restarts=8, horizon=40,
                            control_weight=args.control_weight, r_sweep=sweep)
         print(f"\nrecorded S-shapes (pbdlib TPGMM/hmmr_plot): {rec.n_demos} demonstrations, dt = {rec.dt} s")
-        rec_out, rec_text, rec_res = run_dataset(rec, rec_cfg, args.seed, "pbdlib")
+        rec_out, rec_text, rec_res = run_dataset(rec, rec_cfg, args.seed, "pbdlib", workers)
         fit_warnings.extend(rec_res["notes"])
         metrics["pbdlib_hmmr_plot"] = rec_out
         sections.append(("Recorded S-shapes, pbdlib TPGMM/hmmr_plot (Fig. 2)", rec_text))

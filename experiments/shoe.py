@@ -43,14 +43,15 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import torch
 from tqdm.auto import tqdm
 
 from ._common import ClaimCheck, markdown_table, parser, write_outputs
 from ._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm, stats, waiting_displacement_cm
-from ._harness import Settings, duration_bound, fit_skill, reproduce, reproduce_oracle
+from ._harness import (Settings, add_workers_option, duration_bound, fit_skills, reproduce, reproduce_oracle,
+                       workers_of)
 from .tasks.shoe import VARIANT_B_OBSTACLES, ShoeData, ShoeTask, variant_a, variant_b
 
 NAME = "shoe"
@@ -90,8 +91,10 @@ def _settings(demos, K, init, quick):
                     restarts=2 if quick else 10, control_weight=CONTROL_WEIGHT, horizon=HORIZON, init=init)
 
 
-def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
-    """Table 2: relative RMSE on the training set and leaving one situation out (quick: only the last one)."""
+def evaluate_b(data: ShoeData, seed: int, quick: bool, bar, workers: Optional[int] = None) -> dict:
+    """Table 2: relative RMSE on the training set and leaving one situation out (quick: only the last one).
+
+    Every fit is computed first, in :func:`~experiments._harness.fit_skills`'s pool of ``workers``."""
     demos = data.demos
     situations = sorted(set(data.situation.tolist()))
     members = {i: [n for n in range(demos.n_demos) if int(data.situation[n]) == i] for i in situations}
@@ -102,10 +105,19 @@ def evaluate_b(data: ShoeData, seed: int, quick: bool, bar) -> dict:
     fits, oracles = {}, {}  # the extra rows reuse the fits (and timing oracles) of the same model
     notes: List[str] = []  # EM's warnings over every fit
 
+    # every fit first, in a pool: (sensory, init, training set) -> Fitted, looked up by fit() below
+    jobs: dict = {}
+    for spec in MODELS_B.values():
+        for train in [list(range(demos.n_demos))] + [[n for n in range(demos.n_demos) if n not in members[i]]
+                                                     for i in tested]:
+            jobs.setdefault((spec[0], spec[1], tuple(train)), _settings(demos, 8, spec[1], quick))
+    computed = dict(zip(jobs, fit_skills(demos, [k[2] for k in jobs], list(jobs.values()), seed=seed,
+                                         sensory=[k[0] for k in jobs], workers=workers)))
+
     def fit(spec, cfg, train):
         key = (spec[0], spec[1], tuple(train))
         if key not in fits:
-            fits[key] = fit_skill(demos, train, cfg, seed=seed, sensory=spec[0])
+            fits[key] = computed[key]
             notes.extend(fits[key].notes)
         return fits[key]
 
@@ -161,14 +173,17 @@ def _side(x: torch.Tensor, obstacle: torch.Tensor) -> int:
     return 1 if float(closest[1] - obstacle[1]) >= 0 else -1
 
 
-def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
+def evaluate_a(data: ShoeData, seed: int, quick: bool, bar, workers: Optional[int] = None) -> dict:
     demos = data.demos
     spec = (True, "kmeans", "sensory-constant", "sensory")
     cfg = _settings(demos, 7, "kmeans", quick)
     everyone = list(range(demos.n_demos))
-    full = fit_skill(demos, everyone, cfg, seed=seed)
-    notes = list(full.notes)  # EM's warnings over every fit
     loo = everyone[:1] + everyone[-1:] if quick else everyone
+    # every fit first (the whole set, then each demo left out), in a pool
+    all_fits = fit_skills(demos, [everyone] + [[m for m in everyone if m != n] for n in loo], cfg, seed=seed,
+                          workers=workers)
+    full = all_fits[0]
+    notes = list(full.notes)  # EM's warnings over every fit
     obstacle = data.obstacle[0]
     out = {"train": {}, "test": {}}
     for split in ("train", "test"):
@@ -176,7 +191,7 @@ def evaluate_a(data: ShoeData, seed: int, quick: bool, bar) -> dict:
             if split == "train":
                 fitted = full
             else:
-                fitted = fit_skill(demos, [m for m in everyone if m != n], cfg, seed=seed)
+                fitted = all_fits[1 + loo.index(n)]
                 notes.extend(fitted.notes)
             x = _reproduce_situation(fitted, demos, [n], spec, cfg)
             side = int(data.side[n])
@@ -233,7 +248,10 @@ def claims(m: dict) -> ClaimCheck:
 
 
 def main(argv=None) -> dict:
-    args = parser(__doc__.splitlines()[0], NAME).parse_args(argv)
+    p = parser(__doc__.splitlines()[0], NAME)
+    add_workers_option(p)
+    args = p.parse_args(argv)
+    workers = workers_of(args)
     t0 = time.time()
     torch.set_num_threads(1)
     quick = args.quick
@@ -245,8 +263,8 @@ def main(argv=None) -> dict:
     n_sit = len(set(data_b.situation.tolist()))
     n_a = data_a.demos.n_demos
     bar = tqdm(total=len(MODELS_B) * n_sit + n_a + (2 if quick else n_a), desc="shoe: fits and reproductions")
-    res_b = evaluate_b(data_b, args.seed, quick, bar)
-    res_a = evaluate_a(data_a, args.seed, quick, bar)
+    res_b = evaluate_b(data_b, args.seed, quick, bar, workers)
+    res_a = evaluate_a(data_a, args.seed, quick, bar, workers)
     bar.close()
 
     r = res_b["results"]
