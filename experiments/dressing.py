@@ -153,11 +153,13 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
     jobs = list(dict.fromkeys((("sm" if sensory else "mo"), sensory, tuple(train))
                               for sensory in dict.fromkeys(v[0] for v in variants.values())
                               for train in [pool] + [[m for m in pool if m != n] for n in loo]))
+    started = time.perf_counter()
     fit_bar = tqdm(total=len(jobs), desc=f"{label} {protocol}: fits", leave=False)
     fits = fit_skills(demos, [t for _, _, t in jobs], cfg, seed=seed, sensory=[s for _, s, _ in jobs], workers=workers,
                       progress=lambda: fit_bar.update(1))
     fit_bar.close()
     computed = {(key, train): f for (key, _, train), f in zip(jobs, fits)}
+    fits_done = time.perf_counter()
 
     bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: reproductions", leave=False)
     for name, (sensory, mode, observe) in variants.items():
@@ -208,6 +210,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
             "waiting_displacement_loo_per_demo": test_wait,
         }
     bar.close()
+    seconds = {"fits": fits_done - started, "reproductions": time.perf_counter() - fits_done, "n_fits": len(jobs)}
 
     def ys_of(m):
         observations = m.demo_observations(demos)
@@ -233,6 +236,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         "reg_motor_m": cfg.reg_motor, "reg_sensory_m": cfg.reg_sensory, "control_weight": cfg.control_weight,
         "dressing_demos": dressing, "waiting_demos": waiting, "leave_one_out_demos": loo, "dt": demos.dt,
         "models": fitted, "notes": notes,
+        "timing_s": seconds,  # wall time of the fits (all of them, in the pool) and of the reproductions after
     }
 
 
