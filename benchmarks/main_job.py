@@ -13,7 +13,7 @@ the machine before and after each run is recorded with it (the machine is shared
 
 Writes ``benchmarks/results/main_job.json``: ``main_job_s`` (the first backend), ``runs`` (one
 entry per backend), ``peer`` and ``main_job_over_peer``. Run:
-``python benchmarks/main_job.py [--backends cpp[,torch]] [--peer COMMIT | --peer none]``.
+``python benchmarks/main_job.py [--backends cpp[,torch]] [--peer COMMIT | --peer none] [--keep DIR]``.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 REPO = Path(__file__).resolve().parents[1]  # the checkout whose main job is measured
 sys.path.insert(0, str(REPO))
@@ -46,12 +47,14 @@ def _env(checkout: Path, backend: str) -> dict:
     return env
 
 
-def run_once(checkout: Path, backend: str, key: str = "main_job_s") -> dict:
-    """``python -m experiments.dressing`` of ``checkout``; its own time from metrics.json[key]."""
+def run_once(checkout: Path, backend: str, key: str = "main_job_s", keep: Optional[Path] = None) -> dict:
+    """``python -m experiments.dressing`` of ``checkout``; its own time from metrics.json[key].
+    ``keep``: write the run's outputs there (default: a temporary folder, removed)."""
     env = _env(checkout, backend)
     subprocess.run([sys.executable, "-c", "from torchhsmm import kernels; kernels.get_backend()"], cwd=checkout,
                    env=env, check=True)  # build the compiled kernels outside the timed run
-    with tempfile.TemporaryDirectory() as out:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = str(keep) if keep is not None else tmp
         load_before = os.getloadavg()[0]
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "experiments.dressing", "--out", out], cwd=checkout, env=env, check=True,
@@ -75,9 +78,12 @@ def main(argv=None):
     parser.add_argument("--backends", default="cpp", help="comma-separated, first one is main_job_s (and the peer's)")
     parser.add_argument("--peer", default=PEER, help=f"commit of today's main job (default {PEER}); 'none' skips it")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "main_job.json"))
+    parser.add_argument("--keep", type=Path, default=None,
+                        help="keep each run's outputs in KEEP/<backend> and KEEP/peer (e.g. to compare their metrics)")
     args = parser.parse_args(argv)
     backends = args.backends.split(",")
-    runs = {b: run_once(REPO, b) for b in backends}
+    keep = (lambda name: None) if args.keep is None else (lambda name: args.keep / name)
+    runs = {b: run_once(REPO, b, keep=keep(b)) for b in backends}
     out = {"main_job_s": runs[backends[0]]["seconds"], "main_job_backend": backends[0], "runs": runs}
     rows = [(f"`python -m experiments.dressing`, {b} kernels", f"{r['seconds']:.0f} s",
              f"process {r['wall_s']:.0f} s; load average {r['load_before']:.1f} → {r['load_after']:.1f}")
@@ -86,7 +92,7 @@ def main(argv=None):
         rows.append(("ratio torch / cpp", f"{runs['torch']['seconds'] / runs['cpp']['seconds']:.2f}", ""))
     if args.peer.lower() != "none":
         with tempfile.TemporaryDirectory() as tmp:
-            peer = run_once(export(args.peer, Path(tmp)), backends[0], key="seconds")
+            peer = run_once(export(args.peer, Path(tmp)), backends[0], key="seconds", keep=keep("peer"))
         ratio = out["main_job_s"] / peer["seconds"]
         out.update({"peer": {"commit": args.peer, **peer}, "main_job_peer_s": peer["seconds"],
                     "main_job_over_peer": ratio, "main_job_over_peer_target": TARGET})

@@ -58,7 +58,10 @@ def test_main_job_benchmark_times_ours_and_the_peer_from_their_metrics(tmp_path,
     today = _fake_checkout(tmp_path / "today", seconds=12.0)
     monkeypatch.setattr(main_job, "REPO", ours)
     monkeypatch.setattr(main_job, "export", lambda commit, into: today)
-    out = main_job.main(["--backends", "torch", "--peer", "abc1234", "--out", str(tmp_path / "main_job.json")])
+    out = main_job.main(["--backends", "torch", "--peer", "abc1234", "--out", str(tmp_path / "main_job.json"),
+                         "--keep", str(tmp_path / "kept")])
+    assert json.loads((tmp_path / "kept" / "peer" / "metrics.json").read_text()) == {"seconds": 12.0, "x": 0}
+    assert json.loads((tmp_path / "kept" / "torch" / "metrics.json").read_text())["main_job_s"] == 3.0
     assert out["main_job_s"] == 3.0 and out["main_job_peer_s"] == 12.0 and out["main_job_over_peer"] == 0.25
     assert out["peer"]["commit"] == "abc1234" and out["runs"]["torch"]["wall_s"] > 0
     assert json.loads((tmp_path / "main_job.json").read_text()) == out
