@@ -359,3 +359,21 @@ def test_ctrl_c_ends_the_workers_of_fit_skills():
     while time.monotonic() < deadline and any(_alive(p) for p in workers):
         time.sleep(0.1)
     assert not any(_alive(p) for p in workers), "a worker outlived the interrupted experiment"
+
+
+def test_workers_option_defaults_to_the_cpus_at_most_two_and_to_one_for_quick(capsys):
+    import argparse
+
+    from experiments._harness import add_workers_option, default_workers, workers_of
+
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert default_workers() == max(1, min(2, cpus))
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true")
+    add_workers_option(p)
+    assert workers_of(p.parse_args([])) == default_workers()
+    assert workers_of(p.parse_args(["--quick"])) == 1
+    assert workers_of(p.parse_args(["--quick", "--workers", "2"])) == 2
+    with pytest.raises(SystemExit):
+        p.parse_args(["--workers", "0"])
+    assert "invalid an int >= 1 value: '0'" in capsys.readouterr().err
