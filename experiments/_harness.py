@@ -32,9 +32,9 @@ from torchhsmm.skill import default_max_duration as duration_bound  # Dmax from 
 
 from ._common import fit_collecting_notes
 
-__all__ = ["Fitted", "Settings", "add_workers_option", "clearance_cm", "default_workers", "demo_spread_cm",
-           "duration_bound", "fit_skill", "fit_skills", "leave_one_out", "path_error_cm", "relative_rmse", "reproduce",
-           "reproduce_oracle", "rmse_cm", "stats", "timing_path", "waiting_displacement_cm", "workers_of"]
+__all__ = ["Fitted", "PendingFits", "Settings", "add_workers_option", "clearance_cm", "default_workers", "demo_spread_cm",
+           "duration_bound", "end_pools", "fit_skill", "fit_skills", "leave_one_out", "path_error_cm", "relative_rmse", "reproduce",
+           "reproduce_oracle", "rmse_cm", "stats", "submit_fits", "timing_path", "waiting_displacement_cm", "workers_of"]
 
 
 @dataclass
@@ -189,6 +189,87 @@ def _end_workers(workers: int) -> None:
         proc.join(5)
 
 
+def end_pools() -> None:
+    """Terminate the workers of every pool of this process, dropping their queued fits (for an
+    experiment that fails or is interrupted with fits still submitted: see :func:`submit_fits`)."""
+    for workers in list(_POOLS):
+        _end_workers(workers)
+
+
+class PendingFits:
+    """Fits handed to the pool by :func:`submit_fits`: :meth:`result` waits for them (or, with one
+    worker, computes them in this process); :meth:`cancel` drops them and ends the workers."""
+
+    def __init__(self, demos: Demos, jobs: list, workers: int):
+        self._demos, self._jobs, self._workers = demos, jobs, workers
+        self._futures: Dict[object, int] = {}
+        if workers > 1 and len(jobs) > 1:
+            # longest first (EM's cost grows with the training frames); ties keep the given order
+            order = sorted(range(len(jobs)), key=lambda i: -sum(int(demos.lengths[m]) for m in jobs[i][0]))
+            try:
+                pool = _pool(workers)
+                self._futures = {pool.submit(_worker_fit, demos, *jobs[i]): i for i in order}
+            except BaseException:
+                _end_workers(workers)
+                raise
+
+    def result(self, progress: Optional[Callable[[], None]] = None) -> List[Fitted]:
+        """The fits in the order of the training sets (``progress()`` after each)."""
+        n = len(self._jobs)
+        if not self._futures:
+            out = []
+            for train, cfg, seed, sensory in self._jobs:
+                out.append(fit_skill(self._demos, train, cfg, seed=seed, sensory=sensory))
+                if progress is not None:
+                    progress()
+            return out
+        results: List[Optional[Fitted]] = [None] * n
+        try:
+            pending = set(self._futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = self._futures[fut]
+                    try:
+                        fitted, caught = fut.result()
+                    except Exception as e:
+                        e.add_note(f"(in fit_skills: fit {i} of {n}, train={self._jobs[i][0]}, "
+                                   f"sensory={self._jobs[i][3]}, computed in a worker process)")
+                        raise
+                    for message, category, filename, lineno in caught:
+                        warnings.warn_explicit(message, category, filename, lineno)
+                    results[i] = fitted
+                    if progress is not None:
+                        progress()
+        except BaseException:
+            self.cancel()
+            raise
+        return results
+
+    def cancel(self) -> None:
+        """Drop these fits: the pool's queued fits are cancelled and its workers terminated."""
+        if self._futures:
+            _end_workers(self._workers)
+
+
+def submit_fits(demos: Demos, trains: Sequence[Sequence[int]], cfg: Union["Settings", Sequence["Settings"]], *,
+                seed: int, sensory: Union[bool, Sequence[bool]] = True, workers: Optional[int] = None) -> PendingFits:
+    """:func:`fit_skills` without waiting: the fits start in the pool now (FIFO after fits submitted
+    earlier), so the caller can reproduce with earlier fits meanwhile; ``.result()`` returns them.
+    If the caller fails before that, it must ``.cancel()`` them or call :func:`end_pools` (else the
+    process, at its exit, waits for the workers to finish them)."""
+    n = len(trains)
+    cfgs = list(cfg) if isinstance(cfg, (list, tuple)) else [cfg] * n
+    flags = list(sensory) if isinstance(sensory, (list, tuple)) else [sensory] * n
+    if len(cfgs) != n or len(flags) != n:
+        raise ValueError(f"cfg and sensory must be one value or one per training set ({n}); got {len(cfgs)} "
+                         f"settings and {len(flags)} sensory flags")
+    workers = default_workers() if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1 (1: fit in this process); got {workers!r}")
+    return PendingFits(demos, [(list(t), c, seed, bool(s)) for t, c, s in zip(trains, cfgs, flags)], workers)
+
+
 def fit_skills(demos: Demos, trains: Sequence[Sequence[int]], cfg: Union["Settings", Sequence["Settings"]], *,
                seed: int, sensory: Union[bool, Sequence[bool]] = True, workers: Optional[int] = None,
                progress: Optional[Callable[[], None]] = None) -> List[Fitted]:
@@ -200,56 +281,15 @@ def fit_skills(demos: Demos, trains: Sequence[Sequence[int]], cfg: Union["Settin
     whatever the order the workers finish in. ``workers``: None is :func:`default_workers`; 1 fits
     in this process (no pool). Workers are spawned (about 3 s each to import torch), run one torch
     thread each and are kept for the next call of this process; the larger fits are handed out
-    first, so that no worker idles at the end on a long one.
+    first, so that no worker idles at the end on a long one. :func:`submit_fits` starts them
+    without waiting.
 
     A fit that raises in a worker raises here, the same exception type and message, with a note
     naming the fit; Ctrl-C (or any error) cancels the queued fits and terminates the workers.
     EM's RuntimeWarnings come back in each :class:`Fitted`'s ``notes`` as with :func:`fit_skill`;
     other warnings of a worker are re-issued here. ``progress()`` is called after each fit.
     """
-    n = len(trains)
-    cfgs = list(cfg) if isinstance(cfg, (list, tuple)) else [cfg] * n
-    flags = list(sensory) if isinstance(sensory, (list, tuple)) else [sensory] * n
-    if len(cfgs) != n or len(flags) != n:
-        raise ValueError(f"cfg and sensory must be one value or one per training set ({n}); got {len(cfgs)} "
-                         f"settings and {len(flags)} sensory flags")
-    workers = default_workers() if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an int >= 1 (1: fit in this process); got {workers!r}")
-    jobs = [(list(t), c, seed, bool(s)) for t, c, s in zip(trains, cfgs, flags)]
-    if workers == 1 or n <= 1:
-        out = []
-        for job in jobs:
-            out.append(fit_skill(demos, job[0], job[1], seed=job[2], sensory=job[3]))
-            if progress is not None:
-                progress()
-        return out
-    # longest first (EM's cost grows with the training frames); ties keep the given order
-    order = sorted(range(n), key=lambda i: -sum(int(demos.lengths[m]) for m in jobs[i][0]))
-    results: List[Optional[Fitted]] = [None] * n
-    try:
-        pool = _pool(workers)
-        futures = {pool.submit(_worker_fit, demos, *jobs[i]): i for i in order}
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                i = futures[fut]
-                try:
-                    fitted, caught = fut.result()
-                except Exception as e:
-                    e.add_note(f"(in fit_skills: fit {i} of {n}, train={jobs[i][0]}, sensory={jobs[i][3]}, "
-                               "computed in a worker process)")
-                    raise
-                for message, category, filename, lineno in caught:
-                    warnings.warn_explicit(message, category, filename, lineno)
-                results[i] = fitted
-                if progress is not None:
-                    progress()
-    except BaseException:
-        _end_workers(workers)
-        raise
-    return results
+    return submit_fits(demos, trains, cfg, seed=seed, sensory=sensory, workers=workers).result(progress)
 
 
 def _policy_settings(cfg: Optional[Settings], horizon: Optional[int], control_weight: Optional[float], who: str):

@@ -52,8 +52,8 @@ from torchhsmm.plot import ellipse, state_colors, state_key
 from torchhsmm.structure import analyse, format_route
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import (Settings, add_workers_option, duration_bound, fit_skills, leave_one_out, path_error_cm,
-                       reproduce, reproduce_oracle, rmse_cm, stats, waiting_displacement_cm, workers_of)
+from ._harness import (Settings, add_workers_option, duration_bound, end_pools, leave_one_out, path_error_cm,
+                       reproduce, reproduce_oracle, rmse_cm, stats, submit_fits, waiting_displacement_cm, workers_of)
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
@@ -112,8 +112,35 @@ def structure_summary(model, res, ys: List[Tensor], train: List[int]) -> dict:
         "describe": st.describe(),
     }
 
+def _pool_and_loo(demos: Demos, protocol: str, loo: Optional[List[int]]):
+    """(labels, dressing demos, waiting demos, the protocol's training pool, the demos left out)."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {list(PROTOCOLS)}; got {protocol!r}")
+    labels = demos.labels or ["dressing"] * demos.n_demos
+    dressing = [n for n in range(demos.n_demos) if labels[n] == "dressing"]
+    waiting = [n for n in range(demos.n_demos) if labels[n] == "waiting"]
+    if not dressing:
+        raise ValueError("the demonstrations contain no 'dressing' demo to reproduce (labels: "
+                         f"{sorted(set(labels))})")
+    pool = list(range(demos.n_demos)) if PROTOCOLS[protocol][0] == "all" else dressing
+    return labels, dressing, waiting, pool, (pool if loo is None else loo)
+
+
+def submit_evaluation_fits(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos",
+                           loo: Optional[List[int]] = None, variants=VARIANTS, workers: Optional[int] = None):
+    """Every fit :func:`evaluate` needs (both models on the pool and on each leave-one-out fold),
+    handed to the pool now (:func:`~experiments._harness.submit_fits`): pass the result to
+    :func:`evaluate` as ``fits``. Returns (jobs: (model key, sensory, training set) per fit, pending fits)."""
+    _, _, _, pool, loo = _pool_and_loo(demos, protocol, loo)
+    jobs = list(dict.fromkeys((("sm" if sensory else "mo"), sensory, tuple(train))
+                              for sensory in dict.fromkeys(v[0] for v in variants.values())
+                              for train in [pool] + [[m for m in pool if m != n] for n in loo]))
+    return jobs, submit_fits(demos, [t for _, _, t in jobs], cfg, seed=seed, sensory=[s for _, s, _ in jobs],
+                             workers=workers)
+
+
 def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos", loo: Optional[List[int]] = None,
-             label: str = "", variants=VARIANTS, workers: Optional[int] = None) -> dict:
+             label: str = "", variants=VARIANTS, workers: Optional[int] = None, fits=None) -> dict:
     """Table 1 numbers for one data set under one protocol (:data:`PROTOCOLS`).
 
     Training set: every dressing demo reproduced by the models fitted on the protocol's pool;
@@ -124,19 +151,12 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
 
     Every fit (both models on the pool and on each leave-one-out fold) is computed first, in
     :func:`~experiments._harness.fit_skills`'s pool of ``workers`` processes (None: the default,
-    1: in this process); the reproductions follow. Each fit has its own seeded generator, so the
-    numbers do not depend on ``workers``.
+    1: in this process); the reproductions follow. ``fits``: those fits already handed to the pool
+    by :func:`submit_evaluation_fits` with the same arguments (so that they ran while the caller
+    reproduced something else). Each fit has its own seeded generator, so the numbers do not
+    depend on ``workers`` nor on when the fits ran.
     """
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"protocol must be one of {list(PROTOCOLS)}; got {protocol!r}")
-    labels = demos.labels or ["dressing"] * demos.n_demos
-    dressing = [n for n in range(demos.n_demos) if labels[n] == "dressing"]
-    waiting = [n for n in range(demos.n_demos) if labels[n] == "waiting"]
-    if not dressing:
-        raise ValueError("the demonstrations contain no 'dressing' demo to reproduce (labels: "
-                         f"{sorted(set(labels))})")
-    pool = list(range(demos.n_demos)) if PROTOCOLS[protocol][0] == "all" else dressing
-    loo = pool if loo is None else loo
+    labels, dressing, waiting, pool, loo = _pool_and_loo(demos, protocol, loo)
     fitted, loo_fits, oracles = {}, {}, {}
     notes: List[str] = []  # EM's warnings over every fit of this evaluation
     results: Dict[str, dict] = {}
@@ -150,13 +170,10 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         return oracles[cache]
 
     # every fit first, in a pool: (model key, training set) -> Fitted, looked up by the loops below
-    jobs = list(dict.fromkeys((("sm" if sensory else "mo"), sensory, tuple(train))
-                              for sensory in dict.fromkeys(v[0] for v in variants.values())
-                              for train in [pool] + [[m for m in pool if m != n] for n in loo]))
     started = time.perf_counter()
+    jobs, pending = fits or submit_evaluation_fits(demos, cfg, seed, protocol, loo, variants, workers)
     fit_bar = tqdm(total=len(jobs), desc=f"{label} {protocol}: fits", leave=False)
-    fits = fit_skills(demos, [t for _, _, t in jobs], cfg, seed=seed, sensory=[s for _, s, _ in jobs], workers=workers,
-                      progress=lambda: fit_bar.update(1))
+    fits = pending.result(progress=lambda: fit_bar.update(1))
     fit_bar.close()
     computed = {(key, train): f for (key, _, train), f in zip(jobs, fits)}
     fits_done = time.perf_counter()
@@ -210,6 +227,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
             "waiting_displacement_loo_per_demo": test_wait,
         }
     bar.close()
+    # fits: the wait for them here (less than their run time when they were submitted earlier)
     seconds = {"fits": fits_done - started, "reproductions": time.perf_counter() - fits_done, "n_fits": len(jobs)}
 
     def ys_of(m):
@@ -304,6 +322,14 @@ def _headline(res: dict) -> dict:
 
 
 def main(argv=None) -> dict:
+    try:
+        return _main(argv)
+    except BaseException:  # an error or Ctrl-C with fits still queued: end the workers now, not after them
+        end_pools()
+        raise
+
+
+def _main(argv=None) -> dict:
     p = parser(__doc__.splitlines()[0], NAME)
     p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.data.npz)")
     p.add_argument("--select", choices=("likelihood", "heldout"), default=DEFAULT_SELECT,
@@ -333,10 +359,23 @@ def main(argv=None) -> dict:
     protocols = ["all_demos"] if quick else list(PROTOCOLS)
     labels = demos.labels or ["dressing"] * demos.n_demos
     quick_loo = [labels.index("dressing")] + ([labels.index("waiting")] if "waiting" in labels else [])
+    root = pbdlib_root() if args.demos is None else None
+    if root is not None:
+        rec = load_pbdlib_test_wait(root)
+        rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
+                           restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
+                           folds=folds, emission_weight=EMISSION_WEIGHT)
+    # every fit of the run handed to the pool now, in the order they are needed: the workers fit the
+    # next evaluation's models while this process reproduces with the models of the one before
+    ahead = {protocol: submit_evaluation_fits(demos, cfg, args.seed, protocol, quick_loo if quick else None,
+                                              workers=workers) for protocol in protocols}
+    if root is not None:
+        ahead["pbdlib"] = submit_evaluation_fits(rec, rec_cfg, args.seed, "all_demos", [0, 4] if quick else None,
+                                                 workers=workers)
     by_protocol, texts, models = {}, [], None
     for protocol in protocols:
         res = evaluate(demos, cfg, args.seed, protocol=protocol, loo=quick_loo if quick else None,
-                       label="synthetic" if args.demos is None else "npz", workers=workers)
+                       label="synthetic" if args.demos is None else "npz", workers=workers, fits=ahead[protocol])
         fitted = res.pop("models")
         fit_warnings.extend(res.pop("notes"))
         models = fitted if protocol == "all_demos" else models
@@ -357,19 +396,14 @@ def main(argv=None) -> dict:
     _figures(demos, models, cfg, args.out)
 
     # the recorded pbdlib demos, same pipeline
-    root = pbdlib_root()
     if args.demos is None:
         if root is None:
             reason = pbdlib_missing()
             print(f"\nskipped the recorded demos: {reason}")
             metrics["pbdlib_test_wait"] = {"skipped": reason}
         else:
-            rec = load_pbdlib_test_wait(root)
-            rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
-                               restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
-                               folds=folds, emission_weight=EMISSION_WEIGHT)
             rec_res = evaluate(rec, rec_cfg, args.seed, protocol="all_demos", loo=[0, 4] if quick else None,
-                               label="pbdlib", workers=workers)
+                               label="pbdlib", workers=workers, fits=ahead["pbdlib"])
             rec_models = rec_res.pop("models")
             fit_warnings.extend(rec_res.pop("notes"))
             rec_text = table(rec_res, paper=False)
