@@ -31,9 +31,9 @@ model), so that the table separates timing from spatial error.
 Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz] [--workers N]``
 (``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`; ``--workers``: processes for the fits,
 default :func:`experiments._harness.workers_of`: the CPUs, at most 2, and 1 (in this process)
-for ``--quick``; the numbers do not depend on it). metrics.json holds the run's wall time as ``seconds``, and for the main job
-(``make run``: full settings, the built-in data) also as ``main_job_s``, which
-``benchmarks/main_job.py`` reads.
+for ``--quick``; the numbers do not depend on it). metrics.json holds the run's wall time as
+``seconds``, and for the main job (``make run``: full settings, the built-in data) also as
+``main_job_s``, which ``benchmarks/main_job.py`` reads.
 """
 
 from __future__ import annotations
@@ -254,7 +254,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         "reg_motor_m": cfg.reg_motor, "reg_sensory_m": cfg.reg_sensory, "control_weight": cfg.control_weight,
         "dressing_demos": dressing, "waiting_demos": waiting, "leave_one_out_demos": loo, "dt": demos.dt,
         "models": fitted, "notes": notes,
-        "timing_s": seconds,  # wall time of the fits (all of them, in the pool) and of the reproductions after
+        "timing_s": seconds,  # wall time waiting for the fits (in the pool) and of the reproductions after
     }
 
 

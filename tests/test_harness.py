@@ -231,7 +231,7 @@ def test_fit_skills_in_two_workers_equals_the_serial_loop_bit_for_bit():
     """Each fit draws from its own seeded generator, so a pool (which finishes in any order and
     returns the models pickled) gives the serial loop's fits, in the order asked; the models that
     come back work (same Viterbi path and log-likelihood as the serial ones); notes come back."""
-    from experiments._harness import Settings, fit_skill, fit_skills
+    from experiments._harness import Settings, fit_skill, fit_skills, submit_fits
 
     torch.set_num_threads(1)
     demos = _four_demos()
@@ -245,7 +245,10 @@ def test_fit_skills_in_two_workers_equals_the_serial_loop_bit_for_bit():
     calls = []
     pooled = fit_skills(demos, trains, cfgs, seed=5, sensory=sensory, workers=2, progress=lambda: calls.append(1))
     in_process = fit_skills(demos, trains, cfgs, seed=5, sensory=sensory, workers=1)
+    ahead = submit_fits(demos, trains, cfgs, seed=5, sensory=sensory, workers=2).result()  # submitted, then awaited
     assert len(calls) == len(trains) and len(pooled) == len(trains)
+    for a, b in zip(serial, ahead):
+        _same_fit(a, b)
     assert pooled[3].notes, "EM's notes must come back from the worker"
     for a, b, c in zip(serial, pooled, in_process):
         _same_fit(a, b)
@@ -377,3 +380,30 @@ def test_workers_option_defaults_to_the_cpus_at_most_two_and_to_one_for_quick(ca
     with pytest.raises(SystemExit):
         p.parse_args(["--workers", "0"])
     assert "invalid an int >= 1 value: '0'" in capsys.readouterr().err
+
+
+def test_a_failing_dressing_run_ends_the_workers_of_its_submitted_fits(tmp_path, monkeypatch):
+    """The main job hands every fit to the pool first; if it then fails (or is interrupted), the
+    queued fits are dropped and the workers end at once (the process would otherwise wait for them)."""
+    import time
+
+    from experiments import _harness, dressing
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(dressing, "evaluate", boom)
+    start = time.monotonic()
+    with pytest.raises(RuntimeError, match="boom"):
+        dressing.main(["--quick", "--workers", "2", "--out", str(tmp_path)])
+    assert not _harness._POOLS, "the pool must be ended, not kept with fits queued"
+    assert time.monotonic() - start < 60
+    if os.path.isdir("/proc/self"):
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(_alive(p) for p in _workers_of(os.getpid())):
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in _workers_of(os.getpid())), "a worker outlived the failed run"
+
+
+def _workers_of(pid):
+    return [p for p in _children(pid) if "spawn_main" in _cmdline(p)]
