@@ -28,8 +28,12 @@ far the robot travels from its start. Beside each RMSE, the timing oracle
 demo's own Viterbi states and φ (by leave-one-out, the left-out demo's path under the fold's
 model), so that the table separates timing from spatial error.
 
-Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz]``
-(``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`).
+Run: ``python -m experiments.dressing [--quick] [--seed N] [--out DIR] [--demos FILE.npz] [--workers N]``
+(``FILE.npz`` in the format of :mod:`torchhsmm.data.npz`; ``--workers``: processes for the fits,
+default :func:`experiments._harness.workers_of`: the CPUs, at most 2, and 1 (in this process)
+for ``--quick``; the numbers do not depend on it). metrics.json holds the run's wall time as
+``seconds``, and for the main job (``make run``: full settings, the built-in data) also as
+``main_job_s``, which ``benchmarks/main_job.py`` reads.
 """
 
 from __future__ import annotations
@@ -48,9 +52,9 @@ from torchhsmm.plot import ellipse, state_colors, state_key
 from torchhsmm.structure import analyse, format_route
 
 from ._common import markdown_table, parser, pbdlib_missing, pbdlib_root, write_outputs
-from ._harness import (Settings, duration_bound, fit_skill, leave_one_out, path_error_cm, reproduce,
-                       reproduce_batch, reproduce_oracle_batch, rmse_cm, stats,
-                       waiting_displacement_cm)
+from ._harness import (Settings, add_workers_option, duration_bound, end_pools, leave_one_out, path_error_cm,
+                       reproduce, reproduce_batch, reproduce_oracle_batch, rmse_cm, stats, submit_fits,
+                       waiting_displacement_cm, workers_of)
 from .tasks.dressing import DressingTask, dressing_ground_truth, synthetic_dressing
 
 NAME = "dressing"
@@ -109,16 +113,8 @@ def structure_summary(model, res, ys: List[Tensor], train: List[int]) -> dict:
         "describe": st.describe(),
     }
 
-def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos", loo: Optional[List[int]] = None,
-             label: str = "", variants=VARIANTS) -> dict:
-    """Table 1 numbers for one data set under one protocol (:data:`PROTOCOLS`).
-
-    Training set: every dressing demo reproduced by the models fitted on the protocol's pool;
-    every waiting situation scored by how far the robot moves. Leave-one-out: each demo of
-    ``loo`` (default: the whole pool, waiting demos included) left out in turn; a dressing demo is
-    scored by RMSE, a waiting one by the displacement. The leave-one-out fits are shared by the
-    rows that use the same model.
-    """
+def _pool_and_loo(demos: Demos, protocol: str, loo: Optional[List[int]]):
+    """(labels, dressing demos, waiting demos, the protocol's training pool, the demos left out)."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {list(PROTOCOLS)}; got {protocol!r}")
     labels = demos.labels or ["dressing"] * demos.n_demos
@@ -128,7 +124,40 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         raise ValueError("the demonstrations contain no 'dressing' demo to reproduce (labels: "
                          f"{sorted(set(labels))})")
     pool = list(range(demos.n_demos)) if PROTOCOLS[protocol][0] == "all" else dressing
-    loo = pool if loo is None else loo
+    return labels, dressing, waiting, pool, (pool if loo is None else loo)
+
+
+def submit_evaluation_fits(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos",
+                           loo: Optional[List[int]] = None, variants=VARIANTS, workers: Optional[int] = None):
+    """Every fit :func:`evaluate` needs (both models on the pool and on each leave-one-out fold),
+    handed to the pool now (:func:`~experiments._harness.submit_fits`): pass the result to
+    :func:`evaluate` as ``fits``. Returns (jobs: (model key, sensory, training set) per fit, pending fits)."""
+    _, _, _, pool, loo = _pool_and_loo(demos, protocol, loo)
+    jobs = list(dict.fromkeys((("sm" if sensory else "mo"), sensory, tuple(train))
+                              for sensory in dict.fromkeys(v[0] for v in variants.values())
+                              for train in [pool] + [[m for m in pool if m != n] for n in loo]))
+    return jobs, submit_fits(demos, [t for _, _, t in jobs], cfg, seed=seed, sensory=[s for _, s, _ in jobs],
+                             workers=workers)
+
+
+def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos", loo: Optional[List[int]] = None,
+             label: str = "", variants=VARIANTS, workers: Optional[int] = None, fits=None) -> dict:
+    """Table 1 numbers for one data set under one protocol (:data:`PROTOCOLS`).
+
+    Training set: every dressing demo reproduced by the models fitted on the protocol's pool;
+    every waiting situation scored by how far the robot moves. Leave-one-out: each demo of
+    ``loo`` (default: the whole pool, waiting demos included) left out in turn; a dressing demo is
+    scored by RMSE, a waiting one by the displacement. The leave-one-out fits are shared by the
+    rows that use the same model.
+
+    Every fit (both models on the pool and on each leave-one-out fold) is computed first, in
+    :func:`~experiments._harness.fit_skills`'s pool of ``workers`` processes (None: the default,
+    1: in this process); the reproductions follow. ``fits``: those fits already handed to the pool
+    by :func:`submit_evaluation_fits` with the same arguments (so that they ran while the caller
+    reproduced something else). Each fit has its own seeded generator, so the numbers do not
+    depend on ``workers`` nor on when the fits ran.
+    """
+    labels, dressing, waiting, pool, loo = _pool_and_loo(demos, protocol, loo)
     fitted, loo_fits, oracles = {}, {}, {}
     notes: List[str] = []  # EM's warnings over every fit of this evaluation
     results: Dict[str, dict] = {}
@@ -144,11 +173,20 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
                 oracles[(key, tuple(trains[i]), ns[i])] = rmse_cm(x, demos.demo(ns[i]).x)
         return [oracles[(key, tuple(trains[i]), n)] for i, n in enumerate(ns)]
 
-    bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: fits and reproductions", leave=False)
+    # every fit first, in a pool: (model key, training set) -> Fitted, looked up by the loops below
+    started = time.perf_counter()
+    jobs, pending = fits or submit_evaluation_fits(demos, cfg, seed, protocol, loo, variants, workers)
+    fit_bar = tqdm(total=len(jobs), desc=f"{label} {protocol}: fits", leave=False)
+    fits = pending.result(progress=lambda: fit_bar.update(1))
+    fit_bar.close()
+    computed = {(key, train): f for (key, _, train), f in zip(jobs, fits)}
+    fits_done = time.perf_counter()
+
+    bar = tqdm(total=len(variants) * (1 + len(loo)), desc=f"{label} {protocol}: reproductions", leave=False)
     for name, (sensory, mode, observe) in variants.items():
         key = "sm" if sensory else "mo"
         if key not in fitted:
-            fitted[key] = fit_skill(demos, pool, cfg, seed=seed, sensory=sensory)
+            fitted[key] = computed[(key, tuple(pool))]
             notes.extend(fitted[key].notes)
         model, phase = fitted[key].model, fitted[key].phase
         # every training situation (dressing and waiting) in one batched rollout
@@ -163,7 +201,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         def fit(train, key=key, sensory=sensory):
             cache = (key, tuple(train))
             if cache not in loo_fits:
-                loo_fits[cache] = fit_skill(demos, train, cfg, seed=seed, sensory=sensory)
+                loo_fits[cache] = computed[cache]
                 notes.extend(loo_fits[cache].notes)
             return loo_fits[cache]
 
@@ -196,6 +234,8 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
             "waiting_displacement_loo_per_demo": test_wait,
         }
     bar.close()
+    # fits: the wait for them here (less than their run time when they were submitted earlier)
+    seconds = {"fits": fits_done - started, "reproductions": time.perf_counter() - fits_done, "n_fits": len(jobs)}
 
     def ys_of(m):
         observations = m.demo_observations(demos)
@@ -221,6 +261,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         "reg_motor_m": cfg.reg_motor, "reg_sensory_m": cfg.reg_sensory, "control_weight": cfg.control_weight,
         "dressing_demos": dressing, "waiting_demos": waiting, "leave_one_out_demos": loo, "dt": demos.dt,
         "models": fitted, "notes": notes,
+        "timing_s": seconds,  # wall time waiting for the fits (in the pool) and of the reproductions after
     }
 
 
@@ -288,11 +329,21 @@ def _headline(res: dict) -> dict:
 
 
 def main(argv=None) -> dict:
+    try:
+        return _main(argv)
+    except BaseException:  # an error or Ctrl-C with fits still queued: end the workers now, not after them
+        end_pools()
+        raise
+
+
+def _main(argv=None) -> dict:
     p = parser(__doc__.splitlines()[0], NAME)
     p.add_argument("--demos", type=Path, default=None, help="your own demonstrations (.npz, see torchhsmm.data.npz)")
     p.add_argument("--select", choices=("likelihood", "heldout"), default=DEFAULT_SELECT,
                    help=f"how EM's restarts are chosen (HSMM.fit select=; default {DEFAULT_SELECT})")
+    add_workers_option(p)
     args = p.parse_args(argv)
+    workers = workers_of(args)
     t0 = time.time()
     fit_warnings: List[str] = []
     torch.set_num_threads(1)  # many small ops: one thread is faster on a shared 2-core machine
@@ -315,10 +366,23 @@ def main(argv=None) -> dict:
     protocols = ["all_demos"] if quick else list(PROTOCOLS)
     labels = demos.labels or ["dressing"] * demos.n_demos
     quick_loo = [labels.index("dressing")] + ([labels.index("waiting")] if "waiting" in labels else [])
+    root = pbdlib_root() if args.demos is None else None
+    if root is not None:
+        rec = load_pbdlib_test_wait(root)
+        rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
+                           restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
+                           folds=folds, emission_weight=EMISSION_WEIGHT)
+    # every fit of the run handed to the pool now, in the order they are needed: the workers fit the
+    # next evaluation's models while this process reproduces with the models of the one before
+    ahead = {protocol: submit_evaluation_fits(demos, cfg, args.seed, protocol, quick_loo if quick else None,
+                                              workers=workers) for protocol in protocols}
+    if root is not None:
+        ahead["pbdlib"] = submit_evaluation_fits(rec, rec_cfg, args.seed, "all_demos", [0, 4] if quick else None,
+                                                 workers=workers)
     by_protocol, texts, models = {}, [], None
     for protocol in protocols:
         res = evaluate(demos, cfg, args.seed, protocol=protocol, loo=quick_loo if quick else None,
-                       label="synthetic" if args.demos is None else "npz")
+                       label="synthetic" if args.demos is None else "npz", workers=workers, fits=ahead[protocol])
         fitted = res.pop("models")
         fit_warnings.extend(res.pop("notes"))
         models = fitted if protocol == "all_demos" else models
@@ -339,19 +403,14 @@ def main(argv=None) -> dict:
     _figures(demos, models, cfg, args.out)
 
     # the recorded pbdlib demos, same pipeline
-    root = pbdlib_root()
     if args.demos is None:
         if root is None:
             reason = pbdlib_missing()
             print(f"\nskipped the recorded demos: {reason}")
             metrics["pbdlib_test_wait"] = {"skipped": reason}
         else:
-            rec = load_pbdlib_test_wait(root)
-            rec_cfg = Settings(n_states=8, max_duration=duration_bound(rec), reg_motor=0.01, reg_sensory=0.3,
-                               restarts=3 if quick else 10, control_weight=1e-3, horizon=40, select=args.select,
-                               folds=folds, emission_weight=EMISSION_WEIGHT)
             rec_res = evaluate(rec, rec_cfg, args.seed, protocol="all_demos", loo=[0, 4] if quick else None,
-                               label="pbdlib")
+                               label="pbdlib", workers=workers, fits=ahead["pbdlib"])
             rec_models = rec_res.pop("models")
             fit_warnings.extend(rec_res.pop("notes"))
             rec_text = table(rec_res, paper=False)
@@ -363,6 +422,8 @@ def main(argv=None) -> dict:
                                  title="pbdlib HMR/test_wait")
     metrics["fit_warnings"] = sorted(set(fit_warnings))
     metrics["seconds"] = time.time() - t0
+    if not quick and args.demos is None:  # the main job (`make run`): its own wall time, for benchmarks/main_job.py
+        metrics["main_job_s"] = metrics["seconds"]
     write_outputs(args.out, metrics, "\n\n".join(f"## {t}\n\n{s}" for t, s in sections),
                   "Dressing: RMSE between demonstrations and reproductions (Table 1)")
     print(f"\nresults in {args.out}/ ({metrics['seconds']:.0f} s)")
