@@ -7,23 +7,36 @@ code's version (the sources of ``torchhsmm`` and of the folder of the function's
 finished cells and a run killed half way loses only the cells that were running. Changing the
 code invalidates the cache by construction.
 
-Backends: ``"serial"`` (in this process), ``"process"`` (the default: a local pool of
-``workers`` processes, each on one torch thread, started by spawn) and ``"ray"`` (``ray.init``
-locally with ``workers`` CPUs, or ``address`` of an existing cluster; the optional extra
-``pip install ".[ray]"``). A progress bar runs over cells with the time per cell. Restarts stay
-batched inside a cell (one ``HSMM.fit`` call), so a cell is the unit worth distributing.
+Backends: ``"serial"`` (in this process), ``"process"`` (the default: ``workers`` cells at a
+time, one in this process and the others in ``workers - 1`` processes started by spawn, each on
+one torch thread) and ``"ray"`` (``ray.init`` locally with ``workers`` CPUs, or ``address`` of an
+existing cluster; the optional extra ``pip install ".[ray]"``). A progress bar runs over cells
+with the time per cell. Restarts stay batched inside a cell (one ``HSMM.fit`` call), so a cell is
+the unit worth distributing.
+
+Scheduling (issue 17 §3): cells go out one at a time to whoever is free, longest first when a
+``cost`` estimate is given (a sweep ordered small-to-large would otherwise leave one worker alone
+with the largest cell at the end). The driver computes cells itself instead of waiting: a spawned
+worker needs about a second to start (a fresh interpreter importing torch) and the first cell of
+any process pays torch's lazy imports, which the driver, already started, hides behind its own
+cells. Workers skip the interpreter's teardown when the pool closes (their results have gone
+through the pipe already; the cache is written by the driver), which took 0.4-1 s per worker.
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import importlib
 import inspect
 import json
+import numbers
 import os
 import sys
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections import deque
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
@@ -63,6 +76,26 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
+def _exit_now() -> None:
+    # a worker's last atexit handler: its results went through the pipe, nothing is left to save,
+    # and the interpreter's teardown of torch costs 0.4-1 s that the pool's shutdown would wait for
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+def _worker_start() -> None:
+    """Initializer of a spawned worker: one torch thread, and no interpreter teardown at exit."""
+    _one_thread()
+    atexit.register(_exit_now)
+
+
+def _ready(module: str) -> int:
+    """A worker's first task: import the cell's module, so that a cell is handed out only to a started worker."""
+    importlib.import_module(module)
+    return os.getpid()
+
+
 def _call(module: str, name: str, settings: dict, path: Sequence[str] = ()):
     """Run one cell in a worker: the function is found by name so spawned processes can import it;
     ``path``: the driver's import path, for workers (Ray's) that do not inherit it."""
@@ -84,7 +117,7 @@ def _importable(fn):
     return fn
 
 
-def _check(fn, cells, backend, workers):
+def _check(fn, cells, backend, workers, cost=None):
     if not callable(fn):
         raise TypeError(f"fn must be a callable settings -> dict; got {type(fn).__name__}")
     if "<locals>" in fn.__qualname__ or fn.__module__ == "__main__":
@@ -100,6 +133,26 @@ def _check(fn, cells, backend, workers):
             json.dumps(c, sort_keys=True)
         except TypeError as e:
             raise TypeError(f"cells[{i}] is not JSON-serialisable settings: {e}") from None
+    if cost is not None and not callable(cost):
+        raise TypeError(f"cost must be None or a callable settings -> number; got {type(cost).__name__}")
+
+
+def schedule(cells: Sequence[dict], todo: Sequence[int], cost: Optional[Callable[[dict], float]]) -> List[int]:
+    """The order in which the cells ``todo`` (indices into ``cells``) are handed out.
+
+    Without ``cost``: as given. With ``cost`` (settings -> estimated seconds or any number in the
+    same unit): longest first, ties in the given order (the longest-processing-time rule: the last
+    cells to finish are the short ones, so no worker waits long for another at the end).
+    """
+    if cost is None:
+        return list(todo)
+    costs = {}
+    for i in todo:
+        c = cost(cells[i])
+        if isinstance(c, bool) or not isinstance(c, numbers.Real) or c != c:
+            raise TypeError(f"cost(cells[{i}]) must be a real number; got {c!r}")
+        costs[i] = float(c)
+    return sorted(todo, key=lambda i: -costs[i])  # sorted is stable: ties keep their order
 
 
 class SweepStats(dict):
@@ -107,22 +160,26 @@ class SweepStats(dict):
 
 
 def run_sweep(fn: Callable[[dict], dict], cells: Sequence[dict], cache_dir, backend: str = "process",
-              workers: int = 2, address: Optional[str] = None, desc: str = "cells", verbose: bool = True):
+              workers: int = 2, address: Optional[str] = None, desc: str = "cells", verbose: bool = True,
+              cost: Optional[Callable[[dict], float]] = None):
     """Compute ``fn(cell)`` for every cell, reusing finished ones from ``cache_dir``.
 
     Args:
         fn: a module-level function settings → JSON-serialisable dict (a pure function).
         cells: list of settings dicts.
         cache_dir: folder of finished cells (created).
-        backend: "serial", "process" or "ray"; workers: processes (or Ray CPUs).
+        backend: "serial", "process" or "ray"; workers: cells computed at once ("process": this
+            process and ``workers - 1`` spawned ones; "ray": Ray CPUs).
         address: Ray cluster address (``ray.init(address=...)``); None starts Ray locally.
+        cost: optional estimate settings -> number (larger: longer); cells are then handed out
+            longest first (:func:`schedule`). It changes the order of work, never a result.
 
     Returns: (results in the order of ``cells``, :class:`SweepStats`).
     """
     from tqdm.auto import tqdm
 
     fn = _importable(fn)
-    _check(fn, cells, backend, workers)
+    _check(fn, cells, backend, workers, cost)
     cache = Path(cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
     version = code_version(fn)
@@ -136,6 +193,7 @@ def run_sweep(fn: Callable[[dict], dict], cells: Sequence[dict], cache_dir, back
         elif key not in {keys[j] for j in todo}:
             todo.append(i)
     stats = SweepStats(cached=len(cells) - len(todo), computed=0, seconds=0.0, cell_seconds=[])
+    todo = schedule(cells, todo, cost)
     start = time.perf_counter()
     bar = tqdm(total=len(cells), initial=stats["cached"], desc=desc, disable=not verbose)
 
@@ -149,26 +207,85 @@ def run_sweep(fn: Callable[[dict], dict], cells: Sequence[dict], cache_dir, back
         bar.set_postfix(s_per_cell=f"{seconds:.1f}")
 
     module, name = fn.__module__, fn.__qualname__
-    if todo and backend == "serial":
-        for i in todo:
-            done(i, *_call(module, name, cells[i]))
-    elif todo and backend == "process":
-        import multiprocessing as mp
+    threads = None
+    if todo and backend in ("serial", "process"):
+        import torch
 
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"),
-                                 initializer=_one_thread) as pool:
-            futures = {pool.submit(_call, module, name, cells[i]): i for i in todo}
-            for fut in as_completed(futures):
-                done(futures[fut], *fut.result())
-    elif todo and backend == "ray":
-        _run_ray(module, name, cells, todo, workers, address, done)
-    bar.close()
+        threads = torch.get_num_threads()  # the driver's cells run on one thread; restored below
+    try:
+        if todo and (backend == "serial" or (backend == "process" and (workers == 1 or len(todo) == 1))):
+            for i in todo:
+                done(i, *_call(module, name, cells[i]))
+        elif todo and backend == "process":
+            _run_processes(module, name, cells, todo, min(workers, len(todo)) - 1, done)
+        elif todo and backend == "ray":
+            _run_ray(module, name, cells, todo, workers, address, done)
+    finally:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        bar.close()
     # duplicate settings share one computation
     for i, key in enumerate(keys):
         if results[i] is None:
             results[i] = json.loads((cache / f"{key}.json").read_text())["result"]
     stats["seconds"] = time.perf_counter() - start
     return results, stats
+
+
+def _run_processes(module, name, cells, todo, n_spawned, done):
+    """Cells in ``todo`` order to whoever is free: this thread and ``n_spawned`` spawned workers.
+
+    A helper thread keeps each worker on one cell and records a finished cell at once (so a killed
+    sweep loses only the cells that were running); a worker gets its first cell only once it has
+    started (:func:`_ready`), so a slow start never holds a cell the driver could have computed.
+    """
+    import multiprocessing as mp
+
+    queue, lock, failures = deque(todo), threading.Lock(), []
+
+    def take():
+        with lock:
+            return queue.popleft() if queue and not failures else None
+
+    def record(i, result, seconds):
+        with lock:
+            done(i, result, seconds)
+
+    def feed(pool):
+        running = {pool.submit(_ready, module): None for _ in range(n_spawned)}
+        try:
+            while running:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    i = running.pop(fut)
+                    out = fut.result()
+                    if i is not None:
+                        record(i, *out)
+                    j = take()
+                    if j is not None:
+                        running[pool.submit(_call, module, name, cells[j])] = j
+        except BaseException as e:  # raised in the driver once its own cell is done
+            with lock:
+                failures.append(e)
+
+    pool = ProcessPoolExecutor(max_workers=n_spawned, mp_context=mp.get_context("spawn"), initializer=_worker_start)
+    feeder = threading.Thread(target=feed, args=(pool,), name="sweep-feeder", daemon=True)
+    feeder.start()
+    try:
+        while True:
+            i = take()
+            if i is None:
+                break
+            record(i, *_call(module, name, cells[i]))
+        feeder.join()
+    except BaseException:
+        with lock:
+            queue.clear()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=not failures, cancel_futures=bool(failures))
+    if failures:
+        raise failures[0]
 
 
 def _run_ray(module, name, cells, todo, workers, address, done):

@@ -121,6 +121,11 @@ def sweep_cells(cfg: dict, seed: int) -> List[dict]:
             for n in cfg["variants"] for i, sigma in enumerate(cfg["levels"])]
 
 
+def cell_cost(s: dict) -> float:
+    """A cell's relative cost for the sweep's longest-first order: EM's work grows with demos × restarts."""
+    return s["n_demos"] * s["n_inits"] * s["max_iter"]
+
+
 def proportions(cells: List[dict], results: List[dict], key: str = "class") -> List[dict]:
     out = []
     for s, res in zip(cells, results):
@@ -170,7 +175,8 @@ def main(argv=None) -> dict:
     cells = sweep_cells(cfg, args.seed)
     t0 = time.perf_counter()
     results, stats = _sweep.run_sweep(structure_cell, cells, args.out / "cells", backend=args.backend,
-                                      workers=args.workers, address=args.address, desc="structure cells")
+                                      workers=args.workers, address=args.address, desc="structure cells",
+                                      cost=cell_cost)
     wall = time.perf_counter() - t0
     props = proportions(cells, results)
     cl, checked = claims(props)

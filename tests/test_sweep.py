@@ -3,10 +3,18 @@
 import importlib.util
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
-from experiments._sweep import cell_key, code_version, run_sweep
+from experiments._sweep import cell_key, code_version, run_sweep, schedule
+
+REPO = Path(__file__).resolve().parents[1]
 
 CALLS = []
 
@@ -80,6 +88,129 @@ def test_code_version_changes_with_a_file_beside_the_cell_module(tmp_path):
     versions.append(code_version(module.cell))
     assert len(set(versions)) == 4, versions
     assert code_version(module.cell) == versions[-1]  # and nothing else moves it
+
+
+def hsmm_cell(s: dict) -> dict:
+    """A real cell: a two-restart HSMM fit of seeded data (float64)."""
+    import torch
+
+    from torchhsmm import HSMM
+
+    g = torch.Generator().manual_seed(s["seed"])
+    demos = [torch.cat([torch.randn(6, 2, generator=g, dtype=torch.float64) * 0.1 + 1,
+                        torch.randn(5, 2, generator=g, dtype=torch.float64) * 0.1 - 1]) for _ in range(3)]
+    model = HSMM(2, 2, 12)
+    fit = model.fit(demos, n_restarts=2, init="random", max_iter=s["max_iter"], generator=g)
+    return {"log_likelihood": fit.log_likelihood.tolist(), "means": fit.params.means.tolist(),
+            "n_iter": fit.n_iter.tolist(), "pid": os.getpid()}
+
+
+def where_cell(s: dict) -> dict:
+    """A cell that reports where it ran. In the driver (``s["driver"]``) it first waits until a
+    worker has written its marker, so both the driver and a spawned worker surely compute cells;
+    with ``s["fail"]`` a worker's cell raises after writing the marker."""
+    mark = Path(s["dir"]) / "worker_started"
+    if os.getpid() == s["driver"]:
+        deadline = time.monotonic() + 120
+        while not mark.exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+    else:
+        mark.touch()
+        if s.get("fail"):
+            raise ArithmeticError(f"cell {s['x']} failed in a worker")
+    return {"x": s["x"], "pid": os.getpid()}
+
+
+def test_process_backend_matches_serial_on_real_fits(tmp_path):
+    """The same HSMM cells give bit-identical results in the driver, in a spawned worker and serially."""
+    cells = [{"seed": k, "max_iter": 3 + k % 2} for k in range(4)]
+    serial, _ = run_sweep(hsmm_cell, cells, tmp_path / "s", backend="serial", verbose=False)
+    process, stats = run_sweep(hsmm_cell, cells, tmp_path / "p", backend="process", workers=2, verbose=False)
+    assert stats["computed"] == 4
+    strip = [[{k: v for k, v in r.items() if k != "pid"} for r in rs] for rs in (serial, process)]
+    assert strip[0] == strip[1]
+    assert {r["pid"] for r in serial} == {os.getpid()}
+
+
+def test_process_backend_computes_in_the_driver_and_a_worker(tmp_path):
+    """workers=2: the driver computes cells while one spawned worker does too, each cell once;
+    the driver's torch thread count is what it was."""
+    import torch
+
+    cells = [{"x": x, "driver": os.getpid(), "dir": str(tmp_path)} for x in range(6)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        results, stats = run_sweep(where_cell, cells, tmp_path / "c", backend="process", workers=2, verbose=False)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert [r["x"] for r in results] == list(range(6)) and stats["computed"] == 6
+    pids = {r["pid"] for r in results}
+    assert os.getpid() in pids and len(pids) == 2
+    assert len(list((tmp_path / "c").glob("*.json"))) == 6
+
+
+def test_process_backend_raises_a_workers_error(tmp_path):
+    cells = [{"x": x, "driver": os.getpid(), "dir": str(tmp_path), "fail": True} for x in range(4)]
+    with pytest.raises(ArithmeticError, match="failed in a worker"):
+        run_sweep(where_cell, cells, tmp_path / "c", backend="process", workers=2, verbose=False)
+    # what the driver finished is cached, the failed cell is not
+    assert 1 <= len(list((tmp_path / "c").glob("*.json"))) < 4
+
+
+def test_cost_hands_out_the_longest_cells_first(tmp_path):
+    cells = [{"x": x, "seed": 0} for x in (3, 1, 4, 1, 5)]
+    cost = lambda s: s["x"] % 4  # noqa: E731 (costs 3, 1, 0, 1, 1: ties keep their order)
+    assert schedule(cells, range(5), cost) == [0, 1, 3, 4, 2]
+    assert schedule(cells, [4, 2, 1], None) == [4, 2, 1]
+    CALLS.clear()
+    results, _ = run_sweep(square_cell, cells, tmp_path, backend="serial", verbose=False, cost=cost)
+    assert CALLS == [3, 1, 5, 4]  # x = 1 twice is one cell, computed once
+    assert [r["y"] for r in results] == [9, 1, 16, 1, 25]  # results in the order of cells
+    process, _ = run_sweep(square_cell, cells, tmp_path / "p", backend="process", workers=2, verbose=False,
+                           cost=cost)
+    assert process == results
+    with pytest.raises(TypeError, match="cost must be None or a callable"):
+        run_sweep(square_cell, cells, tmp_path, cost=3)
+    with pytest.raises(TypeError, match=r"cost\(cells\[0\]\) must be a real number; got 'big'"):
+        schedule(cells, [0], lambda s: "big")
+
+
+SLOW_SWEEP = """
+import sys, time
+sys.path[:0] = [{tests!r}, {repo!r}]
+from experiments._sweep import run_sweep
+import test_sweep
+cells = [dict(x=x, seed=0, sleep=0.4) for x in range(8)]
+run_sweep(test_sweep.slow_cell, cells, {cache!r}, backend="process", workers=2, verbose=False)
+"""
+
+
+def slow_cell(s: dict) -> dict:
+    time.sleep(s["sleep"])
+    return {"y": s["x"] ** 2}
+
+
+def test_a_killed_process_sweep_resumes(tmp_path):
+    """Kill a running process sweep (driver and worker, SIGKILL): finished cells are on disk and
+    a rerun computes only the others, with the same results as an uninterrupted sweep."""
+    cache = tmp_path / "cache"
+    script = SLOW_SWEEP.format(tests=str(REPO / "tests"), repo=str(REPO), cache=str(cache))
+    run = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(cache.glob("*.json"))) < 3 and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(0.05)
+    finally:
+        os.killpg(run.pid, signal.SIGKILL)
+        run.wait()
+    finished = len(list(cache.glob("*.json")))
+    assert 3 <= finished < 8, finished
+    cells = [dict(x=x, seed=0, sleep=0.4) for x in range(8)]
+    results, stats = run_sweep(slow_cell, cells, cache, backend="process", workers=2, verbose=False)
+    assert stats["cached"] == finished and stats["computed"] == 8 - finished
+    assert results == [{"y": x ** 2} for x in range(8)]
 
 
 def test_process_backend_matches_serial(tmp_path):
