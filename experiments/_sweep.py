@@ -252,8 +252,9 @@ def _run_processes(module, name, cells, todo, n_spawned, done):
             done(i, result, seconds)
 
     def feed(pool):
-        running = {pool.submit(_ready, module): None for _ in range(n_spawned)}
+        running = {}
         try:
+            running.update({pool.submit(_ready, module): None for _ in range(n_spawned)})
             while running:
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished:
