@@ -8,7 +8,8 @@ batch, stacking buys nothing.
 Workload: the dressing experiment's full data (synthetic, seed 0: 5 dressing and 3 waiting
 demos), its model (``SensorimotorHSMM``, K = 10, Dmax from ``duration_bound``, the sensory block)
 and its restarts' initialisation ("bins"), the training set of one leave-one-out fold (7 demos).
-Timed, per kernel backend, median of ``--repeats`` calls on one torch thread:
+Timed, per kernel backend, the fastest of ``--repeats`` calls on one torch thread (the calls
+interleaved round by round; a shared machine's load only ever adds time; medians recorded too):
 
 * ``e_step`` (forward-backward of every restart and the statistics) for R = 1, 2, 4, 8, 16, 32
   restarts; ``m_step`` beside it, to show the E-step is what counts;
@@ -46,16 +47,6 @@ from torchhsmm.sensorimotor import SensorimotorHSMM  # noqa: E402
 
 SIZES = (1, 2, 4, 8, 16, 32)
 RESTARTS = 10  # the dressing experiment's restarts per fit
-
-
-def _clock(fn, repeats: int) -> float:
-    fn()  # warm-up (first calls, allocations)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def _start(model, packed, n_restarts: int, reg_var, seed: int = 0):
@@ -96,22 +87,29 @@ def main() -> None:
             rows.append([f"{backend}", "–", "the compiled kernels could not be built"])
             continue
         with kernels.use_backend(backend):
-            res = {"e_step_ms": {}, "m_step_ms": {}, "per_restart_ms": {}, "vs_linear": {}}
-            for R in sizes:
-                start = _start(model, fold, R, reg_var)
-                stats = e_step(fold, start, Dmax)
-                res["e_step_ms"][R] = 1e3 * _clock(lambda: e_step(fold, start, Dmax), args.repeats)
-                res["m_step_ms"][R] = 1e3 * _clock(lambda: m_step(stats, start, reg_var, model.block_mask()),
-                                                   args.repeats)
-            t1 = res["e_step_ms"][1]
-            for R in sizes:
-                res["per_restart_ms"][R] = res["e_step_ms"][R] / R
-                res["vs_linear"][R] = res["e_step_ms"][R] / (R * t1)
-            # folds stacked: one E-step of F × 10 restarts over all demos, against F E-steps of 10 over N - 1
+            starts = {R: _start(model, fold, R, reg_var) for R in sizes}
+            stats = {R: e_step(fold, starts[R], Dmax) for R in sizes}  # also the warm-up
             stacked = _start(model, every, F * RESTARTS, reg_var)
             single = _start(model, fold, RESTARTS, reg_var)
-            res["stacked_folds_e_step_ms"] = 1e3 * _clock(lambda: e_step(every, stacked, Dmax), args.repeats)
-            res["separate_folds_e_step_ms"] = F * 1e3 * _clock(lambda: e_step(fold, single, Dmax), args.repeats)
+            jobs = {**{("e", R): (lambda R=R: e_step(fold, starts[R], Dmax)) for R in sizes},
+                    **{("m", R): (lambda R=R: m_step(stats[R], starts[R], reg_var, model.block_mask())) for R in sizes},
+                    ("stacked",): lambda: e_step(every, stacked, Dmax), ("single",): lambda: e_step(fold, single, Dmax)}
+            e_step(every, stacked, Dmax)
+            times = {k: [] for k in jobs}
+            for _ in range(args.repeats):  # rounds over every job: a burst of load touches them alike
+                for k, fn in jobs.items():
+                    t0 = time.perf_counter()
+                    fn()
+                    times[k].append(time.perf_counter() - t0)
+            best = {k: 1e3 * min(v) for k, v in times.items()}  # load only ever adds time
+            res = {"e_step_ms": {R: best[("e", R)] for R in sizes},
+                   "e_step_median_ms": {R: 1e3 * statistics.median(times[("e", R)]) for R in sizes},
+                   "m_step_ms": {R: best[("m", R)] for R in sizes}}
+            res["per_restart_ms"] = {R: res["e_step_ms"][R] / R for R in sizes}
+            res["vs_linear"] = {R: res["e_step_ms"][R] / (R * res["e_step_ms"][1]) for R in sizes}
+            # folds stacked: one E-step of F × 10 restarts over all demos, against F E-steps of 10 over N - 1
+            res["stacked_folds_e_step_ms"] = best[("stacked",)]
+            res["separate_folds_e_step_ms"] = F * best[("single",)]
             res["stacked_vs_separate"] = res["stacked_folds_e_step_ms"] / res["separate_folds_e_step_ms"]
         out[backend] = res
         for R in sizes:

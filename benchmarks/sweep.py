@@ -12,7 +12,8 @@ first cell of a process pays torch's lazy imports), timed from before ``run_swee
 start-up (spawning the pool, ``ray.init``) is inside the timed run: it is what a user waits for.
 ``--repeats`` rounds run serial, process and pool back to back (the order rotating), so that
 the machine's load, shared with other jobs, touches all three alike; the speed-ups are the
-medians of the per-round ratios, and the load average before and after is recorded.
+medians of the per-round ratios (``speedup_process_vs_pool``: the new backend against the old in
+the same rounds), and the load average before and after is recorded.
 ``resume_overhead_s`` is the wall time of rerunning a finished serial sweep (every cell read
 back from disk).
 
@@ -211,6 +212,12 @@ def main() -> None:
         rows.append([label, f"{out[f'speedup_{backend}_vs_serial']:.2f}×",
                      f"median of {', '.join(f'{x:.2f}' for x in ratios)}; 2 workers on a shared 2-core machine, "
                      f"load average {out['loadavg_before'][0]:.2f} before, {out['loadavg_after'][0]:.2f} after"])
+    # the same-run peer: today's process backend against the one before issue 17, round by round
+    ratios = [runs["pool"][r]["wall_s"] / runs["process"][r]["wall_s"] for r in range(args.repeats)]
+    out["speedup_process_vs_pool"] = statistics.median(ratios)
+    out["speedups_process_vs_pool"] = ratios
+    rows.append(["speed-up process / pool (before)", f"{out['speedup_process_vs_pool']:.2f}×",
+                 f"median of {', '.join(f'{x:.2f}' for x in ratios)}, same rounds"])
     report(rows, out, args.out)
 
 
