@@ -22,7 +22,9 @@ inside cells) is split with separate measurements: ``worker_start_s`` (spawn a w
 torch and the cell's module, answer), ``first_cell_extra_s`` (the first cell of a fresh process
 minus the same cell again: torch's lazy imports and first-call costs), ``teardown_s`` (closing a
 pool of one worker, now and as before), ``pickle_s`` (a cell's settings there and its result
-back) and the rest (the idle tail at the end and bookkeeping).
+back); and from each run's record of which process finished which cell when
+(``SweepStats.cell_pid``, ``cell_finished_s``): ``startup_idle_s_*`` (each worker's time before
+its first cell, summed) and ``tail_idle_s_*`` (each worker's time after its last, summed).
 
 Prints a markdown table and writes ``benchmarks/results/sweep.json``.
 Run: ``python benchmarks/sweep.py [--inits N] [--repeats R]``.
@@ -60,17 +62,31 @@ def _cells(n_inits: int):
     return structure.sweep_cells(dict(structure.FULL, n_inits=n_inits), seed=0)[:8]
 
 
-def _pool_before_issue_17(cells, cache: Path):
+def _pool_before_issue_17(cells, cache: Path, start: float):
     """Today's peer: the process backend as it was (2 spawned workers, all cells submitted, driver idle)."""
     cache.mkdir(parents=True, exist_ok=True)
-    seconds = []
+    seconds, finished, pids = [], [], []
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn"), initializer=_sweep._one_thread) as pool:
         futures = {pool.submit(_sweep._call, MODULE, NAME, c): i for i, c in enumerate(cells)}
         for fut in as_completed(futures):
-            result, sec = fut.result()
+            result, sec, pid = fut.result()
             _sweep._write_atomic(cache / f"{futures[fut]}.json", {"settings": cells[futures[fut]], "result": result})
             seconds.append(sec)
-    return seconds
+            finished.append(time.perf_counter() - start)
+            pids.append(pid)
+    return {"cell_seconds": seconds, "cell_finished_s": finished, "cell_pid": pids}
+
+
+def _idle(run: dict, workers: int) -> dict:
+    """Idle time of a run's workers: before each one's first cell (start-up) and after its last (tail).
+
+    A worker that computed no cell idles the whole run (counted as start-up)."""
+    wall, by_pid = run["wall_s"], {}
+    for sec, end, pid in zip(run["cell_seconds"], run["cell_finished_s"], run["cell_pid"]):
+        by_pid.setdefault(pid, []).append((end - sec, end))
+    start = sum(min(a for a, _ in v) for v in by_pid.values()) + (workers - len(by_pid)) * wall
+    tail = sum(wall - max(b for _, b in v) for v in by_pid.values())
+    return {"startup_idle_s": start, "tail_idle_s": tail}
 
 
 def _one(backend: str, n_inits: int, cache: Path) -> dict:
@@ -79,12 +95,12 @@ def _one(backend: str, n_inits: int, cache: Path) -> dict:
     cells = _cells(n_inits)
     start = time.perf_counter()
     if backend == "pool":
-        seconds = _pool_before_issue_17(cells, cache)
+        out = _pool_before_issue_17(cells, cache, start)
     else:
         _, stats = run_sweep(structure.structure_cell, cells, cache, backend=backend, workers=BACKENDS[backend],
                              verbose=False, cost=structure.cell_cost)  # as the experiment runs it
-        seconds = stats["cell_seconds"]
-    return {"wall_s": time.perf_counter() - start, "cell_seconds": seconds}
+        out = {k: stats[k] for k in ("cell_seconds", "cell_finished_s", "cell_pid")}
+    return {"wall_s": time.perf_counter() - start, **out}
 
 
 def _first_cell_extra(n_inits: int) -> dict:
@@ -188,8 +204,11 @@ def main() -> None:
         "first_cell_extra_s": statistics.median(x["first_s"] - x["again_s"] for x in first),
         "pickle_s": _pickle_s(cells[0], result)}
     for backend in ("process", "pool"):
-        # capacity (workers × wall) not spent inside a cell
+        # capacity (workers × wall) not spent inside a cell, and its start-up and tail parts (medians over rounds)
         parts[f"lost_s_{backend}"] = 2 * out[f"wall_s_{backend}"] - out[f"busy_s_{backend}"]
+        idle = [_idle(x, 2) for x in runs[backend]]
+        for k in ("startup_idle_s", "tail_idle_s"):
+            parts[f"{k}_{backend}"] = statistics.median(x[k] for x in idle)
     rows.append(["worker start (spawn, import torch + module)", f"{parts['worker_start_s']:.2f} s",
                  f"{parts['worker_start_s_before']:.2f} s with the old initializer"])
     rows.append(["first cell of a process, extra", f"{parts['first_cell_extra_s']:.2f} s",
@@ -199,7 +218,9 @@ def main() -> None:
     rows.append(["pickling per cell", f"{1e3 * parts['pickle_s']:.2f} ms", "settings there, result back"])
     for backend in ("process", "pool"):
         rows.append([f"lost capacity, {backend}", f"{parts[f'lost_s_{backend}']:.1f} s",
-                     f"2 × wall − seconds inside cells ({out[f'busy_s_{backend}']:.1f} s)"])
+                     f"2 × wall − seconds inside cells ({out[f'busy_s_{backend}']:.1f} s); of which start-up "
+                     f"{parts[f'startup_idle_s_{backend}']:.1f} s, idle tail {parts[f'tail_idle_s_{backend}']:.1f} s "
+                     "(summed over the 2 workers), the rest between cells and teardown"])
     for backend in ("process", "pool", "ray"):
         if backend not in runs:
             continue

@@ -98,7 +98,8 @@ def _ready(module: str) -> int:
 
 def _call(module: str, name: str, settings: dict, path: Sequence[str] = ()):
     """Run one cell in a worker: the function is found by name so spawned processes can import it;
-    ``path``: the driver's import path, for workers (Ray's) that do not inherit it."""
+    ``path``: the driver's import path, for workers (Ray's) that do not inherit it.
+    Returns (result, seconds inside ``fn``, the process id that ran it)."""
     import sys
 
     sys.path.extend(p for p in path if p not in sys.path)
@@ -106,7 +107,7 @@ def _call(module: str, name: str, settings: dict, path: Sequence[str] = ()):
     fn = getattr(importlib.import_module(module), name)
     start = time.perf_counter()
     result = fn(settings)
-    return result, time.perf_counter() - start
+    return result, time.perf_counter() - start, os.getpid()
 
 
 def _importable(fn):
@@ -156,7 +157,9 @@ def schedule(cells: Sequence[dict], todo: Sequence[int], cost: Optional[Callable
 
 
 class SweepStats(dict):
-    """Counts of a run: ``cached``, ``computed``, ``seconds`` (wall), ``cell_seconds`` per computed cell."""
+    """Counts of a run: ``cached``, ``computed``, ``seconds`` (wall); per computed cell, in the order
+    they finished: ``cell_seconds`` (inside the cell), ``cell_finished_s`` (since the run started,
+    when it was recorded) and ``cell_pid`` (the process that computed it: where the time went)."""
 
 
 def run_sweep(fn: Callable[[dict], dict], cells: Sequence[dict], cache_dir, backend: str = "process",
@@ -192,17 +195,20 @@ def run_sweep(fn: Callable[[dict], dict], cells: Sequence[dict], cache_dir, back
             results[i] = json.loads(path.read_text())["result"]
         elif key not in {keys[j] for j in todo}:
             todo.append(i)
-    stats = SweepStats(cached=len(cells) - len(todo), computed=0, seconds=0.0, cell_seconds=[])
+    stats = SweepStats(cached=len(cells) - len(todo), computed=0, seconds=0.0, cell_seconds=[], cell_finished_s=[],
+                       cell_pid=[])
     todo = schedule(cells, todo, cost)
     start = time.perf_counter()
     bar = tqdm(total=len(cells), initial=stats["cached"], desc=desc, disable=not verbose)
 
-    def done(i, result, seconds):
+    def done(i, result, seconds, pid):
         _write_atomic(cache / f"{keys[i]}.json", {"settings": cells[i], "version": version, "seconds": seconds,
                                                   "result": result})
         results[i] = result
         stats["computed"] += 1
         stats["cell_seconds"].append(seconds)
+        stats["cell_finished_s"].append(time.perf_counter() - start)
+        stats["cell_pid"].append(pid)
         bar.update(1)
         bar.set_postfix(s_per_cell=f"{seconds:.1f}")
 
@@ -247,9 +253,9 @@ def _run_processes(module, name, cells, todo, n_spawned, done):
         with lock:
             return queue.popleft() if queue and not failures else None
 
-    def record(i, result, seconds):
+    def record(i, *out):
         with lock:
-            done(i, result, seconds)
+            done(i, *out)
 
     def feed(pool):
         running = {}

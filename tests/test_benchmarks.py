@@ -52,4 +52,6 @@ def test_sweep_benchmark_runs_and_keeps_its_keys(tmp_path):
             "resume_overhead_s", "speedup_process_vs_serial", "speedup_pool_vs_serial", "loadavg_before",
             "loadavg_after", "decomposition"} <= set(res)
     assert {"worker_start_s", "teardown_s", "teardown_s_before", "first_cell_extra_s", "pickle_s",
-            "lost_s_process", "lost_s_pool"} <= set(res["decomposition"])
+            "lost_s_process", "lost_s_pool", "startup_idle_s_process", "tail_idle_s_process",
+            "startup_idle_s_pool", "tail_idle_s_pool"} <= set(res["decomposition"])
+    assert res["decomposition"]["startup_idle_s_pool"] > 0  # both old workers start from nothing

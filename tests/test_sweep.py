@@ -148,6 +148,10 @@ def test_process_backend_computes_in_the_driver_and_a_worker(tmp_path):
     assert [r["x"] for r in results] == list(range(6)) and stats["computed"] == 6
     pids = {r["pid"] for r in results}
     assert os.getpid() in pids and len(pids) == 2
+    # the record of where and when: one entry per computed cell, in the order they finished
+    assert sorted(stats["cell_pid"]) == sorted(r["pid"] for r in results)
+    assert stats["cell_finished_s"] == sorted(stats["cell_finished_s"]) and len(stats["cell_seconds"]) == 6
+    assert 0 < stats["cell_finished_s"][-1] <= stats["seconds"]
     assert len(list((tmp_path / "c").glob("*.json"))) == 6
 
 
