@@ -2,8 +2,8 @@
 
 Workload: the first 8 cells of ``experiments.structure`` (5 demos, sensory σ 0.025..0.2 m, 20
 random initialisations each, one batched ``HSMM.fit`` per cell), each backend into a fresh cache:
-``serial`` (one process, one torch thread), ``process`` (2 workers: the driver and one spawned
-process, one torch thread each), ``ray`` (2 local workers, when Ray is installed) and, as the peer
+``serial`` (one process, one torch thread), ``process`` (2 workers: the driver and one forked
+(or, where unsafe, spawned) process, one torch thread each), ``ray`` (2 local workers, when Ray is installed) and, as the peer
 of today's figure, ``pool``: the process backend as it was before issue 17 (2 spawned workers,
 every cell submitted at once, the driver waiting, workers torn down normally).
 
@@ -18,8 +18,9 @@ the same rounds), and the load average before and after is recorded.
 back from disk).
 
 Where the process backend's time goes (``lost_s``: workers × wall minus the seconds spent
-inside cells) is split with separate measurements: ``worker_start_s`` (spawn a worker, import
-torch and the cell's module, answer), ``first_cell_extra_s`` (the first cell of a fresh process
+inside cells) is split with separate measurements: ``worker_start_s`` (start a worker as the
+process backend does, fork here, until it answers; ``worker_start_s_spawn``: a spawned one,
+importing torch and the cell's module), ``first_cell_extra_s`` (the first cell of a fresh process
 minus the same cell again: torch's lazy imports and first-call costs), ``teardown_s`` (closing a
 pool of one worker, now and as before), ``pickle_s`` (a cell's settings there and its result
 back); and from each run's record of which process finished which cell when
@@ -119,8 +120,8 @@ def _subprocess(*args) -> dict:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
-def _pool_start_and_teardown(initializer) -> dict:
-    pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=initializer)
+def _pool_start_and_teardown(initializer, method: str) -> dict:
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method), initializer=initializer)
     start = time.perf_counter()
     pool.submit(_sweep._ready, MODULE).result()
     started = time.perf_counter()
@@ -187,7 +188,7 @@ def main() -> None:
         out[f"walls_s_{backend}"] = walls
         out[f"mean_cell_s_{backend}"] = sum(cell_s) / len(cell_s)
         out[f"busy_s_{backend}"] = statistics.median(sum(x["cell_seconds"]) for x in rs)
-        note = {"serial": "1 process", "process": "2 workers: the driver + 1 spawned",
+        note = {"serial": "1 process", "process": f"2 workers: the driver + 1 {_sweep.start_method()}ed",
                 "pool": "before issue 17: 2 spawned, driver idle", "ray": "2 local workers"}[backend]
         rows.append([f"cells/s, {backend}", f"{len(cells) / wall:.4f}",
                      f"{note}; {wall:.1f} s wall (median of {', '.join(f'{w:.1f}' for w in walls)}), "
@@ -195,11 +196,14 @@ def main() -> None:
     rows.append(["resume overhead", f"{out['resume_overhead_s']:.3f} s", "rerun of the finished serial sweep"])
 
     # where the time goes: measured apart, in fresh processes as in the runs
-    new = _pool_start_and_teardown(_sweep._worker_start)
-    old = _pool_start_and_teardown(_sweep._one_thread)
+    out["start_method"] = _sweep.start_method()  # as in the process runs (fresh processes like this one)
+    new = _pool_start_and_teardown(_sweep._worker_start, out["start_method"])
+    spawned = _pool_start_and_teardown(_sweep._worker_start, "spawn")
+    old = _pool_start_and_teardown(_sweep._one_thread, "spawn")
     first = [_subprocess("--one", "first_cell", "--inits", str(args.inits)) for _ in range(2)]
     out["decomposition"] = parts = {
         "worker_start_s": new["start_s"], "worker_start_s_before": old["start_s"],
+        "worker_start_s_spawn": spawned["start_s"], "teardown_s_spawn": spawned["teardown_s"],
         "teardown_s": new["teardown_s"], "teardown_s_before": old["teardown_s"],
         "first_cell_extra_s": statistics.median(x["first_s"] - x["again_s"] for x in first),
         "pickle_s": _pickle_s(cells[0], result)}
@@ -209,12 +213,14 @@ def main() -> None:
         idle = [_idle(x, 2) for x in runs[backend]]
         for k in ("startup_idle_s", "tail_idle_s"):
             parts[f"{k}_{backend}"] = statistics.median(x[k] for x in idle)
-    rows.append(["worker start (spawn, import torch + module)", f"{parts['worker_start_s']:.2f} s",
+    rows.append([f"worker start ({out['start_method']}, until it answers)", f"{parts['worker_start_s']:.3f} s",
+                 f"spawned (fresh interpreter importing torch + module): {parts['worker_start_s_spawn']:.2f} s, "
                  f"{parts['worker_start_s_before']:.2f} s with the old initializer"])
     rows.append(["first cell of a process, extra", f"{parts['first_cell_extra_s']:.2f} s",
                  "torch's lazy imports (sympy via broadcast_shapes) and first calls"])
-    rows.append(["pool teardown, 1 worker", f"{parts['teardown_s']:.3f} s",
-                 f"{parts['teardown_s_before']:.3f} s before (interpreter teardown of torch)"])
+    rows.append([f"pool teardown, 1 worker ({out['start_method']})", f"{parts['teardown_s']:.3f} s",
+                 f"spawned: {parts['teardown_s_spawn']:.3f} s without the interpreter teardown of torch, "
+                 f"{parts['teardown_s_before']:.3f} s before, with it"])
     rows.append(["pickling per cell", f"{1e3 * parts['pickle_s']:.2f} ms", "settings there, result back"])
     for backend in ("process", "pool"):
         rows.append([f"lost capacity, {backend}", f"{parts[f'lost_s_{backend}']:.1f} s",

@@ -8,8 +8,8 @@ finished cells and a run killed half way loses only the cells that were running.
 code invalidates the cache by construction.
 
 Backends: ``"serial"`` (in this process), ``"process"`` (the default: ``workers`` cells at a
-time, one in this process and the others in ``workers - 1`` processes started by spawn, each on
-one torch thread) and ``"ray"`` (``ray.init`` locally with ``workers`` CPUs, or ``address`` of an
+time, one in this process and the others in ``workers - 1`` processes, forked where that is
+safe, else spawned (:func:`start_method`), each on one torch thread) and ``"ray"`` (``ray.init`` locally with ``workers`` CPUs, or ``address`` of an
 existing cluster; the optional extra ``pip install ".[ray]"``). A progress bar runs over cells
 with the time per cell. Restarts stay batched inside a cell (one ``HSMM.fit`` call), so a cell is
 the unit worth distributing.
@@ -19,8 +19,9 @@ Scheduling (issue 17 §3): cells go out one at a time to whoever is free, longes
 with the largest cell at the end). The driver computes cells itself instead of waiting: a spawned
 worker needs about a second to start (a fresh interpreter importing torch) and the first cell of
 any process pays torch's lazy imports, which the driver, already started, hides behind its own
-cells. Workers skip the interpreter's teardown when the pool closes (their results have gone
-through the pipe already; the cache is written by the driver), which took 0.4-1 s per worker.
+cells; a forked worker starts in milliseconds instead. Spawned workers skip the interpreter's
+teardown when the pool closes (their results have gone through the pipe already; the cache is
+written by the driver), which took 0.4-1 s per worker.
 """
 
 from __future__ import annotations
@@ -88,6 +89,28 @@ def _worker_start() -> None:
     """Initializer of a spawned worker: one torch thread, and no interpreter teardown at exit."""
     _one_thread()
     atexit.register(_exit_now)
+
+
+def start_method() -> str:
+    """How the process backend starts its workers: "fork" where that is safe, else "spawn".
+
+    fork (Linux) starts a worker in milliseconds with torch and the cell's module already
+    imported, where spawn starts a fresh interpreter (about a second to import torch). It is used
+    only when this process runs no thread but tqdm's monitor (whose lock is held across the fork,
+    see :func:`_run_processes`; any other thread might hold a lock the child would wait on for
+    ever) and has not initialised CUDA (which a forked child cannot use).
+    """
+    import multiprocessing as mp
+
+    if sys.platform != "linux" or "fork" not in mp.get_all_start_methods():
+        return "spawn"
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.cuda.is_initialized():
+        return "spawn"
+    others = [t for t in threading.enumerate() if t is not threading.main_thread()]
+    if threading.current_thread() is not threading.main_thread() or any(type(t).__name__ != "TMonitor" for t in others):
+        return "spawn"
+    return "fork"
 
 
 def _ready(module: str) -> int:
@@ -239,7 +262,8 @@ def run_sweep(fn: Callable[[dict], dict], cells: Sequence[dict], cache_dir, back
 
 
 def _run_processes(module, name, cells, todo, n_spawned, done):
-    """Cells in ``todo`` order to whoever is free: this thread and ``n_spawned`` spawned workers.
+    """Cells in ``todo`` order to whoever is free: this thread and ``n_spawned`` workers started by
+    :func:`start_method`.
 
     A helper thread keeps each worker on one cell and records a finished cell at once (so a killed
     sweep loses only the cells that were running); a worker gets its first cell only once it has
@@ -257,10 +281,11 @@ def _run_processes(module, name, cells, todo, n_spawned, done):
         with lock:
             done(i, *out)
 
-    def feed(pool):
-        running = {}
+    def feed(pool, pings):
+        running = dict.fromkeys(pings)
         try:
-            running.update({pool.submit(_ready, module): None for _ in range(n_spawned)})
+            if not running:
+                running.update({pool.submit(_ready, module): None for _ in range(n_spawned)})
             while running:
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished:
@@ -275,8 +300,17 @@ def _run_processes(module, name, cells, todo, n_spawned, done):
             with lock:
                 failures.append(e)
 
-    pool = ProcessPoolExecutor(max_workers=n_spawned, mp_context=mp.get_context("spawn"), initializer=_worker_start)
-    feeder = threading.Thread(target=feed, args=(pool,), name="sweep-feeder", daemon=True)
+    from tqdm import tqdm
+
+    method = start_method()
+    pool = ProcessPoolExecutor(max_workers=n_spawned, mp_context=mp.get_context(method), initializer=_worker_start)
+    pings = []
+    if method == "fork":
+        # fork every worker now, from this thread, before the feeder thread exists; with tqdm's lock
+        # held, so that its monitor thread cannot be inside it at the fork (a child's bar would wait on it)
+        with tqdm.get_lock():
+            pings = [pool.submit(_ready, module) for _ in range(n_spawned)]
+    feeder = threading.Thread(target=feed, args=(pool, pings), name="sweep-feeder", daemon=True)
     feeder.start()
     try:
         while True:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments._sweep import cell_key, code_version, run_sweep, schedule
+from experiments import _sweep
+from experiments._sweep import cell_key, code_version, run_sweep, schedule, start_method
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -121,8 +122,12 @@ def where_cell(s: dict) -> dict:
     return {"x": s["x"], "pid": os.getpid()}
 
 
-def test_process_backend_matches_serial_on_real_fits(tmp_path):
-    """The same HSMM cells give bit-identical results in the driver, in a spawned worker and serially."""
+@pytest.mark.parametrize("method", ["fork", "spawn"])
+def test_process_backend_matches_serial_on_real_fits(tmp_path, monkeypatch, method):
+    """The same HSMM cells give bit-identical results in the driver, in a forked or spawned worker and serially."""
+    if method == "fork" and start_method() != "fork":
+        pytest.skip("fork is not available or not safe here")
+    monkeypatch.setattr(_sweep, "start_method", lambda: method)
     cells = [{"seed": k, "max_iter": 3 + k % 2} for k in range(4)]
     serial, _ = run_sweep(hsmm_cell, cells, tmp_path / "s", backend="serial", verbose=False)
     process, stats = run_sweep(hsmm_cell, cells, tmp_path / "p", backend="process", workers=2, verbose=False)
@@ -130,6 +135,26 @@ def test_process_backend_matches_serial_on_real_fits(tmp_path):
     strip = [[{k: v for k, v in r.items() if k != "pid"} for r in rs] for rs in (serial, process)]
     assert strip[0] == strip[1]
     assert {r["pid"] for r in serial} == {os.getpid()}
+
+
+def test_start_method_forks_only_without_other_threads():
+    import threading
+
+    import multiprocessing as mp
+
+    if sys.platform != "linux" or "fork" not in mp.get_all_start_methods():
+        assert start_method() == "spawn"
+        return
+    assert start_method() == "fork"  # the test process runs no other thread
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)
+    other.start()
+    try:
+        assert start_method() == "spawn"  # that thread might hold a lock a forked child would wait on
+    finally:
+        stop.set()
+        other.join()
+    assert start_method() == "fork"
 
 
 def test_process_backend_computes_in_the_driver_and_a_worker(tmp_path):
