@@ -239,6 +239,12 @@ def main() -> None:
         rows.append([label, f"{out[f'speedup_{backend}_vs_serial']:.2f}×",
                      f"median of {', '.join(f'{x:.2f}' for x in ratios)}; 2 workers on a shared 2-core machine, "
                      f"load average {out['loadavg_before'][0]:.2f} before, {out['loadavg_after'][0]:.2f} after"])
+    # what the machine gives: a cell's time with two at once against alone (1 on two free cores); the
+    # speed-up of 2 workers cannot pass 2 × this, whatever the runner does
+    out["cell_time_alone_vs_two_at_once"] = out["mean_cell_s_serial"] / out["mean_cell_s_process"]
+    rows.append(["cell time alone / two at once", f"{out['cell_time_alone_vs_two_at_once']:.2f}",
+                 f"{out['mean_cell_s_serial']:.2f} s against {out['mean_cell_s_process']:.2f} s: the machine's share "
+                 f"bounds the speed-up by {2 * out['cell_time_alone_vs_two_at_once']:.2f}×"])
     # the same-run peer: today's process backend against the one before issue 17, round by round
     ratios = [runs["pool"][r]["wall_s"] / runs["process"][r]["wall_s"] for r in range(args.repeats)]
     out["speedup_process_vs_pool"] = statistics.median(ratios)
