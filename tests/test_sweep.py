@@ -137,7 +137,7 @@ def test_process_backend_matches_serial_on_real_fits(tmp_path, monkeypatch, meth
     assert {r["pid"] for r in serial} == {os.getpid()}
 
 
-def test_start_method_forks_only_without_other_threads():
+def test_start_method_forks_only_without_other_threads(monkeypatch):
     import threading
 
     import multiprocessing as mp
@@ -145,15 +145,21 @@ def test_start_method_forks_only_without_other_threads():
     if sys.platform != "linux" or "fork" not in mp.get_all_start_methods():
         assert start_method() == "spawn"
         return
-    assert start_method() == "fork"  # the test process runs no other thread
+    # the rule, on this process's threads as the test makes them (other tests may leave a pool's
+    # management thread running: that one alone must mean spawn, as any other thread does)
+    main = threading.main_thread()
+    monkeypatch.setattr(threading, "enumerate", lambda: [main])
+    assert start_method() == "fork"
     stop = threading.Event()
     other = threading.Thread(target=stop.wait)
     other.start()
+    monkeypatch.setattr(threading, "enumerate", lambda: [main, other])
     try:
         assert start_method() == "spawn"  # that thread might hold a lock a forked child would wait on
     finally:
         stop.set()
         other.join()
+    monkeypatch.setattr(threading, "enumerate", lambda: [main])
     assert start_method() == "fork"
 
 
