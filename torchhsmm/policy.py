@@ -733,6 +733,23 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: Union[int, Sequence[int], 
         return _rollout_batch(policy, plant, n_ticks, sensory, frames, force, substeps, record)
     if isinstance(n_ticks, bool) or not isinstance(n_ticks, int) or n_ticks < 1:
         raise ValueError(f"n_ticks must be an int >= 1; got {n_ticks!r}")
+    log, plans, plan_t, extra = _drive(policy, plant, n_ticks, sensory, frames, force, substeps, record)
+    stack = torch.stack
+    dtype = policy.dtype
+    return Rollout(
+        torch.tensor(log["t"], dtype=dtype), stack(log["x"]), stack(log["v"]), stack(log["u"]), stack(log["f"]),
+        torch.tensor(plan_t, dtype=dtype), stack([p.filtered for p in plans]), stack([p.states for p in plans]),
+        stack([p.phi for p in plans]), stack([p.target for p in plans]), stack([p.target_cov for p in plans]),
+        stack([p.K_P[0] for p in plans]), stack([p.K_V[0] for p in plans]), stack([p.reference for p in plans]),
+        {k: torch.stack(v) if isinstance(v[0], Tensor) else v for k, v in extra.items()},
+        torch.tensor([p.missing_ticks for p in plans]), torch.tensor([p.hold for p in plans]),
+    )
+
+
+def _drive(policy: ReplanningPolicy, plant, n_ticks: int, sensory, frames, force, substeps: int, record):
+    """The loop of :func:`rollout` (single or batched plant alike): ``n_ticks`` plans, each followed by
+    ``substeps`` eq. 16 control ticks. Returns the per-control-tick log (t, x, v, u, f lists), the
+    plans, their times and the ``record`` values."""
     policy.reset()
     dt_c = policy.dt / substeps
     log = {k: [] for k in ("t", "x", "v", "u", "f")}
@@ -749,7 +766,7 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: Union[int, Sequence[int], 
         for j in range(substeps):
             tc = t + j * dt_c
             x, v = plant.position, plant.velocity
-            u = policy.control(plan, x, v)
+            u = policy.control(plan, x, v)  # eq. 16 (for all B at once with a batched plant)
             if force is not None:
                 f = force(tc, x, v)
             else:  # one zero tensor for every tick (the log stacks copies)
@@ -764,16 +781,7 @@ def rollout(policy: ReplanningPolicy, plant, n_ticks: Union[int, Sequence[int], 
                 for k, value in record(plant).items():
                     extra.setdefault(k, []).append(value)
             plant.step(u, f)
-    stack = torch.stack
-    dtype = policy.dtype
-    return Rollout(
-        torch.tensor(log["t"], dtype=dtype), stack(log["x"]), stack(log["v"]), stack(log["u"]), stack(log["f"]),
-        torch.tensor(plan_t, dtype=dtype), stack([p.filtered for p in plans]), stack([p.states for p in plans]),
-        stack([p.phi for p in plans]), stack([p.target for p in plans]), stack([p.target_cov for p in plans]),
-        stack([p.K_P[0] for p in plans]), stack([p.K_V[0] for p in plans]), stack([p.reference for p in plans]),
-        {k: torch.stack(v) if isinstance(v[0], Tensor) else v for k, v in extra.items()},
-        torch.tensor([p.missing_ticks for p in plans]), torch.tensor([p.hold for p in plans]),
-    )
+    return log, plans, plan_t, extra
 
 
 def _rollout_batch(policy, plant, n_ticks, sensory, frames, force, substeps, record) -> List[Rollout]:
@@ -793,37 +801,7 @@ def _rollout_batch(policy, plant, n_ticks, sensory, frames, force, substeps, rec
             raise ValueError(f"n_ticks must be an int >= 1 or B such ints; got {n_ticks!r}")
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
         raise ValueError(f"substeps must be an int >= 1; got {substeps!r}")
-    policy.reset()
-    dt_c = policy.dt / substeps
-    log = {k: [] for k in ("t", "x", "v", "u", "f")}
-    plans: List[Plan] = []
-    plan_t = []
-    extra: dict = {}
-    no_force = None
-    for i in range(max(lengths)):
-        t = i * policy.dt
-        A, b = frames(t)
-        plan = policy.replan(plant.position, plant.velocity, sensory(t), A, b)
-        plans.append(plan)
-        plan_t.append(t)
-        for j in range(substeps):
-            tc = t + j * dt_c
-            x, v = plant.position, plant.velocity
-            u = policy.control(plan, x, v)  # eq. 16 for all B at once
-            if force is not None:
-                f = force(tc, x, v)
-            else:
-                no_force = torch.zeros_like(u) if no_force is None else no_force
-                f = no_force
-            log["t"].append(tc)
-            log["x"].append(x)
-            log["v"].append(v)
-            log["u"].append(u)
-            log["f"].append(f)
-            if record is not None:
-                for k, value in record(plant).items():
-                    extra.setdefault(k, []).append(value)
-            plant.step(u, f)
+    log, plans, plan_t, extra = _drive(policy, plant, max(lengths), sensory, frames, force, substeps, record)
     dtype = policy.dtype
     t_all = torch.tensor(log["t"], dtype=dtype)
     plan_t = torch.tensor(plan_t, dtype=dtype)
