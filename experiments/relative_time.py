@@ -42,7 +42,6 @@ Run: ``python -m experiments.relative_time [--quick] [--seed N] [--out DIR]``.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import replace

@@ -43,7 +43,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import List, Optional
 
 import torch
 from tqdm.auto import tqdm
@@ -293,7 +293,6 @@ def main(argv=None) -> dict:
 
     r = res_b["results"]
     relative = {name: {s: v["relative"][s] for s in ("train", "test")} for name, v in r.items()}
-    test_mean = {name: relative[name]["test"]["mean"] for name in relative}
     pull = {name: v["pull_far_obstacle_cm"] for name, v in r.items()}
     sa = res_a["summary"]
     metrics = {

@@ -36,7 +36,6 @@ Run: ``python -m experiments.structure [--quick] [--seed N] [--out DIR] [--worke
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from pathlib import Path

@@ -40,11 +40,9 @@ import os
 import platform
 import shutil
 import subprocess
-import sys
 import tempfile
 import threading
 import time
-import warnings
 from collections import OrderedDict
 from collections.abc import MutableMapping
 from pathlib import Path
