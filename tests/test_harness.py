@@ -8,6 +8,21 @@ import torch
 
 from experiments._harness import clearance_cm, demo_spread_cm, relative_rmse, rmse_cm
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_pool_left_behind():
+    """End the fit pools this module starts, and their management threads: a thread left running
+    would make later tests' process pools spawn instead of fork (experiments._sweep.start_method)."""
+    import threading
+
+    from experiments._harness import end_pools
+
+    yield
+    end_pools()
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and type(thread).__name__ == "_ExecutorManagerThread":
+            thread.join(10)
+
 F64 = torch.float64
 
 

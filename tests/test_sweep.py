@@ -122,11 +122,25 @@ def where_cell(s: dict) -> dict:
     return {"x": s["x"], "pid": os.getpid()}
 
 
+_FORK_CHILD = "TORCHHSMM_TEST_FORK_CHILD"  # set in the fresh interpreter the fork case reruns in
+
+
 @pytest.mark.parametrize("method", ["fork", "spawn"])
 def test_process_backend_matches_serial_on_real_fits(tmp_path, monkeypatch, method):
     """The same HSMM cells give bit-identical results in the driver, in a forked or spawned worker and serially."""
     if method == "fork" and start_method() != "fork":
-        pytest.skip("fork is not available or not safe here")
+        import multiprocessing as mp
+
+        if sys.platform != "linux" or "fork" not in mp.get_all_start_methods() or os.environ.get(_FORK_CHILD):
+            pytest.skip("fork is not available or not safe here")
+        # an earlier test left a thread in this process (e.g. multiprocessing's resource sharer after
+        # tensors came back from a pool), so the runner would spawn: run this case in a fresh interpreter
+        run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                              f"{__file__}::test_process_backend_matches_serial_on_real_fits[fork]"],
+                             cwd=str(Path(__file__).resolve().parents[1]), capture_output=True, text=True,
+                             timeout=600, env={**os.environ, _FORK_CHILD: "1"})
+        assert run.returncode == 0 and "1 passed" in run.stdout, run.stdout[-2000:] + run.stderr[-2000:]
+        return
     monkeypatch.setattr(_sweep, "start_method", lambda: method)
     cells = [{"seed": k, "max_iter": 3 + k % 2} for k in range(4)]
     serial, _ = run_sweep(hsmm_cell, cells, tmp_path / "s", backend="serial", verbose=False)
