@@ -106,3 +106,18 @@ def test_a_reading_far_outside_every_state_is_warned_about_once(fitted):
         run(100.0)  # centimetres
     far = [w for w in record if "standard deviations" in str(w.message)]
     assert len(far) == 1 and far[0].filename == __file__
+
+
+def test_a_batched_policy_warns_once_naming_the_far_reading(fitted):
+    """The batched tick judges every element's reading: one warning, naming the element (s[1]), at the caller's line."""
+    data, model, phase = fitted
+    demo = data.demos.demo(0)
+    A, b = demo.A.expand(2, *demo.A.shape), demo.b.expand(2, *demo.b.shape)
+    scale = torch.tensor([[1.0], [100.0]], dtype=demo.s.dtype)  # element 1 in centimetres
+    policy = ReplanningPolicy(model, phase, horizon=20)
+    plant = PointMass(demo.x[0].expand(2, -1).clone(), dt=0.002)
+    with pytest.warns(UserWarning, match=r"s\[1\] = .* standard deviations from the nearest state's sensory Gaussian") \
+            as record:
+        rollout(policy, plant, 10, lambda t: demo.s[0].expand(2, -1) * scale, lambda t: (A, b), substeps=5)
+    far = [w for w in record if "standard deviations" in str(w.message)]
+    assert len(far) == 1 and far[0].filename == __file__

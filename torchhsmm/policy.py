@@ -299,10 +299,7 @@ class ReplanningPolicy:
         nearest = float(distance.min())
         if nearest > FAR_READING_SD:
             self._warned_far = True
-            warn_at_caller(f"s = {[round(float(v), 4) for v in s]} lies {nearest:.1f} standard deviations from "
-                            f"the nearest state's sensory Gaussian (more than {FAR_READING_SD:g} from every state): "
-                            "far outside the demonstrations, or in other units (the model's lengths are in "
-                            "metres); the policy extrapolates from it", UserWarning)
+            _warn_far_reading("s", s, nearest)
 
     def _frame_targets(self, A: Tensor, b: Tensor):
         """Per-state world targets for these frames (eq. 5-8), recomputed only when the frames change.
@@ -500,10 +497,7 @@ class ReplanningPolicy:
         if bool((judged & (distance > FAR_READING_SD)).any()):
             i = int((judged & (distance > FAR_READING_SD)).nonzero()[0])
             self._warned_far = True
-            warn_at_caller(f"s[{i}] = {[round(float(u), 4) for u in s[i]]} lies {float(distance[i]):.1f} standard "
-                            f"deviations from the nearest state's sensory Gaussian (more than {FAR_READING_SD:g} from "
-                            "every state): far outside the demonstrations, or in other units (the model's lengths "
-                            "are in metres); the policy extrapolates from it", UserWarning)
+            _warn_far_reading(f"s[{i}]", s[i], float(distance[i]))
 
     def _frame_targets_batch(self, A: Tensor, b: Tensor):
         """:meth:`_frame_targets` for a batch: m0, m1 (B, K, D), cov and precision (B, K, D, D), for
@@ -608,6 +602,15 @@ class ReplanningPolicy:
             feedforward=torch.where(h3, 0.0, plan.feedforward),
             reference=torch.where(hold.view(B, 1), torch.cat([x, zeros], -1), plan.reference),
             gain=torch.where(h3, gain_hold, plan.gain), hold=hold)
+
+def _warn_far_reading(name: str, s: Tensor, nearest: float) -> None:
+    """The warning of :meth:`ReplanningPolicy._warn_if_far` for reading ``name`` = ``s`` (ds,), ``nearest``
+    standard deviations from the closest state's sensory Gaussian (single and batched ticks alike)."""
+    warn_at_caller(f"{name} = {[round(float(u), 4) for u in s]} lies {nearest:.1f} standard deviations from "
+                   f"the nearest state's sensory Gaussian (more than {FAR_READING_SD:g} from every state): "
+                   "far outside the demonstrations, or in other units (the model's lengths are in "
+                   "metres); the policy extrapolates from it", UserWarning)
+
 
 def _local_targets(model, phase: Optional[PhaseModel]):
     """Per state and frame, the target in the frame as an affine function of φ (eq. 3-4).
