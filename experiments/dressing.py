@@ -198,7 +198,7 @@ def evaluate(demos: Demos, cfg: Settings, seed: int, protocol: str = "all_demos"
         wait_disp = [waiting_displacement_cm(x) for x in xs[len(dressing):]]
         bar.update(1)
 
-        def fit(train, key=key, sensory=sensory):
+        def fit(train, key=key):  # the fold fitted in the pool; its notes counted once
             cache = (key, tuple(train))
             if cache not in loo_fits:
                 loo_fits[cache] = computed[cache]
